@@ -1,0 +1,44 @@
+"""Conditional flow matching: x_t = (1 - t) a0 + t eps, velocity eps - a0, Euler from t = 1 to 0."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from esac_mjx.backbones import Generative, PredictFn, Trajectory, tide_indices
+from esac_mjx.config import ESACConfig
+
+# (x_t - t eps) / (1 - t) blows up at t = 1; candidates from "reverse" draw t below this.
+T_MAX_INVERT = 0.999
+
+
+def make(cfg: ESACConfig) -> Generative:
+    T = cfg.denoise_steps
+    points = tide_indices(cfg)
+
+    def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
+        x = jax.random.normal(key, shape)
+
+        def step(x, n):
+            t = (n + 1).astype(x.dtype) / T
+            v = f(x, t, s)
+            return x - v / T, (x, t, v)
+
+        x, (xs, ts, preds) = jax.lax.scan(step, x, jnp.arange(T - 1, -1, -1))
+        return jnp.clip(x, -1.0, 1.0), Trajectory(xs[points], ts[points], preds[points])
+
+    def noise(a0, t, eps):
+        t = jnp.asarray(t)[..., None]
+        return (1.0 - t) * a0 + t * eps
+
+    def invert(x, t, eps):
+        t = jnp.asarray(t)[..., None]
+        return jnp.clip((x - t * eps) / (1.0 - t), -1.0, 1.0)
+
+    return Generative(
+        sample=sample,
+        noise=noise,
+        target=lambda a0, eps: eps - a0,
+        # U(0, T_MAX_INVERT]: SPEC's U(0, 1] less the last 0.1%, so both candidate modes can invert.
+        draw_time=lambda key, shape: T_MAX_INVERT * (1.0 - jax.random.uniform(key, shape)),
+        invert=invert,
+    )

@@ -1,0 +1,139 @@
+"""The one frozen config of the trainer. Defaults are ../shared/SPEC.md's (the paper protocol)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+BACKBONES = ("flow", "diffusion", "gaussian")
+EXPLORATIONS = ("tide", "ucb", "thompson", "best_of_n", "sample")
+CRITIC_MODES = ("independent", "shared")
+POLICY_CANDIDATES = ("policy", "reverse")
+BOOTSTRAPS = ("scalar", "per_sample", "none")
+ACTIVATIONS = ("mish", "relu", "tanh", "swish")
+
+
+def _f(default: Any, doc: str, **kw: Any) -> Any:
+    """A dataclass field carrying its one-line doc (the CLI's --help reads it)."""
+    if isinstance(default, (list, tuple)):
+        return field(default=tuple(default), metadata={"doc": doc, **kw})
+    return field(default=default, metadata={"doc": doc, **kw})
+
+
+@dataclass(frozen=True)
+class ESACConfig:
+    """Every knob of ESAC / SDAC / SAC in this trainer. Field docs say what each one is."""
+
+    # --- ensemble and backbone
+    num_heads: int = _f(5, "K: number of (policy, critic) heads; 1 is SDAC (keeps twin critics)")
+    backbone: str = _f("flow", f"generative policy class, one of {BACKBONES}")
+    exploration: str = _f("tide", f"acting rule, one of {EXPLORATIONS} ('sample': one policy draw)")
+    critic_mode: str = _f("independent", f"importance-weight critics, one of {CRITIC_MODES}")
+    policy_candidates: str = _f("policy", f"Q-weighted loss candidates, one of {POLICY_CANDIDATES}")
+    bootstrap: str = _f("scalar", f"per-head loss mask (paper Thm. 1), one of {BOOTSTRAPS}")
+    bootstrap_p: float = _f(0.8, "Bernoulli keep probability of the bootstrap mask")
+    # --- sampling sizes
+    num_particles: int = _f(32, "N: candidates per head when acting and for the TD target's a'")
+    num_mc: int = _f(64, "N_mc: Monte Carlo candidates per state in the Q-weighted policy loss")
+    denoise_steps: int = _f(20, "T: diffusion / flow network calls per sampled action")
+    weight_temperature: float = _f(5.0, "c in softmax(c * q / alpha) of the importance weights")
+    # --- critic target
+    redq_subset: int = _f(2, "M: size of the random critic subset whose min forms the TD target")
+    reward_scale: float = _f(0.2, "multiplies rewards in the TD target (reference code)")
+    gamma: float = _f(0.99, "discount factor")
+    tau: float = _f(0.005, "Polyak rate of target critics and target policies")
+    # --- exploration
+    tide_beta0: float = _f(2.0, "beta_0 of TIDE: bonus = beta_0 * max(0, rho_t) * Delta_traj")
+    tide_window: int = _f(4096, "W: decisions in TIDE's running Pearson correlation ring")
+    ucb_beta: float = _f(1.0, "UCB score = mean_k Q_k + ucb_beta * std_k Q_k")
+    noise_scale: float = _f(0.1, "exploration noise std = noise_scale * alpha")
+    # --- schedule
+    warmup_steps: int = _f(30000, "env steps of uniform random actions before any gradient step")
+    batch_size: int = _f(256, "replay minibatch per gradient step")
+    buffer_size: int = _f(1_000_000, "replay capacity in transitions per seed (capped at num_timesteps)")
+    updates_per_step: int = _f(1, "gradient steps per vectorised env step")
+    policy_delay: int = _f(2, "critic steps per policy + target update")
+    alpha_delay: int = _f(250, "critic steps per temperature update")
+    # --- optimisation
+    lr: float = _f(3e-4, "initial Adam learning rate of critics and policies")
+    lr_final: float = _f(3e-5, "learning rate at the end of training (linear decay)")
+    alpha_lr: float = _f(7e-3, "Adam learning rate of log_alpha")
+    init_alpha: float = _f(5.0, "initial temperature alpha")
+    target_entropy_scale: float = _f(-0.9, "target entropy = target_entropy_scale * action_dim")
+    # --- networks
+    hidden: tuple[int, ...] = _f((256, 256, 256), "hidden widths of policy nets")
+    critic_hidden: tuple[int, ...] = _f((256, 256, 256), "hidden widths of critics")
+    activation: str = _f("mish", f"hidden activation, one of {ACTIVATIONS}")
+    time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> Dense(x))")
+    flow_time_scale: float = _f(20.0, "flow's t is multiplied by this before the sinusoidal embedding")
+    # --- diffusion schedule
+    beta_scale: float = _f(0.8, "DDPM betas = beta_scale * linspace(beta_min, beta_max, T)")
+    beta_min: float = _f(1e-4, "first DDPM beta before scaling")
+    beta_max: float = _f(0.999, "last DDPM beta before scaling")
+    # --- gaussian SAC baseline
+    log_std_min: float = _f(-5.0, "Gaussian actor: lower clip of log std")
+    log_std_max: float = _f(2.0, "Gaussian actor: upper clip of log std")
+    # --- evaluation
+    eval_candidates: int = _f(32, "candidates per head in deterministic evaluation")
+
+    def replace(self, **changes: Any) -> "ESACConfig":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def num_critics(self) -> int:
+        """K critics, but twin critics when K = 1 (SDAC)."""
+        return max(self.num_heads, 2)
+
+    @property
+    def tide_points(self) -> tuple[int, ...]:
+        """0-based chain step indices n where TIDE measures disagreement: {0, T/4, T/2, 3T/4}."""
+        T = self.denoise_steps
+        return tuple(sorted({0, T // 4, T // 2, (3 * T) // 4}))
+
+    def validate(self) -> "ESACConfig":
+        """Raise ValueError naming the field, its value and what is allowed; return self."""
+        enums = {
+            "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
+            "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS, "activation": ACTIVATIONS,
+        }
+        for name, allowed in enums.items():
+            v = getattr(self, name)
+            if v not in allowed:
+                raise ValueError(f"{name}={v!r} is not allowed; choose one of {list(allowed)}")
+        positive = ("num_heads", "num_particles", "num_mc", "denoise_steps", "batch_size",
+                    "buffer_size", "updates_per_step", "policy_delay", "alpha_delay", "tide_window",
+                    "redq_subset", "eval_candidates", "time_embed_dim")
+        for name in positive:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}={v!r} must be an integer >= 1")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps={self.warmup_steps!r} must be >= 0")
+        for name in ("bootstrap_p", "gamma", "tau"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name}={v!r} is a probability/rate and must lie in [0, 1]")
+        for name in ("lr", "lr_final", "alpha_lr", "init_alpha", "weight_temperature"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")
+        for name in ("hidden", "critic_hidden"):
+            v = getattr(self, name)
+            if len(v) < 1 or any((not isinstance(h, int)) or h < 1 for h in v):
+                raise ValueError(f"{name}={v!r} must be a non-empty tuple of integers >= 1")
+        if self.redq_subset > self.num_critics:
+            raise ValueError(f"redq_subset={self.redq_subset} exceeds the number of critics "
+                             f"({self.num_critics} for num_heads={self.num_heads}); allowed 1..{self.num_critics}")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}")
+        if self.backbone == "gaussian":
+            if self.exploration != "sample":
+                raise ValueError(f"exploration={self.exploration!r} with backbone='gaussian': "
+                                 "the Gaussian SAC baseline only supports exploration='sample'")
+        elif self.exploration in ("tide", "ucb") and self.num_heads < 2:
+            raise ValueError(f"exploration={self.exploration!r} needs num_heads >= 2 "
+                             f"(it measures disagreement across heads); got num_heads={self.num_heads}")
+        return self
+
+
+def field_docs() -> dict[str, str]:
+    return {f.name: f.metadata.get("doc", "") for f in dataclasses.fields(ESACConfig)}

@@ -1,0 +1,122 @@
+"""Environments: Brax's MJX envs by name, one embedded MJX task, and the vectorised env step with
+auto-reset that keeps the true next observation (truncation bootstraps, termination does not)."""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+BRAX_ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher",
+             "inverted_pendulum", "inverted_double_pendulum")
+EMBEDDED_ENVS = ("point_mass",)
+
+_POINT_MASS_XML = """
+<mujoco model="point_mass">
+  <option timestep="0.02"/>
+  <worldbody>
+    <body name="mass">
+      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
+      <geom type="sphere" size="0.05" mass="0.3" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="x" gear="1" ctrlrange="-1 1" ctrllimited="true"/>
+    <motor joint="y" gear="1" ctrlrange="-1 1" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def known_envs() -> list[str]:
+    return list(EMBEDDED_ENVS + BRAX_ENVS)
+
+
+def _point_mass_cls():
+    from brax.envs.base import PipelineEnv, State
+    from brax.io import mjcf
+
+    class PointMass(PipelineEnv):
+        """Drive a 2-D point mass to the origin; reward -distance - 0.01 |a|^2, never terminates.
+        Small enough to learn on a CPU in minutes, yet a real MJX pipeline."""
+
+        def __init__(self, backend: str = "mjx", **kwargs: Any):
+            kwargs.setdefault("n_frames", 2)
+            super().__init__(sys=mjcf.loads(_POINT_MASS_XML), backend=backend, **kwargs)
+
+        def reset(self, rng: jax.Array) -> State:
+            k1, k2 = jax.random.split(rng)
+            q = jax.random.uniform(k1, (2,), minval=-1.0, maxval=1.0)
+            qd = 0.1 * jax.random.normal(k2, (2,))
+            ps = self.pipeline_init(q, qd)
+            z = jnp.zeros(())
+            return State(ps, self._obs(ps), z, z, {})
+
+        def step(self, state: State, action: jax.Array) -> State:
+            ps = self.pipeline_step(state.pipeline_state, action)
+            reward = -jnp.linalg.norm(ps.q) - 0.01 * jnp.sum(action**2)
+            return state.replace(pipeline_state=ps, obs=self._obs(ps), reward=reward)
+
+        def _obs(self, ps) -> jax.Array:
+            return jnp.concatenate([ps.q, ps.qd])
+
+    return PointMass
+
+
+def make_env(environment: Any, backend: str = "mjx"):
+    """A `brax.envs.Env` from an instance (returned as is) or a known name."""
+    if not isinstance(environment, str):
+        return environment
+    if environment in EMBEDDED_ENVS:
+        return _point_mass_cls()(backend=backend)
+    if environment in BRAX_ENVS:
+        from brax import envs as brax_envs
+        return brax_envs.get_environment(environment, backend=backend)
+    raise ValueError(f"unknown environment {environment!r}; known environments: {known_envs()}")
+
+
+def env_dims(env) -> tuple[int, int]:
+    """(obs_dim, action_dim) without running an unjitted reset (Ant's takes ~50 s)."""
+    s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    return int(s.obs.shape[-1]), int(env.action_size)
+
+
+class EnvCarry(NamedTuple):
+    state: Any              # batched brax State (E envs)
+    steps: jax.Array        # (E,) int32 steps in the current episode
+    ep_return: jax.Array    # (E,) return of the current episode so far
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array     # true next observation, before any reset
+    terminal: jax.Array
+    truncation: jax.Array
+
+
+def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
+    st = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    z = jnp.zeros((num_envs,))
+    return EnvCarry(st, jnp.zeros((num_envs,), jnp.int32), z)
+
+
+def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int):
+    """Step every env; finished episodes restart from a fresh reset (new randomness each time).
+    Returns (carry, transition, done, return of each episode that ended here (else 0))."""
+    nst = jax.vmap(env.step)(c.state, action)
+    steps = c.steps + 1
+    terminal = nst.done.astype(jnp.float32)
+    truncation = jnp.where(terminal > 0, 0.0, (steps >= episode_length).astype(jnp.float32))
+    done = jnp.maximum(terminal, truncation)
+    ep_return = c.ep_return + nst.reward
+    tr = Transition(c.state.obs, action, nst.reward, nst.obs, terminal, truncation)
+    fresh = jax.vmap(env.reset)(jax.random.split(key, action.shape[0]))
+    sel = lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)) > 0, f, o)
+    # Reset states replace finished ones leaf by leaf (the pytrees have identical structure).
+    nst = jax.tree_util.tree_map(sel, fresh, nst.replace(done=jnp.zeros_like(nst.done)))
+    done_b = done > 0
+    carry = EnvCarry(nst, jnp.where(done_b, 0, steps), jnp.where(done_b, 0.0, ep_return))
+    return carry, tr, done, jnp.where(done_b, ep_return, 0.0)

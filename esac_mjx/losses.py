@@ -1,0 +1,151 @@
+"""Pure loss functions: REDQ TD target, circular twin-Q pairing, Q-weighted generative policy loss
+(both candidate modes), bootstrap masks, temperature, and the Gaussian SAC losses."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from esac_mjx.backbones import Generative, sample_heads
+from esac_mjx.backbones import gaussian
+from esac_mjx.config import ESACConfig
+
+Params = Any
+
+
+def circular_pairs(num_heads: int) -> jax.Array:
+    """Row k = (k, (k + 1) % K): head k's pessimistic pair. K = 1 pairs SDAC's twin critics (0, 1)."""
+    if num_heads < 1:
+        raise ValueError(f"num_heads={num_heads} must be >= 1")
+    if num_heads == 1:
+        return jnp.asarray([[0, 1]], dtype=jnp.int32)
+    k = np.arange(num_heads)
+    return jnp.asarray(np.stack([k, (k + 1) % num_heads], axis=1), dtype=jnp.int32)
+
+
+def critic_pairs(cfg: ESACConfig) -> jax.Array:
+    """Pairs used for importance weights: circular, or (0, 1) for every head when critic_mode='shared'."""
+    if cfg.critic_mode == "shared":
+        return jnp.zeros((cfg.num_heads, 2), jnp.int32).at[:, 1].set(1)
+    return circular_pairs(cfg.num_heads)
+
+
+def take_heads(params: Params, idx: jax.Array) -> Params:
+    return jax.tree_util.tree_map(lambda p: p[idx], params)
+
+
+def pair_min_q(critic_net, critic_params: Params, pairs: jax.Array, s: jax.Array,
+               a: jax.Array) -> jax.Array:
+    """q_k = min(Q_{pairs[k,0]}, Q_{pairs[k,1]})(s[k], a[k]); s, a carry a leading K axis -> (K, ...)."""
+    def one(col):
+        return jax.vmap(critic_net.apply)(take_heads(critic_params, pairs[:, col]), s, a)
+    return jnp.minimum(one(0), one(1))
+
+
+def importance_weights(q: jax.Array, alpha: jax.Array, c: float) -> jax.Array:
+    """w_i = softmax_i(c q_i / alpha) over the last axis (the candidates)."""
+    return jax.nn.softmax(c * q / alpha, axis=-1)
+
+
+def redq_target(q_next: jax.Array, subset: jax.Array, reward: jax.Array, terminal: jax.Array,
+                reward_scale: float, gamma: float) -> jax.Array:
+    """y = reward_scale r + gamma (1 - terminal) min_{i in subset} Qbar_i(s', a'). q_next: (C, B)."""
+    return reward_scale * reward + gamma * (1.0 - terminal) * jnp.min(q_next[subset], axis=0)
+
+
+def redq_subset(key: jax.Array, num_critics: int, size: int) -> jax.Array:
+    return jax.random.permutation(key, num_critics)[:size]
+
+
+def bootstrap_mask(key: jax.Array, mode: str, p: float, num_heads: int, batch: int) -> jax.Array:
+    """(K, B) multipliers of each head's per-sample loss."""
+    if mode == "none":
+        return jnp.ones((num_heads, batch))
+    m = jax.random.bernoulli(key, p, (num_heads, batch)).astype(jnp.float32)
+    if mode == "scalar":
+        return jnp.broadcast_to(m.mean(axis=1, keepdims=True), (num_heads, batch))
+    return m
+
+
+def noise_entropy(log_alpha: jax.Array, action_dim: int, noise_scale: float) -> jax.Array:
+    """Entropy of N(0, (noise_scale alpha)^2 I_d): d/2 log(2 pi e (noise_scale alpha)^2)."""
+    log_std = math.log(noise_scale) + log_alpha
+    return 0.5 * action_dim * (math.log(2 * math.pi * math.e) + 2.0 * log_std)
+
+
+def alpha_loss(log_alpha: jax.Array, entropy: jax.Array, target_entropy: float) -> jax.Array:
+    """-log_alpha * stop_grad(target - H): raises alpha while entropy is under target."""
+    return -log_alpha * jax.lax.stop_gradient(target_entropy - entropy)
+
+
+def best_of_n(critic_net, critic_params: Params, pair: jax.Array, s: jax.Array,
+              cands: jax.Array) -> jax.Array:
+    """Per state, the candidate with the highest min(Q_pair0, Q_pair1). s (B, obs), cands (B, N, d)."""
+    sb = jnp.broadcast_to(s[:, None, :], cands.shape[:-1] + s.shape[-1:])
+    q = pair_min_q(critic_net, critic_params, pair[None], sb[None], cands[None])[0]
+    return jnp.take_along_axis(cands, jnp.argmax(q, axis=-1)[:, None, None], axis=1)[:, 0]
+
+
+def critic_loss(critic_params: Params, critic_net, s: jax.Array, a: jax.Array,
+                y: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Sum over critics of each critic's MSE to the shared target y; also returns Q (C, B)."""
+    q = jax.vmap(critic_net.apply, in_axes=(0, None, None))(critic_params, s, a)
+    return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1)), q
+
+
+def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Generative, policy_net,
+                           critic_net, critic_params: Params, s: jax.Array, alpha: jax.Array,
+                           key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Q-weighted denoising / flow-matching loss, averaged over batch and heads (SPEC 'Policy update').
+    Candidates come from the (stop-gradient) online heads, weights from each head's critic pair."""
+    K, B, M = cfg.num_heads, s.shape[0], cfg.num_mc
+    pairs = critic_pairs(cfg)
+    frozen = jax.lax.stop_gradient(policy_params)
+    k_cand, k_time, k_eps, k_eps0, k_mask = jax.random.split(key, 5)
+    s_k = jnp.broadcast_to(s, (K, B, s.shape[-1]))
+    time = gen.draw_time(k_time, (K, B))
+    eps = jax.random.normal(k_eps, (K, B, M, policy_net.action_dim))
+
+    if cfg.policy_candidates == "policy":
+        cands, _ = sample_heads(gen, policy_net, frozen, jnp.broadcast_to(s[:, None], (B, M, s.shape[-1])),
+                                k_cand, (B, M, policy_net.action_dim))
+        x = gen.noise(cands, time[..., None], eps)                       # (K, B, M, d)
+        target = gen.target(cands, eps)
+        x_time = jnp.broadcast_to(time[..., None], (K, B, M))
+        s_in = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
+    else:  # "reverse": one noised point per state from head k's best-of-N action
+        N = cfg.num_particles
+        pool, _ = sample_heads(gen, policy_net, frozen, jnp.broadcast_to(s[:, None], (B, N, s.shape[-1])),
+                               k_cand, (B, N, policy_net.action_dim))
+        s_pool = jnp.broadcast_to(s[None, :, None], (K, B, N, s.shape[-1]))
+        q_pool = pair_min_q(critic_net, critic_params, pairs, s_pool, pool)
+        best = jnp.take_along_axis(pool, jnp.argmax(q_pool, -1)[..., None, None], axis=2)[:, :, 0]
+        x_t = gen.noise(best, time, jax.random.normal(k_eps0, best.shape))  # (K, B, d)
+        cands = gen.invert(x_t[:, :, None], time[..., None], eps)         # (K, B, M, d)
+        target = gen.target(cands, eps)
+        x, x_time, s_in = x_t, time, s_k
+
+    s_c = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
+    q = pair_min_q(critic_net, critic_params, pairs, s_c, jax.lax.stop_gradient(cands))
+    w = jax.lax.stop_gradient(importance_weights(q, alpha, cfg.weight_temperature))  # (K, B, M)
+    pred = jax.vmap(policy_net.apply)(policy_params, x, x_time, s_in)
+    if cfg.policy_candidates == "reverse":
+        pred = pred[:, :, None]
+    err = jnp.sum((pred - target) ** 2, axis=-1)                         # (K, B, M)
+    per_sample = jnp.sum(w * err, axis=-1)                               # (K, B)
+    mask = bootstrap_mask(k_mask, cfg.bootstrap, cfg.bootstrap_p, K, B)
+    per_head = jnp.mean(mask * per_sample, axis=1)
+    ent_w = -jnp.sum(w * jnp.log(w + 1e-12), axis=-1).mean()
+    return jnp.mean(per_head), {"policy_loss_per_head": per_head, "weight_entropy": ent_w}
+
+
+def sac_actor_loss(policy_params: Params, *, policy_net, critic_net, critic_params: Params,
+                   s: jax.Array, alpha: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """E[alpha log pi(a|s) - min(Q_0, Q_1)(s, a)], a reparameterised; returns (loss, log pi)."""
+    mean, log_std = policy_net.apply(policy_params, s)
+    a, logp = gaussian.sample(mean, log_std, key)
+    q = jax.vmap(critic_net.apply, in_axes=(0, None, None))(take_heads(critic_params, jnp.arange(2)), s, a)
+    return jnp.mean(alpha * logp - jnp.min(q, axis=0)), logp

@@ -1,0 +1,113 @@
+"""Policy and critic MLPs, and the stacked (leading head axis) init/apply used for every ensemble."""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from esac_mjx.config import ESACConfig
+
+Params = Any
+
+_ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "mish": lambda x: x * jnp.tanh(jax.nn.softplus(x)),
+    "relu": jax.nn.relu,
+    "tanh": jnp.tanh,
+    "swish": jax.nn.swish,
+}
+
+
+def activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    return _ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+    act: str = "mish"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        f = activation(self.act)
+        for h in self.hidden:
+            x = f(nn.Dense(h)(x))
+        return nn.Dense(self.out)(x)
+
+
+def sinusoidal(t: jax.Array, dim: int) -> jax.Array:
+    """Transformer-style embedding of a (float) time of shape (...) -> (..., dim)."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half) / max(half - 1, 1))
+    ang = t[..., None] * freqs
+    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
+
+
+class PolicyNet(nn.Module):
+    """f(x, time, s) -> R^d: noise (diffusion) or velocity (flow) prediction."""
+    hidden: Sequence[int]
+    action_dim: int
+    act: str = "mish"
+    temb_dim: int = 16
+    time_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
+        e = sinusoidal(jnp.asarray(time, x.dtype) * self.time_scale, self.temb_dim)
+        e = nn.Dense(self.temb_dim)(activation("mish")(nn.Dense(2 * self.temb_dim)(e)))
+        e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
+        return MLP(self.hidden, self.action_dim, self.act)(jnp.concatenate([s, x, e], axis=-1))
+
+
+class CriticNet(nn.Module):
+    hidden: Sequence[int]
+    act: str = "mish"
+
+    @nn.compact
+    def __call__(self, s: jax.Array, a: jax.Array) -> jax.Array:
+        return MLP(self.hidden, 1, self.act)(jnp.concatenate([s, a], axis=-1))[..., 0]
+
+
+class GaussianActor(nn.Module):
+    """SAC actor: mean and clipped log-std of a pre-tanh Gaussian."""
+    hidden: Sequence[int]
+    action_dim: int
+    act: str = "relu"
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden, 2 * self.action_dim, self.act)(s)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module:
+    if cfg.backbone == "gaussian":
+        return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max)
+    scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
+    return PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale)
+
+
+def make_critic_net(cfg: ESACConfig) -> nn.Module:
+    return CriticNet(cfg.critic_hidden, cfg.activation)
+
+
+def init_stacked(module: nn.Module, key: jax.Array, num: int, *example: jax.Array) -> Params:
+    """`num` independently initialised parameter trees stacked on a leading axis."""
+    return jax.vmap(lambda k: module.init(k, *example))(jax.random.split(key, num))
+
+
+def apply_stacked(module: nn.Module, params: Params, *inputs: jax.Array,
+                  in_axes: tuple[int | None, ...] | None = None) -> jax.Array:
+    """Apply every stacked member in one vmapped call. in_axes per input: 0 = one slice per member,
+    None = the same input for all members (default: all shared)."""
+    axes = in_axes if in_axes is not None else (None,) * len(inputs)
+    return jax.vmap(module.apply, in_axes=(0, *axes))(params, *inputs)
+
+
+def param_count(params: Params) -> int:
+    return sum(int(x.size) for x in jax.tree_util.tree_leaves(params))

@@ -1,0 +1,280 @@
+"""The trainer: one jitted `lax.scan` per epoch over (act -> MJX step -> ring insert -> updates),
+with seeds as a vmapped leading axis of the whole state. Host code only evaluates and logs."""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from esac_mjx import envs, replay
+from esac_mjx.agent import Agent, AgentState, ExploreState
+from esac_mjx.config import ESACConfig
+
+Metrics = dict[str, Any]
+
+
+@flax.struct.dataclass
+class SeedState:
+    agent: AgentState
+    explore: ExploreState
+    replay: replay.Replay
+    env: envs.EnvCarry
+    key: jax.Array
+
+
+@flax.struct.dataclass
+class TrainState:
+    seeds: SeedState       # every leaf has a leading seed axis
+    env_steps: jax.Array   # shared by all seeds (they run in lockstep); kept unbatched so the
+    grad_steps: jax.Array  # update schedule stays a real branch, not a both-sides select
+
+
+def _acc_add(acc: dict, name: str, value: jax.Array, weight: jax.Array) -> None:
+    s, c = acc.get(name, (0.0, 0.0))
+    acc[name] = (s + value * weight, c + weight)
+
+
+class Trainer:
+    """`make_train`'s product: pure `init(seed_keys)`, `epoch(state, length)` and `evaluate`."""
+
+    def __init__(self, cfg: ESACConfig, env, *, num_envs: int, episode_length: int,
+                 num_timesteps: int, num_eval_envs: int, eval_env=None):
+        self.cfg, self.env, self.eval_env = cfg, env, eval_env if eval_env is not None else env
+        self.num_envs, self.episode_length, self.num_eval_envs = num_envs, episode_length, num_eval_envs
+        self.obs_dim, self.action_dim = envs.env_dims(env)
+        self.num_iterations = math.ceil(num_timesteps / num_envs)
+        warm_iters = math.ceil(cfg.warmup_steps / num_envs)
+        self.total_updates = max(self.num_iterations - warm_iters, 1) * cfg.updates_per_step
+        self.capacity = int(min(cfg.buffer_size, max(self.num_iterations * num_envs, cfg.batch_size)))
+        self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
+        self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
+        self._evaluate = jax.jit(jax.vmap(self._evaluate_one, in_axes=(0, 0, 0)))
+
+    # ---------------------------------------------------------------- init
+    def init_seed(self, key: jax.Array) -> SeedState:
+        k_agent, k_ex, k_env, k_run = jax.random.split(key, 4)
+        return SeedState(
+            agent=self.agent.init(k_agent),
+            explore=self.agent.init_explore(k_ex, self.num_envs),
+            replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
+            env=envs.reset(self.env, k_env, self.num_envs),
+            key=k_run)
+
+    def init(self, seed_keys: jax.Array) -> TrainState:
+        seeds = jax.jit(jax.vmap(self.init_seed))(seed_keys)
+        return TrainState(seeds, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+
+    # ---------------------------------------------------------------- one iteration
+    def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
+        ag = self.agent
+        obs = ss.env.state.obs
+
+        def random_act(_):
+            a = jax.random.uniform(key, (self.num_envs, self.action_dim), minval=-1.0, maxval=1.0)
+            _, _, info = jax.eval_shape(ag.act, ss.agent, ss.explore, obs, key)
+            return a, ss.explore, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), info)
+
+        return jax.lax.cond(warm, random_act, lambda _: ag.act(ss.agent, ss.explore, obs, key), None)
+
+    def _update(self, ss: SeedState, key: jax.Array, g: jax.Array, acc: dict):
+        """One gradient step (critic; policy + targets every policy_delay; alpha every alpha_delay)."""
+        ag, cfg = self.agent, self.cfg
+        k_b, k_c, k_p, k_a = jax.random.split(key, 4)
+        batch = replay.sample(ss.replay, k_b, cfg.batch_size)
+        st, m = ag.critic_step(ss.agent, batch, k_c)
+        for k, v in m.items():
+            _acc_add(acc, k, v, 1.0)
+
+        def gated(fn, every, st, k):
+            _, shape = jax.eval_shape(fn, st, batch, k)
+            zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+            on = (g % every) == 0
+            st, m = jax.lax.cond(on, lambda s: fn(s, batch, k), lambda s: (s, zeros), st)
+            for name, v in m.items():
+                _acc_add(acc, name, v, on.astype(jnp.float32))
+            return st
+
+        st = gated(ag.policy_step, cfg.policy_delay, st, k_p)
+        st = gated(ag.alpha_step, cfg.alpha_delay, st, k_a)
+        return ss.replace(agent=st)
+
+    def _iteration(self, ts: TrainState, _):
+        cfg = self.cfg
+        warm = ts.env_steps < cfg.warmup_steps
+
+        def per_seed(ss: SeedState):
+            acc: dict = {}
+            key, k_act, k_env, k_head, k_upd = jax.random.split(ss.key, 5)
+            action, explore, info = self._act(ss, warm, k_act)
+            for k, v in info.items():
+                _acc_add(acc, k, v, 1.0 - warm.astype(jnp.float32))
+            env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env, self.episode_length)
+            heads = jax.random.randint(k_head, done.shape, 0, cfg.num_heads)
+            explore = explore.replace(head=jnp.where(done > 0, heads, explore.head))
+            rb = replay.insert(ss.replay, tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal,
+                               tr.truncation)
+            _acc_add(acc, "train_episode_return", finished.sum() / jnp.maximum(done.sum(), 1.0), done.sum())
+            ss = ss.replace(env=env_c, explore=explore, replay=rb, key=key)
+            return ss, acc, k_upd
+
+        seeds, acc, k_upd = jax.vmap(per_seed)(ts.seeds)
+        env_steps = ts.env_steps + self.num_envs
+        learn = env_steps >= cfg.warmup_steps
+
+        def updates(carry):
+            seeds, g = carry
+
+            def one(c, _):
+                seeds, g, = c
+                def per_seed(ss, key):
+                    a: dict = {}
+                    ss = self._update(ss, jax.random.fold_in(key, g), g, a)
+                    return ss, a
+                seeds, a = jax.vmap(per_seed)(seeds, k_upd)
+                return (seeds, g + 1), a
+
+            (seeds, g), a = jax.lax.scan(one, (seeds, g), None, length=cfg.updates_per_step)
+            return (seeds, g), jax.tree_util.tree_map(lambda x: x.sum(0), a)
+
+        _, a_shape = jax.eval_shape(updates, (seeds, ts.grad_steps))
+        skip = lambda c: (c, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), a_shape))
+        (seeds, g), upd_acc = jax.lax.cond(learn, updates, skip, (seeds, ts.grad_steps))
+        acc.update(upd_acc)
+        return TrainState(seeds, env_steps, g), acc
+
+    def _epoch_impl(self, ts: TrainState, length: int):
+        ts, acc = jax.lax.scan(self._iteration, ts, None, length=length)
+        acc = jax.tree_util.tree_map(lambda x: x.sum(0), acc)
+        # Means over the epoch; a quantity with no sample this epoch (e.g. losses in warm-up) reads 0.
+        metrics = {k: s / jnp.maximum(c, 1.0) for k, (s, c) in acc.items()}
+        metrics["alpha"] = jnp.exp(ts.seeds.agent.log_alpha)
+        metrics["buffer_size"] = ts.seeds.replay.size
+        metrics["train_episodes"] = acc["train_episode_return"][1]
+        return ts, metrics
+
+    def epoch(self, ts: TrainState, length: int) -> tuple[TrainState, Metrics]:
+        return self._epoch(ts, length)
+
+    # ---------------------------------------------------------------- evaluation
+    def _evaluate_one(self, policy, critic, key: jax.Array) -> jax.Array:
+        """Return of the first episode of each of num_eval_envs envs under the deterministic rule."""
+        env, n = self.eval_env, self.num_eval_envs
+        k_reset, k_run = jax.random.split(key)
+        st = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+        def body(c, k):
+            st, ret, alive = c
+            a = self.agent.deterministic_action(policy, critic, st.obs, k)
+            st = jax.vmap(env.step)(st, a)
+            ret = ret + alive * st.reward
+            alive = alive * (1.0 - st.done)
+            return (st, ret, alive), None
+
+        init = (st, jnp.zeros(n), jnp.ones(n))
+        (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, self.episode_length))
+        return ret
+
+    def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
+        ag = ts.seeds.agent
+        policy = ag.policy if self.agent.gaussian else ag.policy_target
+        return self._evaluate(policy, ag.critic, keys)
+
+
+def make_train(config: ESACConfig, env, **kwargs: Any) -> Trainer:
+    return Trainer(config.validate(), env, **kwargs)
+
+
+def seed_keys(seed: int, num_seeds: int) -> jax.Array:
+    """Seed s + i gets PRNGKey(s + i): slice i of a multi-seed run is the single-seed run s + i."""
+    return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(num_seeds)])
+
+
+def _eval_keys(seed: int, num_seeds: int, epoch: int) -> jax.Array:
+    # A stream of its own, so evaluating never changes what training draws.
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(10_000_019 + seed + i), epoch)
+                      for i in range(num_seeds)])
+
+
+def params_of(trainer: Trainer, ts: TrainState) -> dict[str, Any]:
+    ag = ts.seeds.agent
+    return {"policy": trainer.agent.acting_policy(ag), "critic": ag.critic, "log_alpha": ag.log_alpha}
+
+
+def policy_factory(trainer: Trainer) -> Callable:
+    agent = trainer.agent
+
+    def make_policy(params: dict[str, Any], deterministic: bool = True):
+        """One seed's slice of `params` -> policy(obs, key) -> (action, extras)."""
+        def policy(obs: jax.Array, key: jax.Array):
+            single = obs.ndim == 1
+            o = obs[None] if single else obs
+            a = agent.deterministic_action(params["policy"], params["critic"], o, key)
+            if not deterministic:
+                a = agent._noise(a, params["log_alpha"], jax.random.fold_in(key, 1))
+            return (a[0] if single else a), {}
+        return policy
+
+    return make_policy
+
+
+def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = None,
+          num_envs: int = 5, episode_length: int = 1000, num_seeds: int = 1, seed: int = 0,
+          num_evals: int = 10, num_eval_envs: int = 10, eval_env: Any = None,
+          progress_fn: Callable[[int, Metrics], None] | None = None,
+          checkpoint_logdir: str | None = None, restore_checkpoint_path: str | None = None):
+    """Brax-style entry point -> (make_policy, params, metrics). Params keep the seed axis."""
+    from esac_mjx import checkpoint
+    from esac_mjx.validation import check_train_args
+
+    cfg = (config or ESACConfig()).validate()
+    check_train_args(environment=environment, num_timesteps=num_timesteps, num_envs=num_envs,
+                     episode_length=episode_length, num_seeds=num_seeds, num_evals=num_evals,
+                     num_eval_envs=num_eval_envs, config=cfg)
+    env = envs.make_env(environment)
+    ev_env = envs.make_env(eval_env) if eval_env is not None else None
+    trainer = make_train(cfg, env, num_envs=num_envs, episode_length=episode_length,
+                         num_timesteps=num_timesteps, num_eval_envs=num_eval_envs, eval_env=ev_env)
+    meta = checkpoint.run_meta(cfg, environment, num_envs, episode_length, num_seeds, seed, num_timesteps)
+    ts = trainer.init(seed_keys(seed, num_seeds))
+    epoch_len = math.ceil(trainer.num_iterations / num_evals)
+    start_epoch = 0
+    if restore_checkpoint_path:
+        ts, start_epoch = checkpoint.restore(restore_checkpoint_path, ts, meta)
+    manager = checkpoint.manager(checkpoint_logdir) if checkpoint_logdir else None
+    metrics: Metrics = {}
+    t_start = time.time()
+    done_iters = start_epoch * epoch_len
+    for ep in range(start_epoch, math.ceil(trainer.num_iterations / epoch_len)):
+        length = min(epoch_len, trainer.num_iterations - done_iters)
+        t0 = time.time()
+        g0 = int(ts.grad_steps)
+        ts, m = trainer.epoch(ts, length)
+        m = jax.device_get(m)
+        dt = time.time() - t0
+        done_iters += length
+        returns = np.asarray(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
+        metrics = {k: np.asarray(v) for k, v in m.items()}
+        metrics.update({
+            "epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
+            "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1),
+            "env_steps_per_s": length * num_envs / dt, "epoch_time_s": dt,
+            "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+            "wall_time_s": time.time() - t_start,
+        })
+        metrics["nonfinite"] = checkpoint.nonfinite_report(metrics)
+        if metrics["nonfinite"]:
+            raise FloatingPointError(
+                f"non-finite values at epoch {ep} (env step {metrics['env_steps']}): "
+                f"{metrics['nonfinite']}; the last good checkpoint (if any) is kept untouched")
+        if manager is not None:
+            checkpoint.save(manager, ep + 1, ts, meta)
+        if progress_fn is not None:
+            progress_fn(metrics["env_steps"], metrics)
+    if manager is not None:
+        manager.wait_until_finished()
+    return policy_factory(trainer), jax.device_get(params_of(trainer, ts)), metrics
