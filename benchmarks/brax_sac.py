@@ -13,6 +13,7 @@ import time
 from typing import Any, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -20,12 +21,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 def _device_put_replicated(x: Any, devices: Sequence[jax.Device]) -> Any:
     # Same contract as the removed jax API: a new leading axis of len(devices), slice i
     # on devices[i]. The NamedSharding over a 1-D mesh is what the shard_map-based
-    # jax.pmap expects, so pmapped calls consume the state without a reshard.
-    sharding = NamedSharding(Mesh(np.array(devices), ("_replicated",)), PartitionSpec("_replicated"))
-    n = len(devices)
-    return jax.tree.map(
-        lambda v: jax.device_put(np.broadcast_to(np.asarray(v)[None], (n, *np.shape(v))), sharding), x
-    )
+    # jax.pmap expects, so pmapped calls consume the state without a reshard. jnp (not np)
+    # keeps weak_type, as the original did; dropping it changes avals and forces recompiles.
+    sharding = NamedSharding(Mesh(np.array(devices), ("i",)), PartitionSpec("i"))
+
+    def put(v: Any) -> jax.Array:
+        v = jnp.asarray(v)
+        return jax.device_put(jnp.broadcast_to(v[None], (len(devices), *v.shape)), sharding)
+
+    return jax.tree.map(put, x)
 
 
 # brax 0.14.2 calls jax.device_put_replicated (sac/train.py, training/pmap.py), which jax

@@ -27,9 +27,21 @@ def manager(directory: str, max_to_keep: int = 3):
                                  options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep))
 
 
+def _pack(state: Any) -> dict[str, Any]:
+    """Leaves by flat index, zero-size ones dropped (orbax refuses them; MJX Data has some)."""
+    leaves = jax.tree_util.tree_leaves(state)
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if x.size > 0}
+
+
+def _unpack(like: Any, packed: dict[str, Any]) -> Any:
+    leaves, treedef = jax.tree_util.tree_flatten(like)
+    return jax.tree_util.tree_unflatten(
+        treedef, [packed.get(f"{i:05d}", x) for i, x in enumerate(leaves)])
+
+
 def save(mgr, step: int, state: Any, meta: dict[str, Any]) -> None:
     import orbax.checkpoint as ocp
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)),
                                            meta=ocp.args.JsonSave(meta)))
 
 
@@ -52,7 +64,7 @@ def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
     steps = sorted(mgr.all_steps(), reverse=True)
     if not steps:
         raise FileNotFoundError(f"no checkpoint found under {path!r}")
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _pack(like))
     errors = []
     for step in steps:
         try:
@@ -70,7 +82,7 @@ def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
             continue
         if errors:
             print(f"[esac-mjx] skipped unreadable checkpoints: {errors}")
-        return out["state"], step
+        return _unpack(like, out["state"]), step
     raise RuntimeError(f"no readable checkpoint under {path!r}: {errors}")
 
 

@@ -16,14 +16,14 @@ _POINT_MASS_XML = """
   <option timestep="0.02"/>
   <worldbody>
     <body name="mass">
-      <joint name="x" type="slide" axis="1 0 0" damping="0.5"/>
-      <joint name="y" type="slide" axis="0 1 0" damping="0.5"/>
+      <joint name="x" type="slide" axis="1 0 0" damping="1.0"/>
+      <joint name="y" type="slide" axis="0 1 0" damping="1.0"/>
       <geom type="sphere" size="0.05" mass="0.3" contype="0" conaffinity="0"/>
     </body>
   </worldbody>
   <actuator>
-    <motor joint="x" gear="1" ctrlrange="-1 1" ctrllimited="true"/>
-    <motor joint="y" gear="1" ctrlrange="-1 1" ctrllimited="true"/>
+    <motor joint="x" gear="5" ctrlrange="-1 1" ctrllimited="true"/>
+    <motor joint="y" gear="5" ctrlrange="-1 1" ctrllimited="true"/>
   </actuator>
 </mujoco>
 """
@@ -42,7 +42,7 @@ def _point_mass_cls():
         Small enough to learn on a CPU in minutes, yet a real MJX pipeline."""
 
         def __init__(self, backend: str = "mjx", **kwargs: Any):
-            kwargs.setdefault("n_frames", 2)
+            kwargs.setdefault("n_frames", 5)
             super().__init__(sys=mjcf.loads(_POINT_MASS_XML), backend=backend, **kwargs)
 
         def reset(self, rng: jax.Array) -> State:

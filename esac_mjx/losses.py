@@ -144,8 +144,9 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
 
 def sac_actor_loss(policy_params: Params, *, policy_net, critic_net, critic_params: Params,
                    s: jax.Array, alpha: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """E[alpha log pi(a|s) - min(Q_0, Q_1)(s, a)], a reparameterised; returns (loss, log pi)."""
-    mean, log_std = policy_net.apply(policy_params, s)
-    a, logp = gaussian.sample(mean, log_std, key)
+    """E[alpha log pi(a|s) - min(Q_0, Q_1)(s, a)], a reparameterised; returns (loss, log pi).
+    policy_params is stacked with a single head."""
+    mean, log_std = jax.vmap(policy_net.apply, in_axes=(0, None))(policy_params, s)
+    a, logp = gaussian.sample(mean[0], log_std[0], key)
     q = jax.vmap(critic_net.apply, in_axes=(0, None, None))(take_heads(critic_params, jnp.arange(2)), s, a)
     return jnp.mean(alpha * logp - jnp.min(q, axis=0)), logp

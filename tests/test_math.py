@@ -1,0 +1,574 @@
+"""Each formula of ../shared/SPEC.md against an independent numpy float64 reference.
+
+The references below are written from the SPEC text, not by calling the function under test; where a
+function draws its own randomness, the test only re-draws the same jax.random numbers (documented
+key splits) and does the arithmetic in numpy. Tolerances are for float32 (~1e-5 relative).
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from esac_mjx import exploration, losses, networks, replay
+from esac_mjx.backbones import diffusion, flow, gaussian
+from esac_mjx.config import ESACConfig
+
+RTOL = 1e-5
+ATOL = 1e-6
+# DDPM chains: float32 1 - abar_0 (beta_0 = 8e-5) carries ~1.3e-4 relative error (see the xfail below).
+DDPM_RTOL = 5e-4
+
+
+# ----------------------------------------------------------------------------- helpers
+def rng(seed: int) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+def f32(x) -> jax.Array:
+    return jnp.asarray(np.asarray(x), jnp.float32)
+
+
+def np64(x) -> np.ndarray:
+    return np.asarray(x, np.float64)
+
+
+def np_mish(x: np.ndarray) -> np.ndarray:
+    return x * np.tanh(np.logaddexp(0.0, x))
+
+
+def np_critic(params, i: int, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Critic i of a stacked CriticNet tree, in float64: Mish MLP on concat(s, a), scalar output."""
+    layers = params["params"]["MLP_0"]
+    names = sorted(layers, key=lambda n: int(n.split("_")[1]))
+    h = np.concatenate([np64(s), np64(a)], axis=-1)
+    for j, name in enumerate(names):
+        h = h @ np64(layers[name]["kernel"][i]) + np64(layers[name]["bias"][i])
+        if j < len(names) - 1:
+            h = np_mish(h)
+    return h[..., 0]
+
+
+def np_softmax(z: np.ndarray) -> np.ndarray:
+    z = z - z.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def np_ddpm_schedule(T: int) -> tuple[np.ndarray, np.ndarray]:
+    betas = 0.8 * np.linspace(1e-4, 0.999, T)
+    return betas, np.cumprod(1.0 - betas)
+
+
+def tide_ns(T: int) -> list[int]:
+    return sorted({0, T // 4, T // 2, (3 * T) // 4})
+
+
+def rel_diff(a, b) -> float:
+    a, b = np64(a), np64(b)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(a), 1e-30))
+
+
+def tree_rel_diff(t1, t2) -> float:
+    flat = lambda t: np.concatenate([np64(x).ravel() for x in jax.tree_util.tree_leaves(t)])
+    return rel_diff(flat(t1), flat(t2))
+
+
+_init_stacked_jit = jax.jit(networks.init_stacked, static_argnums=(0, 2))
+
+
+def init_stacked(module, seed: int, num: int, *example):
+    """networks.init_stacked, compiled once per (module, num, shapes): eager init is slow on CPU."""
+    return _init_stacked_jit(module, jax.random.PRNGKey(seed), num, *example)
+
+
+def critic_setup(num: int, obs_dim: int, action_dim: int, hidden=(16, 16), seed: int = 0):
+    net = networks.make_critic_net(ESACConfig(critic_hidden=hidden))
+    params = init_stacked(net, seed, num, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim)))
+    return net, params
+
+
+# ----------------------------------------------------------------------------- 1. pairing
+@pytest.mark.parametrize("K", [2, 3, 4, 5, 6])
+def test_circular_pairs(K):
+    got = np.asarray(losses.circular_pairs(K))
+    want = np.array([[k, (k + 1) % K] for k in range(K)])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_circular_pairs_single_head_is_twin_critics():
+    np.testing.assert_array_equal(np.asarray(losses.circular_pairs(1)), [[0, 1]])
+
+
+@pytest.mark.parametrize("K", [1, 2, 5])
+def test_critic_pairs_modes(K):
+    shared = np.asarray(losses.critic_pairs(ESACConfig(num_heads=K, critic_mode="shared")))
+    np.testing.assert_array_equal(shared, np.tile([[0, 1]], (K, 1)))
+    indep = np.asarray(losses.critic_pairs(ESACConfig(num_heads=K)))
+    np.testing.assert_array_equal(indep, np.asarray(losses.circular_pairs(K)))
+
+
+# ----------------------------------------------------------------------------- 2. REDQ target
+def test_redq_target_matches_numpy():
+    r = rng(2)
+    C, B = 5, 9
+    q_next = r.normal(size=(C, B)) * 3.0
+    reward = r.normal(size=B)
+    terminal = (r.random(B) < 0.4).astype(np.float64)
+    terminal[:2] = [1.0, 0.0]
+    subset = np.array([3, 1])
+    got = losses.redq_target(f32(q_next), jnp.asarray(subset), f32(reward), f32(terminal), 0.2, 0.99)
+    want = 0.2 * reward + 0.99 * (1.0 - terminal) * np.minimum(q_next[3], q_next[1])
+    np.testing.assert_allclose(np.asarray(got), want, rtol=RTOL, atol=ATOL)
+    # terminal rows carry no bootstrap at all
+    np.testing.assert_allclose(np.asarray(got)[terminal == 1], 0.2 * reward[terminal == 1], rtol=RTOL)
+
+
+# ----------------------------------------------------------------------------- 3. weights
+def test_importance_weights_matches_numpy():
+    r = rng(3)
+    q = r.normal(size=(2, 3, 7))
+    for alpha, c in [(0.7, 5.0), (2.5, 1.3)]:
+        got = losses.importance_weights(f32(q), jnp.float32(alpha), c)
+        np.testing.assert_allclose(np.asarray(got), np_softmax(c * q / alpha), rtol=RTOL, atol=1e-7)
+
+
+def test_importance_weights_stable_for_large_q():
+    # Integer q and alpha = 0.5 make c q / alpha exact in float32, so the reference is exact too;
+    # exp(c q / alpha) itself would overflow (logits ~ 1e4 .. 1e6).
+    r = rng(33)
+    q = r.integers(1_000, 100_000, size=(4, 6)).astype(np.float64)
+    q[:, 1] = q[:, 0] - 1.0  # close runner-up so weights are not all one-hot
+    got = np.asarray(losses.importance_weights(f32(q), jnp.float32(0.5), 5.0))
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, np_softmax(5.0 * q / 0.5), rtol=RTOL, atol=1e-7)
+    np.testing.assert_allclose(got.sum(-1), 1.0, rtol=RTOL)
+
+
+# ----------------------------------------------------------------------------- 4. pair-min Q
+@pytest.mark.parametrize("pairs", [[[0, 1], [1, 2], [2, 3], [3, 0]], [[2, 0], [3, 3], [1, 2]]])
+def test_pair_min_q_real_critic(pairs):
+    obs, d = 3, 2
+    net, params = critic_setup(4, obs, d)
+    pairs = np.asarray(pairs)
+    K = len(pairs)
+    r = rng(4)
+    s = r.normal(size=(K, 5, obs))
+    a = r.uniform(-1, 1, size=(K, 5, d))
+    got = np.asarray(losses.pair_min_q(net, params, jnp.asarray(pairs, jnp.int32), f32(s), f32(a)))
+    want = np.stack([np.minimum(np_critic(params, i, s[k], a[k]), np_critic(params, j, s[k], a[k]))
+                     for k, (i, j) in enumerate(pairs)])
+    assert got.shape == (K, 5)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # the two critics of a pair really differ, so the min is not trivially one of them everywhere
+    assert not np.allclose(np_critic(params, 0, s[0], a[0]), np_critic(params, 1, s[0], a[0]))
+
+
+# ----------------------------------------------------------------------------- 5. diffusion
+def diffusion_gen(T: int):
+    cfg = ESACConfig(backbone="diffusion", denoise_steps=T)
+    return cfg, diffusion.make(cfg)
+
+
+@pytest.mark.parametrize("T", [1, 4, 20])
+def test_diffusion_schedule(T):
+    betas, abar = diffusion.schedule(ESACConfig(backbone="diffusion", denoise_steps=T))
+    wb, wa = np_ddpm_schedule(T)
+    np.testing.assert_allclose(np.asarray(betas), wb, rtol=RTOL, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(abar), wa, rtol=RTOL, atol=1e-8)
+
+
+def test_diffusion_noise_invert_target():
+    T = 8
+    _, gen = diffusion_gen(T)
+    _, abar = np_ddpm_schedule(T)
+    r = rng(5)
+    a0 = r.uniform(-0.95, 0.95, size=(6, 3))
+    eps = r.normal(size=(6, 3))
+    n = np.array([0, 1, 3, 5, 7, 7])
+    x = np.asarray(gen.noise(f32(a0), jnp.asarray(n), f32(eps)))
+    want = np.sqrt(abar[n])[:, None] * a0 + np.sqrt(1 - abar[n])[:, None] * eps
+    np.testing.assert_allclose(x, want, rtol=RTOL, atol=ATOL)
+    back = np.asarray(gen.invert(jnp.asarray(x), jnp.asarray(n), f32(eps)))
+    np.testing.assert_allclose(back, a0, atol=3e-5)
+    np.testing.assert_allclose(np.asarray(gen.target(f32(a0), f32(eps))), eps, rtol=RTOL)
+    t = np.asarray(gen.draw_time(jax.random.PRNGKey(0), (1000,)))
+    assert t.min() == 0 and t.max() == T - 1 and np.issubdtype(t.dtype, np.integer)
+
+
+def exact_noise_predictor(abar: np.ndarray, a_star: np.ndarray):
+    """f(x, n, s) = the exact noise of x around a*, so the predicted x0 is a* at every step."""
+    ab, a = jnp.asarray(abar, jnp.float32), jnp.asarray(a_star, jnp.float32)
+
+    def f(x, n, s):
+        ab_n = ab[jnp.asarray(n).astype(jnp.int32)]
+        return (x - jnp.sqrt(ab_n) * a) / jnp.sqrt(1.0 - ab_n) + 0.0 * s.sum()
+    return f
+
+
+@pytest.mark.parametrize("T", [4, 8])
+def test_diffusion_sample_exact_predictor_and_trajectory(T):
+    cfg, gen = diffusion_gen(T)
+    _, abar = np_ddpm_schedule(T)
+    r = rng(50 + T)
+    a_star = r.uniform(-0.9, 0.9, size=(3, 2))
+    s = f32(r.normal(size=(3, 4)))
+    f = exact_noise_predictor(abar, a_star)
+    act, traj = gen.sample(f, s, jax.random.PRNGKey(T), (3, 2))
+    np.testing.assert_allclose(np.asarray(act), a_star, atol=1e-4)
+    ns = tide_ns(T)
+    assert list(cfg.tide_points) == ns
+    np.testing.assert_array_equal(np.asarray(traj.time), np.asarray(ns, np.float32))
+    assert traj.x.shape == (len(ns), 3, 2) and traj.pred.shape == (len(ns), 3, 2)
+    for i in range(len(ns)):
+        np.testing.assert_allclose(np.asarray(traj.pred[i]),
+                                   np.asarray(f(traj.x[i], traj.time[i], s)), rtol=1e-5, atol=1e-5)
+    # the first call (n = T-1) sees x_T = 0.5 N(0, I) drawn from the first half of split(key)
+    if T - 1 in ns:
+        x_T = 0.5 * np.asarray(jax.random.normal(jax.random.split(jax.random.PRNGKey(T))[0], (3, 2)))
+        np.testing.assert_allclose(np.asarray(traj.x[ns.index(T - 1)]), x_T, rtol=RTOL, atol=ATOL)
+
+
+def np_ddpm_chain(T, x_T, noises, predictor):
+    """Ancestral DDPM in float64 from SPEC: calls n = T-1..0, x0 clipped, abar_{-1} = 1."""
+    betas, abar = np_ddpm_schedule(T)
+    x = x_T
+    xs, preds = {}, {}
+    for n in range(T - 1, -1, -1):
+        eps = predictor(x, n)
+        xs[n], preds[n] = x, eps
+        x0 = np.clip((x - np.sqrt(1 - abar[n]) * eps) / np.sqrt(abar[n]), -1, 1)
+        ab_prev = abar[n - 1] if n > 0 else 1.0
+        mean = (betas[n] * np.sqrt(ab_prev) / (1 - abar[n]) * x0
+                + (1 - ab_prev) * np.sqrt(1 - betas[n]) / (1 - abar[n]) * x)
+        var = betas[n] * (1 - ab_prev) / (1 - abar[n])
+        x = mean + np.sqrt(var) * noises[T - 1 - n]
+    return np.clip(x, -1, 1), xs, preds
+
+
+@pytest.mark.parametrize("T", [1, 2, 3, 5])
+def test_diffusion_ancestral_steps_match_numpy(T):
+    """A linear predictor f(x, n, s) = W x + b (n + 1) + s u; the chain's PRNG noise is re-drawn
+    from the documented splits (k0 -> x_T, kz -> one key per call) and the math done in numpy."""
+    cfg, gen = diffusion_gen(T)
+    r = rng(60 + T)
+    E, d, obs = 4, 3, 2
+    W = r.normal(size=(d, d)) * 0.7
+    b = r.normal(size=d) * 0.3
+    u = r.normal(size=(obs, d)) * 0.5
+    s = r.normal(size=(E, obs))
+    key = jax.random.PRNGKey(100 + T)
+
+    def f(x, n, ss):
+        return x @ f32(W) + f32(b) * (n + 1.0) + ss @ f32(u)
+
+    act, traj = gen.sample(f, f32(s), key, (E, d))
+    k0, kz = jax.random.split(key)
+    x_T = 0.5 * np64(jax.random.normal(k0, (E, d)))
+    noises = [np64(jax.random.normal(k, (E, d))) for k in jax.random.split(kz, T)]
+    want, xs, preds = np_ddpm_chain(T, x_T, noises, lambda x, n: x @ W + b * (n + 1) + s @ u)
+    tol = dict(rtol=DDPM_RTOL, atol=5e-5)
+    np.testing.assert_allclose(np.asarray(act), want, **tol)
+    for i, n in enumerate(tide_ns(T)):
+        assert float(traj.time[i]) == n
+        np.testing.assert_allclose(np.asarray(traj.x[i]), xs[n], **tol)
+        np.testing.assert_allclose(np.asarray(traj.pred[i]), preds[n], **tol)
+
+
+def test_diffusion_last_step_is_deterministic():
+    """T = 1: the only call is n = 0, posterior variance 0, so the action is clip(x0_hat)."""
+    _, gen = diffusion_gen(1)
+    _, abar = np_ddpm_schedule(1)
+    r = rng(7)
+    c = r.normal(size=(5, 2)) * 0.05
+    f = lambda x, n, s: x * 0.0 + f32(c)
+    key = jax.random.PRNGKey(7)
+    act1, _ = gen.sample(f, jnp.zeros((5, 1)), key, (5, 2))
+    x_T = 0.5 * np64(jax.random.normal(jax.random.split(key)[0], (5, 2)))
+    want = np.clip((x_T - np.sqrt(1 - abar[0]) * c) / np.sqrt(abar[0]), -1, 1)
+    np.testing.assert_allclose(np.asarray(act1), want, rtol=DDPM_RTOL, atol=5e-5)
+
+
+@pytest.mark.xfail(strict=False, reason="float32 1 - cumprod(1 - betas) loses ~1e-4 relative at n = 0 "
+                   "(beta_0 = 8e-5), so the last step scales x0_hat by 1.000132 instead of 1")
+def test_diffusion_last_step_coefficient_is_one():
+    """Analytically beta_0 sqrt(abar_{-1}) / (1 - abar_0) = 1 since abar_0 = 1 - beta_0."""
+    _, gen = diffusion_gen(1)
+    x0 = rng(71).uniform(-0.9, 0.9, size=(8, 2))
+    _, abar = np_ddpm_schedule(1)
+    # predictor whose x0_hat is exactly x0 for whatever x it is fed
+    f = lambda x, n, s: (x - np.sqrt(abar[0]) * f32(x0)) / np.sqrt(1 - abar[0])
+    act, _ = gen.sample(f, jnp.zeros((8, 1)), jax.random.PRNGKey(71), (8, 2))
+    np.testing.assert_allclose(np.asarray(act), x0, rtol=RTOL, atol=ATOL)
+
+
+# ----------------------------------------------------------------------------- 6. flow
+def flow_gen(T: int):
+    cfg = ESACConfig(backbone="flow", denoise_steps=T)
+    return cfg, flow.make(cfg)
+
+
+def test_flow_noise_target_invert():
+    _, gen = flow_gen(8)
+    r = rng(8)
+    a0 = r.uniform(-0.95, 0.95, size=(6, 3))
+    eps = r.normal(size=(6, 3))
+    t = r.uniform(0.05, 0.95, size=6)
+    x = np.asarray(gen.noise(f32(a0), f32(t), f32(eps)))
+    np.testing.assert_allclose(x, (1 - t)[:, None] * a0 + t[:, None] * eps, rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(np.asarray(gen.target(f32(a0), f32(eps))), eps - a0, rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(np.asarray(gen.invert(jnp.asarray(x), f32(t), f32(eps))), a0, atol=2e-5)
+    tt = np.asarray(gen.draw_time(jax.random.PRNGKey(0), (2000,)))
+    assert tt.min() > 0.0 and tt.max() <= 1.0
+
+
+@pytest.mark.parametrize("T", [4, 8])
+def test_flow_euler_matches_numpy(T):
+    """A nonlinear velocity field v(x, t, s) = sin(x) t + (x - a*) + 0.1 s_0; x_1 = normal(key)."""
+    cfg, gen = flow_gen(T)
+    r = rng(80 + T)
+    E, d = 5, 3
+    a_star = r.uniform(-0.8, 0.8, size=(E, d))
+    s = r.normal(size=(E, 2))
+    key = jax.random.PRNGKey(80 + T)
+
+    def v(x, t, ss):
+        return jnp.sin(x) * t + (x - f32(a_star)) + 0.1 * ss[..., :1]
+
+    act, traj = gen.sample(v, f32(s), key, (E, d))
+    x = np64(jax.random.normal(key, (E, d)))
+    xs, ts, vs = {}, {}, {}
+    for n in range(T - 1, -1, -1):
+        t = (n + 1) / T
+        vel = np.sin(x) * t + (x - a_star) + 0.1 * s[:, :1]
+        xs[n], ts[n], vs[n] = x, t, vel
+        x = x - vel * (1.0 / T)
+    np.testing.assert_allclose(np.asarray(act), np.clip(x, -1, 1), rtol=1e-4, atol=1e-5)
+    ns = tide_ns(T)
+    np.testing.assert_allclose(np.asarray(traj.time), [ts[n] for n in ns], rtol=RTOL)
+    for i, n in enumerate(ns):
+        np.testing.assert_allclose(np.asarray(traj.x[i]), xs[n], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(traj.pred[i]), vs[n], rtol=1e-4, atol=1e-5)
+
+
+def test_flow_exact_velocity_reaches_target():
+    """v = (x_t - a*) / t is the straight-line field towards a*; Euler with it lands on a*."""
+    T = 5
+    _, gen = flow_gen(T)
+    a_star = rng(9).uniform(-0.9, 0.9, size=(4, 2))
+    v = lambda x, t, s: (x - f32(a_star)) / t
+    act, _ = gen.sample(v, jnp.zeros((4, 1)), jax.random.PRNGKey(9), (4, 2))
+    np.testing.assert_allclose(np.asarray(act), a_star, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- 7. disagreement
+def test_trajectory_disagreement():
+    preds = rng(10).normal(size=(5, 4, 3, 2, 6))
+    got = np.asarray(exploration.trajectory_disagreement(f32(preds)))
+    delta = preds.std(axis=0, ddof=1).mean(axis=-1)          # (P, 3, 2)
+    want = np.sqrt((delta**2).mean(axis=0))
+    assert got.shape == (3, 2)
+    np.testing.assert_allclose(got, want, rtol=RTOL)
+
+
+# ----------------------------------------------------------------------------- 8. windowed Pearson
+def test_tide_ring_empty_rho_is_zero():
+    assert float(exploration.TideRing.create(16).rho()) == 0.0
+
+
+def test_tide_ring_windowed_pearson_wraps():
+    W, E, K, N = 5, 2, 3, 4
+    r = rng(11)
+    ring = exploration.TideRing.create(W)
+    xs, ys = [], []
+    for step in range(7):  # 14 decisions through a 5-slot ring: wraps twice, W not a multiple of E
+        x = r.normal(size=(E, K, N)) + 0.5
+        y = 0.6 * x + r.normal(size=(E, K, N)) * (0.5 + 0.2 * step)
+        ring = ring.push(exploration.decision_stats(f32(x), f32(y)))
+        xs.extend(x)
+        ys.extend(y)
+        last = slice(max(0, len(xs) - W), len(xs))
+        want = np.corrcoef(np.ravel(xs[last]), np.ravel(ys[last]))[0, 1]
+        np.testing.assert_allclose(float(ring.rho()), want, rtol=1e-4, atol=1e-5)
+
+
+def test_tide_ring_push_more_rows_than_window():
+    W = 3
+    r = rng(12)
+    x = r.normal(size=(5, 2, 4))
+    y = x - r.normal(size=(5, 2, 4))
+    ring = exploration.TideRing.create(W).push(exploration.decision_stats(f32(x), f32(y)))
+    want = np.corrcoef(x[-W:].ravel(), y[-W:].ravel())[0, 1]
+    np.testing.assert_allclose(float(ring.rho()), want, rtol=1e-4, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- 9. temperature
+def test_noise_entropy_and_alpha_loss():
+    d = 6
+    for log_alpha in [math.log(5.0), -0.3, 0.0]:
+        alpha = math.exp(log_alpha)
+        H = float(losses.noise_entropy(jnp.float32(log_alpha), d, 0.1))
+        H_ref = d / 2 * math.log(2 * math.pi * math.e * (0.1 * alpha) ** 2)
+        np.testing.assert_allclose(H, H_ref, rtol=RTOL, atol=1e-5)
+        target = -0.9 * d
+
+        def loss(la):
+            return losses.alpha_loss(la, losses.noise_entropy(la, d, 0.1), target)
+
+        np.testing.assert_allclose(float(loss(jnp.float32(log_alpha))), -log_alpha * (target - H_ref),
+                                   rtol=RTOL, atol=1e-5)
+        # H is held constant: d/dlog_alpha = -(target - H), not -(target - H) + log_alpha * d
+        g = float(jax.grad(loss)(jnp.float32(log_alpha)))
+        np.testing.assert_allclose(g, -(target - H_ref), rtol=RTOL, atol=1e-5)
+
+
+def test_alpha_equilibrium():
+    d = 4
+    # H(alpha) = -0.9 d  <=>  log(2 pi e) + 2 log(0.1 alpha) = -1.8
+    alpha_eq = 10.0 * math.exp((-1.8 - math.log(2 * math.pi * math.e)) / 2)
+    np.testing.assert_allclose(alpha_eq, 0.98, atol=0.01)
+    H = float(losses.noise_entropy(jnp.float32(math.log(alpha_eq)), d, 0.1))
+    np.testing.assert_allclose(H, -0.9 * d, atol=1e-5)
+    g = jax.grad(lambda la: losses.alpha_loss(la, losses.noise_entropy(la, d, 0.1), -0.9 * d))
+    assert abs(float(g(jnp.float32(math.log(alpha_eq))))) < 1e-4
+    assert float(g(jnp.float32(math.log(5.0)))) > 0  # alpha too big -> gradient descent lowers it
+    assert float(g(jnp.float32(math.log(0.2)))) < 0
+
+
+# ----------------------------------------------------------------------------- 10. policy loss depends on Q
+POLICY_OBS, POLICY_D = 3, 2
+
+
+def policy_loss_setup(backbone: str, candidates: str):
+    from esac_mjx.backbones import make_generative
+    cfg = ESACConfig(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
+                     num_mc=8, num_particles=4, bootstrap="none", backbone=backbone,
+                     policy_candidates=candidates)
+    gen = make_generative(cfg)
+    pnet = networks.make_policy_net(cfg, POLICY_D)
+    cnet = networks.make_critic_net(cfg)
+    pparams = init_stacked(pnet, 1, cfg.num_heads, jnp.zeros((1, POLICY_D)), jnp.zeros((1,)),
+                           jnp.zeros((1, POLICY_OBS)))
+    s = f32(rng(13).normal(size=(6, POLICY_OBS)))
+
+    @jax.jit
+    def value_and_grad(policy_params, critic_params):
+        def f(p):
+            return losses.generative_policy_loss(p, cfg=cfg, gen=gen, policy_net=pnet, critic_net=cnet,
+                                                 critic_params=critic_params, s=s,
+                                                 alpha=jnp.float32(0.5), key=jax.random.PRNGKey(3))[0]
+        return jax.value_and_grad(f)(policy_params)
+
+    def grad_and_loss(critic_params):  # one compilation per (backbone, candidates)
+        loss, g = value_and_grad(pparams, critic_params)
+        return float(loss), g
+
+    def critics(seed):
+        return init_stacked(cnet, seed, cfg.num_critics, jnp.zeros((1, POLICY_OBS)),
+                            jnp.zeros((1, POLICY_D)))
+    return grad_and_loss, critics
+
+
+def scale_critic_output(critic_params, factor: float):
+    """Q -> factor * Q: scale the last Dense layer (argmax over candidates is unchanged)."""
+    layers = critic_params["params"]["MLP_0"]
+    last = max(layers, key=lambda n: int(n.split("_")[1]))
+    new = dict(layers)
+    new[last] = {k: v * factor for k, v in layers[last].items()}
+    return {"params": {**critic_params["params"], "MLP_0": new}}
+
+
+@pytest.mark.parametrize("backbone", ["flow", "diffusion"])
+@pytest.mark.parametrize("candidates", ["policy", "reverse"])
+def test_policy_gradient_depends_on_critic(backbone, candidates):
+    grad_and_loss, critics = policy_loss_setup(backbone, candidates)
+    qa, qb = critics(10), critics(20)
+    loss_a, g_a = grad_and_loss(qa)
+    loss_a2, g_a2 = grad_and_loss(qa)
+    _, g_b = grad_and_loss(qb)
+    assert np.isfinite(loss_a)
+    assert tree_rel_diff(g_a, g_a2) < 1e-6          # deterministic given key and inputs
+    assert tree_rel_diff(g_a, g_b) > 1e-3           # ... and the critic matters
+    # Positive scaling of Q keeps every argmax (reverse mode's best-of-N) and only sharpens the
+    # weights softmax(c q / alpha): the loss/gradient must still move.
+    loss_s, g_s = grad_and_loss(scale_critic_output(qa, 30.0))
+    assert tree_rel_diff(g_a, g_s) > 1e-3
+    assert abs(loss_s - loss_a) > 1e-4 * abs(loss_a)
+
+
+# ----------------------------------------------------------------------------- 11. bootstrap mask
+def test_bootstrap_mask_modes():
+    key = jax.random.PRNGKey(11)
+    K, B, p = 3, 20, 0.8
+    np.testing.assert_array_equal(np.asarray(losses.bootstrap_mask(key, "none", p, K, B)), np.ones((K, B)))
+    scal = np.asarray(losses.bootstrap_mask(key, "scalar", p, K, B))
+    bern = np64(jax.random.bernoulli(key, p, (K, B)))
+    assert scal.shape == (K, B)
+    np.testing.assert_allclose(scal, np.broadcast_to(bern.mean(1, keepdims=True), (K, B)), rtol=RTOL)
+    np.testing.assert_allclose(scal * B, np.round(scal * B), atol=1e-4)  # a mean of B bits
+    big = np.asarray(losses.bootstrap_mask(jax.random.PRNGKey(12), "per_sample", p, 4, 20000))
+    assert set(np.unique(big)) <= {0.0, 1.0}
+    assert abs(big.mean() - p) < 0.01
+    assert np.all(np.abs(big.mean(1) - p) < 0.02)
+
+
+# ----------------------------------------------------------------------------- 12. tanh Gaussian
+def test_gaussian_tanh_logprob():
+    r = rng(12)
+    mean = r.uniform(-0.8, 0.8, size=(7, 3))
+    log_std = r.uniform(-1.0, -0.2, size=(7, 3))
+    a, logp = gaussian.sample(f32(mean), f32(log_std), jax.random.PRNGKey(12))
+    a = np64(a)
+    assert np.all(np.abs(a) < 1)
+    u = np.arctanh(a)
+    z = (u - mean) / np.exp(log_std)
+    want = np.sum(-0.5 * z**2 - 0.5 * np.log(2 * np.pi) - log_std - np.log(1 - a**2), axis=-1)
+    assert logp.shape == (7,)
+    np.testing.assert_allclose(np.asarray(logp), want, rtol=1e-4, atol=1e-4)
+
+
+# ----------------------------------------------------------------------------- 13. replay ring
+def transition(t: int, obs_dim: int, d: int):
+    """Transition number t, with every field a distinct function of t."""
+    return (t + 0.1 * np.arange(obs_dim), -t - 0.01 * np.arange(d), 100.0 + t,
+            1000.0 + t + 0.1 * np.arange(obs_dim), float(t % 2), float(t % 3 == 0))
+
+
+def test_replay_ring_wraps_and_samples_filled_rows():
+    cap, E, obs_dim, d = 7, 3, 2, 2
+    buf = replay.create(cap, obs_dim, d)
+    written = 0
+    for _ in range(5):  # 15 transitions through 7 slots
+        rows = [transition(written + i, obs_dim, d) for i in range(E)]
+        cols = [f32(np.stack([np.asarray(r[j]) for r in rows])) for j in range(6)]
+        buf = replay.insert(buf, *cols)
+        written += E
+        assert int(buf.size) == min(written, cap)
+        assert int(buf.ptr) == written % cap
+        for slot in range(cap):
+            ts = [t for t in range(written) if t % cap == slot]
+            if not ts:
+                np.testing.assert_array_equal(np.asarray(buf.obs[slot]), 0.0)
+                continue
+            o, a, rew, no, term, trunc = transition(ts[-1], obs_dim, d)
+            np.testing.assert_allclose(np.asarray(buf.obs[slot]), o, rtol=1e-6)
+            np.testing.assert_allclose(np.asarray(buf.action[slot]), a, rtol=1e-6)
+            assert float(buf.reward[slot]) == rew
+            np.testing.assert_allclose(np.asarray(buf.next_obs[slot]), no, rtol=1e-6)
+            assert float(buf.terminal[slot]) == term and float(buf.truncation[slot]) == trunc
+        # sampling draws only filled rows, each a whole transition
+        batch = replay.sample(buf, jax.random.PRNGKey(written), 64)
+        valid = {ts for ts in range(max(0, written - cap), written)}
+        t_of_row = np.asarray(batch.reward) - 100.0
+        assert set(np.round(t_of_row).astype(int)) <= valid
+        if written < cap:
+            assert len(set(np.round(t_of_row).astype(int))) == written  # every filled row reachable
+        for i, t in enumerate(np.round(t_of_row).astype(int)):
+            o, a, _, no, term, _ = transition(int(t), obs_dim, d)
+            np.testing.assert_allclose(np.asarray(batch.obs[i]), o, rtol=1e-6)
+            np.testing.assert_allclose(np.asarray(batch.action[i]), a, rtol=1e-6)
+            np.testing.assert_allclose(np.asarray(batch.next_obs[i]), no, rtol=1e-6)
+            assert float(batch.terminal[i]) == term
