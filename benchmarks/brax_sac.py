@@ -19,10 +19,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def _device_put_replicated(x: Any, devices: Sequence[jax.Device]) -> Any:
-    # Same contract as the removed jax API: a new leading axis of len(devices), slice i
-    # on devices[i]. The NamedSharding over a 1-D mesh is what the shard_map-based
-    # jax.pmap expects, so pmapped calls consume the state without a reshard. jnp (not np)
-    # keeps weak_type, as the original did; dropping it changes avals and forces recompiles.
+    # Same contract as the removed jax API: a new leading axis of len(devices), slice i on
+    # devices[i]. jit caches key on sharding *including mesh axis names*: naming the axis
+    # "i" (brax SAC's pmap axis) makes the initial params look like post-training ones, and
+    # jnp (not np) keeps weak_type as the original did; either mismatch made brax's eval
+    # unroll recompile once more mid-run (measured: 3 compiles instead of 2).
     sharding = NamedSharding(Mesh(np.array(devices), ("i",)), PartitionSpec("i"))
 
     def put(v: Any) -> jax.Array:
@@ -62,9 +63,11 @@ def run_brax_sac(
     """Train brax SAC on `brax.envs.get_environment(env_name, backend="mjx")` and time it.
 
     progress_fn fires at step 0 (after the first eval, if num_evals > 1) and after every
-    epoch; epoch 1 also compiles prefill + training_epoch. So the steady-state window
-    starts at the first post-epoch call when there are >= 2 of them (num_evals >= 3);
-    otherwise it falls back to first..last call and `steady_state` is False.
+    epoch; epoch 1 also compiles prefill + training_epoch, and brax's Evaluator recompiles
+    its unroll once on the first post-training eval (its fed-back state has new avals). So
+    the steady-state window starts at the first post-epoch call when there are >= 2 of them
+    (num_evals >= 3); otherwise it falls back to first..last call and `steady_state` is False.
+    `train_env_steps_per_s` also takes brax's eval clock out of the window.
     Extra keyword arguments go straight to brax's `sac.train` (learning_rate, discounting, ...).
     """
     env = envs.get_environment(env_name, backend="mjx")
@@ -103,6 +106,8 @@ def run_brax_sac(
         "window_env_steps": last[1] - first[1],
         "env_steps_per_s": (last[1] - first[1]) / window_s if window_s > 0 else float("nan"),
         "window_eval_s": window_eval_s,
+        "train_env_steps_per_s": (last[1] - first[1]) / (window_s - window_eval_s)
+        if window_s > window_eval_s else float("nan"),
         # brax's own clock for the last epoch alone: no eval, but includes compile if it was epoch 1.
         "brax_last_epoch_sps": final.get("training/sps", float("nan")),
         "final_eval_return": final.get("eval/episode_reward", float("nan")),

@@ -19,8 +19,8 @@ from esac_mjx.config import ESACConfig
 
 RTOL = 1e-5
 ATOL = 1e-6
-# DDPM chains: float32 1 - abar_0 (beta_0 = 8e-5) carries ~1.3e-4 relative error (see the xfail below).
-DDPM_RTOL = 5e-4
+# DDPM chains: the schedule is built in float64, so float32 chain arithmetic alone is left.
+DDPM_RTOL = 2e-5
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -218,7 +218,7 @@ def test_diffusion_sample_exact_predictor_and_trajectory(T):
     s = f32(r.normal(size=(3, 4)))
     f = exact_noise_predictor(abar, a_star)
     act, traj = gen.sample(f, s, jax.random.PRNGKey(T), (3, 2))
-    np.testing.assert_allclose(np.asarray(act), a_star, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(act), a_star, rtol=DDPM_RTOL, atol=1e-4)
     ns = tide_ns(T)
     assert list(cfg.tide_points) == ns
     np.testing.assert_array_equal(np.asarray(traj.time), np.asarray(ns, np.float32))
@@ -292,8 +292,6 @@ def test_diffusion_last_step_is_deterministic():
     np.testing.assert_allclose(np.asarray(act1), want, rtol=DDPM_RTOL, atol=5e-5)
 
 
-@pytest.mark.xfail(strict=False, reason="float32 1 - cumprod(1 - betas) loses ~1e-4 relative at n = 0 "
-                   "(beta_0 = 8e-5), so the last step scales x0_hat by 1.000132 instead of 1")
 def test_diffusion_last_step_coefficient_is_one():
     """Analytically beta_0 sqrt(abar_{-1}) / (1 - abar_0) = 1 since abar_0 = 1 - beta_0."""
     _, gen = diffusion_gen(1)

@@ -3,29 +3,35 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from esac_mjx.backbones import Generative, PredictFn, Trajectory, tide_indices
 from esac_mjx.config import ESACConfig
 
 
 def schedule(cfg: ESACConfig) -> tuple[jax.Array, jax.Array]:
-    """betas and alpha_bar, indexed by the 0-based step n."""
-    betas = cfg.beta_scale * jnp.linspace(cfg.beta_min, cfg.beta_max, cfg.denoise_steps)
-    return betas, jnp.cumprod(1.0 - betas)
+    """betas and alpha_bar, indexed by the 0-based step n (built in float64: 1 - abar_0 = beta_0
+    is ~8e-5 and loses 1e-4 relative precision in a float32 cumprod)."""
+    betas = cfg.beta_scale * np.linspace(cfg.beta_min, cfg.beta_max, cfg.denoise_steps)
+    return jnp.asarray(betas, jnp.float32), jnp.asarray(np.cumprod(1.0 - betas), jnp.float32)
 
 
 def make(cfg: ESACConfig) -> Generative:
     T = cfg.denoise_steps
-    betas, abar = schedule(cfg)
-    abar_prev = jnp.concatenate([jnp.ones(1), abar[:-1]])
+    b64 = cfg.beta_scale * np.linspace(cfg.beta_min, cfg.beta_max, T)
+    a64 = np.cumprod(1.0 - b64)
+    ap64 = np.concatenate([[1.0], a64[:-1]])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    betas, abar = f32(b64), f32(a64)
     # Posterior q(x_{n} | x_{n+1}, x0) of the 0-based chain; variance 0 at the last call (n = 0).
-    coef_x0 = betas * jnp.sqrt(abar_prev) / (1.0 - abar)
-    coef_xt = (1.0 - abar_prev) * jnp.sqrt(1.0 - betas) / (1.0 - abar)
-    post_std = jnp.sqrt(betas * (1.0 - abar_prev) / (1.0 - abar))
+    coef_x0 = f32(b64 * np.sqrt(ap64) / (1.0 - a64))
+    coef_xt = f32((1.0 - ap64) * np.sqrt(1.0 - b64) / (1.0 - a64))
+    post_std = f32(np.sqrt(b64 * (1.0 - ap64) / (1.0 - a64)))
+    sqrt_ab, sqrt_1mab = f32(np.sqrt(a64)), f32(np.sqrt(1.0 - a64))
     points = tide_indices(cfg)
 
     def predict_x0(x, n, eps):
-        return jnp.clip((x - jnp.sqrt(1.0 - abar[n]) * eps) / jnp.sqrt(abar[n]), -1.0, 1.0)
+        return jnp.clip((x - sqrt_1mab[n] * eps) / sqrt_ab[n], -1.0, 1.0)
 
     def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
         k0, kz = jax.random.split(key)
@@ -45,12 +51,12 @@ def make(cfg: ESACConfig) -> Generative:
 
     def noise(a0, n, eps):
         n = jnp.asarray(n, jnp.int32)
-        sa, sb = jnp.sqrt(abar[n]), jnp.sqrt(1.0 - abar[n])
+        sa, sb = sqrt_ab[n], sqrt_1mab[n]
         return sa[..., None] * a0 + sb[..., None] * eps
 
     def invert(x, n, eps):
         n = jnp.asarray(n, jnp.int32)
-        sa, sb = jnp.sqrt(abar[n]), jnp.sqrt(1.0 - abar[n])
+        sa, sb = sqrt_ab[n], sqrt_1mab[n]
         return jnp.clip((x - sb[..., None] * eps) / sa[..., None], -1.0, 1.0)
 
     return Generative(

@@ -1,0 +1,115 @@
+"""Training throughput of our presets beside raw MJX and Brax's own SAC, in one process.
+
+python -m benchmarks.throughput --env ant --out results.jsonl
+Each row: setting, method, env-steps/s and updates/s of a steady-state epoch (compile excluded)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from esac_mjx import envs, presets
+from esac_mjx.train import make_train, seed_keys
+
+SETTINGS = {
+    # The paper protocol: 5 envs, one gradient step per vectorised env step, batch 256.
+    "paper": {"num_envs": 5, "updates_per_step": 1, "batch_size": 256, "iters": 300},
+    # Massively parallel: 1024 envs, one gradient step per 64 env steps.
+    "parallel": {"num_envs": 1024, "updates_per_step": 16, "batch_size": 256, "iters": 20},
+}
+METHODS = {
+    "sac": ("sac", {}),
+    "sdac": ("sdac", {}),
+    "esac_flow_tide": ("esac_flow", {}),
+    "esac_flow_best_of_n": ("esac_flow", {"exploration": "best_of_n"}),
+}
+
+
+def raw_env_rate(env, num_envs: int, iters: int) -> float:
+    """MJX env steps/s of the vectorised step alone (random actions, no resets)."""
+    _, act = envs.env_dims(env)
+
+    @jax.jit
+    def run(st, key):
+        def body(st, k):
+            a = jax.random.uniform(k, (num_envs, act), minval=-1, maxval=1)
+            return jax.vmap(env.step)(st, a), None
+        return jax.lax.scan(body, st, jax.random.split(key, iters))[0]
+
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
+    jax.block_until_ready(run(st, jax.random.PRNGKey(1)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(st, jax.random.PRNGKey(2)))
+    return num_envs * iters / (time.perf_counter() - t0)
+
+
+def ours_rate(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any],
+              num_seeds: int = 1) -> dict[str, float]:
+    E, ups, iters = setting["num_envs"], setting["updates_per_step"], setting["iters"]
+    cfg = presets.get(preset, batch_size=setting["batch_size"], updates_per_step=ups,
+                      warmup_steps=E, buffer_size=max(100_000, 4 * E * iters), **overrides)
+    tr = make_train(cfg, env, num_envs=E, episode_length=1000, num_timesteps=1_000_000,
+                    num_eval_envs=1)
+    ts = tr.init(seed_keys(0, num_seeds))
+    t0 = time.perf_counter()
+    ts, m = tr.epoch(ts, iters)  # compile + first epoch (covers the short warm-up)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    g0 = int(ts.grad_steps)
+    t0 = time.perf_counter()
+    ts, m = tr.epoch(ts, iters)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t0
+    return {"env_steps_per_s": num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+            "iteration_ms": 1e3 * dt / iters, "first_epoch_s": compile_s,
+            "finite": bool(jnp.isfinite(m["critic_loss"]).all())}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default="ant")
+    p.add_argument("--settings", default="paper,parallel")
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--brax", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--out", default="throughput.jsonl")
+    a = p.parse_args(argv)
+    env = envs.make_env(a.env)
+    device = str(jax.devices()[0].device_kind)
+
+    def emit(row: dict[str, Any]) -> None:
+        row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
+        print(json.dumps(row), flush=True)
+        with open(a.out, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+    for name in a.settings.split(","):
+        s = SETTINGS[name]
+        emit({"setting": name, "method": "raw_mjx", "num_envs": s["num_envs"],
+              "env_steps_per_s": raw_env_rate(env, s["num_envs"], 200)})
+        for m in a.methods.split(","):
+            preset, over = METHODS[m]
+            try:
+                r = ours_rate(env, preset, over, s)
+            except Exception as e:  # keep measuring the others; the row says what broke
+                r = {"error": f"{type(e).__name__}: {e}"[:300]}
+            emit({"setting": name, "method": m, **{k: v for k, v in s.items() if k != "iters"}, **r})
+        if a.brax:
+            try:
+                from benchmarks.brax_sac import run_brax_sac
+                steps = 30_000 if name == "paper" else 300_000
+                r = run_brax_sac(a.env, steps, s["num_envs"], s["batch_size"], s["updates_per_step"],
+                                 episode_length=1000, min_replay_size=min(2000, steps // 4),
+                                 max_replay_size=max(100_000, steps), num_evals=4)
+            except Exception as e:
+                r = {"error": f"{type(e).__name__}: {e}"[:300]}
+            emit({"setting": name, "method": "brax_sac", **{k: v for k, v in s.items() if k != "iters"}, **r})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
