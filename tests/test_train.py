@@ -1,0 +1,114 @@
+"""The trainer as a whole: tracing, seed axis, determinism, evaluation isolation, learning."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Wrapper
+
+import esac_mjx
+from esac_mjx import envs, presets
+from esac_mjx.train import make_train, params_of, seed_keys
+
+TINY = dict(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_particles=4,
+            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000, warmup_steps=8,
+            alpha_delay=3, tide_window=16)
+
+
+class CountingEnv(Wrapper):
+    """Counts how often step/reset are traced (Python calls happen only while tracing)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.steps = 0
+        self.resets = 0
+
+    def step(self, state, action):
+        self.steps += 1
+        return self.env.step(state, action)
+
+    def reset(self, rng):
+        self.resets += 1
+        return self.env.reset(rng)
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    env = CountingEnv(envs.make_env("point_mass"))
+    return make_train(presets.get("quick", **TINY), env, num_envs=2, episode_length=10,
+                      num_timesteps=400, num_eval_envs=2)
+
+
+def leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def run(trainer, seed, n, lengths=(20,)):
+    ts = trainer.init(seed_keys(seed, n))
+    ms = []
+    for length in lengths:
+        ts, m = trainer.epoch(ts, length)
+        ms.append(jax.device_get(m))
+    return ts, ms
+
+
+def test_env_traced_once_per_compiled_epoch(trainer):
+    env = trainer.env
+    before = env.steps
+    run(trainer, 0, 1)
+    assert env.steps - before == 1, "one compiled epoch must trace env.step exactly once"
+    before = env.steps
+    run(trainer, 5, 1)  # same shapes: cached program, no new trace
+    assert env.steps == before
+
+
+def test_seed_axis_equals_separate_runs(trainer):
+    ts2, m2 = run(trainer, 3, 2)
+    for i in range(2):
+        ts1, m1 = run(trainer, 3 + i, 1)
+        p2 = leaves(jax.tree_util.tree_map(lambda x: x[i], params_of(trainer, ts2)))
+        p1 = leaves(jax.tree_util.tree_map(lambda x: x[0], params_of(trainer, ts1)))
+        for a, b in zip(p1, p2):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(m1[0]["critic_loss"][0], m2[0]["critic_loss"][i], rtol=1e-4)
+    # different seeds really differ
+    a = leaves(params_of(trainer, ts2)["policy"])[0]
+    assert not np.allclose(a[0], a[1])
+
+
+def test_same_seed_is_bitwise_reproducible(trainer):
+    ts_a, m_a = run(trainer, 7, 1)
+    ts_b, m_b = run(trainer, 7, 1)
+    for a, b in zip(leaves(ts_a), leaves(ts_b)):
+        np.testing.assert_array_equal(a, b)
+    for k in m_a[0]:
+        np.testing.assert_array_equal(m_a[0][k], m_b[0][k])
+
+
+def test_evaluation_and_epoch_split_do_not_change_training(trainer):
+    ts_one, _ = run(trainer, 11, 1, lengths=(20,))
+    ts = trainer.init(seed_keys(11, 1))
+    ts, _ = trainer.epoch(ts, 10)
+    trainer.evaluate(ts, seed_keys(99, 1))
+    ts, _ = trainer.epoch(ts, 10)
+    assert int(ts.grad_steps) == int(ts_one.grad_steps) > 0
+    for a, b in zip(leaves(ts_one), leaves(ts)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_training_updates_and_resets(trainer):
+    ts, (m,) = run(trainer, 1, 1, lengths=(30,))
+    assert int(ts.env_steps) == 60 and int(ts.grad_steps) == 60 // 2 - 8 // 2 + 1
+    assert m["train_episodes"][0] >= 4  # episode_length 10 over 30 iterations of 2 envs
+    assert np.isfinite(m["critic_loss"]).all() and m["policy_loss"][0] != 0.0
+    assert 0 < int(ts.seeds.replay.size[0]) <= trainer.capacity
+
+
+@pytest.mark.parametrize("preset,steps,threshold", [("quick", 12_000, -40.0), ("quick_sac", 8_000, -25.0)])
+def test_learns_point_mass(preset, steps, threshold):
+    # A random policy scores about -80 (and far worse once it drifts off); a learned one -5..-15.
+    _, params, m = esac_mjx.train("point_mass", steps, config=presets.get(preset), num_envs=4,
+                                  episode_length=100, num_evals=2, num_eval_envs=8)
+    assert float(m["eval_return_mean"][0]) > threshold, m["eval_return_mean"]
+    assert jax.tree_util.tree_leaves(params["policy"])[0].shape[0] == 1  # seed axis kept
