@@ -1,0 +1,77 @@
+"""Config validation (before any compile) and the CLI's outputs."""
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+import esac_mjx
+from esac_mjx import ESACConfig, cli, presets
+
+
+def test_defaults_follow_spec():
+    c = ESACConfig()
+    assert (c.num_heads, c.backbone, c.exploration, c.num_particles, c.num_mc, c.denoise_steps) == \
+        (5, "flow", "tide", 32, 64, 20)
+    assert (c.redq_subset, c.tide_beta0, c.tide_window, c.ucb_beta, c.warmup_steps) == (2, 2.0, 4096, 1.0, 30000)
+    assert (c.batch_size, c.buffer_size, c.policy_delay, c.alpha_delay, c.reward_scale) == (256, 10**6, 2, 250, 0.2)
+    assert (c.gamma, c.tau, c.hidden, c.lr, c.lr_final, c.alpha_lr) == (0.99, 0.005, (256, 256, 256), 3e-4, 3e-5, 7e-3)
+    assert c.tide_points == (0, 5, 10, 15)
+    assert presets.get("sdac").num_heads == 1 and presets.get("sdac").num_critics == 2
+
+
+@pytest.mark.parametrize("over,needle", [
+    (dict(num_heads=0), "num_heads=0"),
+    (dict(backbone="vae"), "backbone='vae'"),
+    (dict(exploration="eps"), "exploration='eps'"),
+    (dict(batch_size=512, buffer_size=100), "batch_size=512"),
+    (dict(redq_subset=6), "redq_subset=6"),
+    (dict(tide_window=0), "tide_window=0"),
+    (dict(bootstrap_p=1.5), "bootstrap_p=1.5"),
+    (dict(num_heads=1, exploration="tide"), "num_heads >= 2"),
+    (dict(backbone="gaussian", exploration="tide"), "exploration='tide'"),
+])
+def test_bad_config_names_field_and_allowed(over, needle):
+    with pytest.raises(ValueError, match=needle.replace("(", r"\(").replace("[", r"\[")):
+        ESACConfig(**over).validate()
+
+
+def test_unknown_preset_and_env_list_known():
+    with pytest.raises(ValueError, match="esac_flow"):
+        presets.get("nope")
+    with pytest.raises(ValueError, match="point_mass"):
+        esac_mjx.train("antt", 100, config=presets.get("quick"))
+    with pytest.raises(ValueError, match="num_envs=0"):
+        esac_mjx.train("point_mass", 100, config=presets.get("quick"), num_envs=0)
+    with pytest.raises(ValueError, match="episode_length=0"):
+        esac_mjx.train("point_mass", 100, config=presets.get("quick"), episode_length=0)
+
+
+def test_help_lists_every_field(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    out = capsys.readouterr().out
+    for name in ("--num-heads", "--tide-window", "--policy-candidates", "--hidden", "--redq-subset"):
+        assert name in out
+
+
+def test_cli_rejects_bad_value(capsys):
+    assert cli.main(["--num-heads", "0", "--logdir", "/tmp/never"]) == 2
+    assert "num_heads=0" in capsys.readouterr().err
+
+
+def test_cli_tiny_run_writes_outputs(tmp_path):
+    d = tmp_path / "run"
+    rc = cli.main(["--logdir", str(d), "--num-timesteps", "64", "--num-envs", "2", "--num-evals", "2",
+                   "--episode-length", "8", "--num-eval-envs", "2", "--num-seeds", "2",
+                   "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2",
+                   "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4", "--batch-size", "8",
+                   "--warmup-steps", "16", "--eval-candidates", "4", "--tide-window", "8"])
+    assert rc == 0
+    cfg = json.loads((d / "config.json").read_text())
+    assert cfg["config"]["hidden"] == [16, 16] and cfg["cli"]["num_seeds"] == 2
+    rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 4 and {r["seed"] for r in rows} == {0, 1}
+    assert rows[-1]["env_steps"] == 64 and "eval_return_mean" in rows[-1] and "tide_rho" in rows[-1]
+    assert os.path.isdir(d / "checkpoints")
