@@ -14,23 +14,41 @@ from esac_mjx.config import ESACConfig
 
 
 def run_meta(cfg: ESACConfig, environment: Any, num_envs: int, episode_length: int, num_seeds: int,
-             seed: int, num_timesteps: int) -> dict[str, Any]:
+             seed: int, num_timesteps: int, obs_dim: int, action_dim: int) -> dict[str, Any]:
     env_name = environment if isinstance(environment, str) else type(environment).__name__
     return {"config": json.loads(json.dumps(dataclasses.asdict(cfg))), "env": env_name,
             "num_envs": num_envs, "episode_length": episode_length, "num_seeds": num_seeds,
-            "seed": seed, "num_timesteps": num_timesteps}
+            "seed": seed, "num_timesteps": num_timesteps, "obs_dim": obs_dim, "action_dim": action_dim}
 
 
-def manager(directory: str, max_to_keep: int = 3):
+class _Manager:
+    """orbax CheckpointManager plus whether this run's checkpoints hold the replay buffer."""
+
+    def __init__(self, mgr, with_replay: bool):
+        self.mgr, self.with_replay = mgr, with_replay
+
+    def close(self) -> None:
+        self.mgr.wait_until_finished()
+        self.mgr.close()
+
+
+def manager(directory: str, max_to_keep: int = 3, with_replay: bool = True) -> _Manager:
     import orbax.checkpoint as ocp
-    return ocp.CheckpointManager(os.path.abspath(directory),
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep))
+    if max_to_keep < 1:
+        raise ValueError(f"checkpoint_keep={max_to_keep} must be >= 1")
+    return _Manager(ocp.CheckpointManager(os.path.abspath(directory),
+                                          options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep)),
+                    with_replay)
 
 
-def _pack(state: Any) -> dict[str, Any]:
-    """Leaves by flat index, zero-size ones dropped (orbax refuses them; MJX Data has some)."""
+def _pack(state: Any, with_replay: bool = True) -> dict[str, Any]:
+    """Leaves by flat index, zero-size ones dropped (orbax refuses them; MJX Data has some).
+    Without the replay buffer its leaves are dropped too and restore as an empty buffer."""
+    skip = set()
+    if not with_replay:
+        skip = {id(x) for x in jax.tree_util.tree_leaves(state.seeds.replay)}
     leaves = jax.tree_util.tree_leaves(state)
-    return {f"{i:05d}": x for i, x in enumerate(leaves) if x.size > 0}
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if x.size > 0 and id(x) not in skip}
 
 
 def _unpack(like: Any, packed: dict[str, Any]) -> Any:
@@ -39,10 +57,15 @@ def _unpack(like: Any, packed: dict[str, Any]) -> Any:
         treedef, [packed.get(f"{i:05d}", x) for i, x in enumerate(leaves)])
 
 
-def save(mgr, step: int, state: Any, meta: dict[str, Any]) -> None:
+def save(m: _Manager, step: int, state: Any, meta: dict[str, Any], policy: Any) -> None:
+    """Atomic (orbax writes to a temporary directory and renames it); waits for completion so a
+    kill after this returns never leaves the newest checkpoint half written."""
     import orbax.checkpoint as ocp
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_pack(state)),
-                                           meta=ocp.args.JsonSave(meta)))
+    m.mgr.save(step, args=ocp.args.Composite(
+        state=ocp.args.StandardSave(_pack(state, m.with_replay)),
+        policy=ocp.args.StandardSave(policy),
+        meta=ocp.args.JsonSave({**meta, "with_replay": m.with_replay})))
+    m.mgr.wait_until_finished()
 
 
 def _mismatch(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
@@ -52,7 +75,7 @@ def _mismatch(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
             for f, fv in v.items():
                 if saved["config"].get(f) != fv:
                     out.append(f"config.{f}: checkpoint {saved['config'].get(f)!r} vs now {fv!r}")
-        elif k not in ("num_timesteps",) and saved.get(k) != v:
+        elif saved.get(k) != v:
             out.append(f"{k}: checkpoint {saved.get(k)!r} vs now {v!r}")
     return out
 
@@ -60,11 +83,10 @@ def _mismatch(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
 def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
     """Latest readable checkpoint under `path` -> (state, epochs done). Refuses other configs."""
     import orbax.checkpoint as ocp
-    mgr = manager(path)
+    mgr = manager(path).mgr
     steps = sorted(mgr.all_steps(), reverse=True)
     if not steps:
         raise FileNotFoundError(f"no checkpoint found under {path!r}")
-    abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _pack(like))
     errors = []
     for step in steps:
         try:
@@ -75,6 +97,8 @@ def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
         bad = _mismatch(saved_meta, meta)
         if bad:
             raise ValueError(f"checkpoint {path!r} is from a different run; mismatched: " + "; ".join(bad))
+        packed = _pack(like, saved_meta.get("with_replay", True))
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, packed)
         try:
             out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
         except Exception as e:
@@ -82,6 +106,7 @@ def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
             continue
         if errors:
             print(f"[esac-mjx] skipped unreadable checkpoints: {errors}")
+        mgr.close()
         return _unpack(like, out["state"]), step
     raise RuntimeError(f"no readable checkpoint under {path!r}: {errors}")
 
@@ -94,3 +119,32 @@ def nonfinite_report(metrics: dict[str, Any]) -> list[str]:
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             bad.append(k)
     return bad
+
+
+def load_policy(path: str, step: int | None = None, seed_index: int = 0):
+    """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
+    from the checkpoint's config and its policy/critic params alone: no training state needed."""
+    import orbax.checkpoint as ocp
+
+    from esac_mjx.agent import Agent
+
+    mgr = manager(path).mgr
+    step = step if step is not None else mgr.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint found under {path!r}")
+    meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    fields = {f.name for f in dataclasses.fields(ESACConfig)}
+    cfg = ESACConfig(**{k: tuple(v) if isinstance(v, list) else v
+                        for k, v in meta["config"].items() if k in fields})
+    params = mgr.restore(step, args=ocp.args.Composite(policy=ocp.args.StandardRestore()))["policy"]
+    mgr.close()
+    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
+    agent = Agent(cfg, meta["obs_dim"], meta["action_dim"], total_updates=1)
+
+    @jax.jit
+    def policy(obs, key):
+        o = obs[None] if obs.ndim == 1 else obs
+        a = agent.deterministic_action(params["policy"], params["critic"], o, key)
+        return a[0] if obs.ndim == 1 else a
+
+    return policy

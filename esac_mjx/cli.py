@@ -139,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               num_evals=args.num_evals, num_eval_envs=args.num_eval_envs, progress_fn=progress,
               checkpoint_logdir=None if args.no_checkpoint else os.path.join(run_dir, "checkpoints"),
               restore_checkpoint_path=os.path.join(run_dir, "checkpoints") if args.resume else None)
-    except (ValueError, FloatingPointError) as e:
+    except (ValueError, FloatingPointError, MemoryError) as e:
         print(f"esac-train: error: {e}", file=sys.stderr)
         return 1
     print(f"[esac-train] done in {time.time() - t0:.1f} s; metrics: {os.path.abspath(metrics_path)}")

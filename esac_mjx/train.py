@@ -149,12 +149,18 @@ class Trainer:
 
     def _epoch_impl(self, ts: TrainState, length: int):
         ts, acc = jax.lax.scan(self._iteration, ts, None, length=length)
+        # NaN guard: the first iteration (any seed) whose logged losses / Q values went non-finite.
+        bad = sum(~jnp.isfinite(s).reshape(length, -1).all(1) for s, _ in acc.values())
+        first_bad = jnp.min(jnp.where(bad > 0, jnp.arange(length), length))
         acc = jax.tree_util.tree_map(lambda x: x.sum(0), acc)
         # Means over the epoch; a quantity with no sample this epoch (e.g. losses in warm-up) reads 0.
         metrics = {k: s / jnp.maximum(c, 1.0) for k, (s, c) in acc.items()}
         metrics["alpha"] = jnp.exp(ts.seeds.agent.log_alpha)
         metrics["buffer_size"] = ts.seeds.replay.size
         metrics["train_episodes"] = acc["train_episode_return"][1]
+        metrics["first_nonfinite_iter"] = first_bad
+        params = (ts.seeds.agent.policy, ts.seeds.agent.critic, ts.seeds.agent.log_alpha)
+        metrics["params_finite"] = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(params)]))
         return ts, metrics
 
     def epoch(self, ts: TrainState, length: int) -> tuple[TrainState, Metrics]:
@@ -226,10 +232,15 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
           num_envs: int = 5, episode_length: int = 1000, num_seeds: int = 1, seed: int = 0,
           num_evals: int = 10, num_eval_envs: int = 10, eval_env: Any = None,
           progress_fn: Callable[[int, Metrics], None] | None = None,
-          checkpoint_logdir: str | None = None, restore_checkpoint_path: str | None = None):
-    """Brax-style entry point -> (make_policy, params, metrics). Params keep the seed axis."""
+          checkpoint_logdir: str | None = None, restore_checkpoint_path: str | None = None,
+          checkpoint_keep: int = 3, checkpoint_replay: bool = True):
+    """Brax-style entry point -> (make_policy, params, metrics). Params keep the seed axis.
+
+    Every argument is checked before anything compiles. With `checkpoint_logdir`, the whole train
+    state is saved after each epoch (the last `checkpoint_keep`; without the replay buffer if
+    `checkpoint_replay` is False); `restore_checkpoint_path` continues such a run exactly."""
     from esac_mjx import checkpoint
-    from esac_mjx.validation import check_train_args
+    from esac_mjx.validation import check_memory, check_train_args
 
     cfg = (config or ESACConfig()).validate()
     check_train_args(environment=environment, num_timesteps=num_timesteps, num_envs=num_envs,
@@ -239,42 +250,61 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     ev_env = envs.make_env(eval_env) if eval_env is not None else None
     trainer = make_train(cfg, env, num_envs=num_envs, episode_length=episode_length,
                          num_timesteps=num_timesteps, num_eval_envs=num_eval_envs, eval_env=ev_env)
-    meta = checkpoint.run_meta(cfg, environment, num_envs, episode_length, num_seeds, seed, num_timesteps)
+    check_memory(trainer, num_seeds)
+    meta = checkpoint.run_meta(cfg, environment, num_envs, episode_length, num_seeds, seed,
+                               num_timesteps, trainer.obs_dim, trainer.action_dim)
     ts = trainer.init(seed_keys(seed, num_seeds))
     epoch_len = math.ceil(trainer.num_iterations / num_evals)
+    num_epochs = math.ceil(trainer.num_iterations / epoch_len)
     start_epoch = 0
     if restore_checkpoint_path:
         ts, start_epoch = checkpoint.restore(restore_checkpoint_path, ts, meta)
-    manager = checkpoint.manager(checkpoint_logdir) if checkpoint_logdir else None
+    manager = (checkpoint.manager(checkpoint_logdir, checkpoint_keep, checkpoint_replay)
+               if checkpoint_logdir else None)
     metrics: Metrics = {}
     t_start = time.time()
-    done_iters = start_epoch * epoch_len
-    for ep in range(start_epoch, math.ceil(trainer.num_iterations / epoch_len)):
-        length = min(epoch_len, trainer.num_iterations - done_iters)
-        t0 = time.time()
-        g0 = int(ts.grad_steps)
-        ts, m = trainer.epoch(ts, length)
-        m = jax.device_get(m)
-        dt = time.time() - t0
-        done_iters += length
-        returns = np.asarray(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
-        metrics = {k: np.asarray(v) for k, v in m.items()}
-        metrics.update({
-            "epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
-            "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1),
-            "env_steps_per_s": length * num_envs / dt, "epoch_time_s": dt,
-            "updates_per_s": (int(ts.grad_steps) - g0) / dt,
-            "wall_time_s": time.time() - t_start,
-        })
-        metrics["nonfinite"] = checkpoint.nonfinite_report(metrics)
-        if metrics["nonfinite"]:
-            raise FloatingPointError(
-                f"non-finite values at epoch {ep} (env step {metrics['env_steps']}): "
-                f"{metrics['nonfinite']}; the last good checkpoint (if any) is kept untouched")
+    try:
+        for ep in range(start_epoch, num_epochs):
+            length = min(epoch_len, trainer.num_iterations - ep * epoch_len)
+            metrics, ts = _run_epoch(trainer, ts, length, ep, seed, num_seeds, t_start)
+            if metrics["nonfinite"]:
+                raise FloatingPointError(
+                    f"non-finite {metrics['nonfinite']} in epoch {ep} (first at env step "
+                    f"{metrics['first_nonfinite_env_step']}); training stopped, the last good "
+                    f"checkpoint (if any) is kept untouched")
+            if manager is not None:
+                checkpoint.save(manager, ep + 1, ts, meta, params_of(trainer, ts))
+            if progress_fn is not None:
+                progress_fn(metrics["env_steps"], metrics)
+    finally:
         if manager is not None:
-            checkpoint.save(manager, ep + 1, ts, meta)
-        if progress_fn is not None:
-            progress_fn(metrics["env_steps"], metrics)
-    if manager is not None:
-        manager.wait_until_finished()
+            manager.close()
     return policy_factory(trainer), jax.device_get(params_of(trainer, ts)), metrics
+
+
+def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int, num_seeds: int,
+               t_start: float) -> tuple[Metrics, TrainState]:
+    """One compiled epoch, then evaluation and host-side metrics."""
+    from esac_mjx import checkpoint
+
+    t0 = time.time()
+    g0 = int(ts.grad_steps)
+    ts, m = trainer.epoch(ts, length)
+    m = jax.device_get(m)
+    dt = time.time() - t0
+    returns = np.asarray(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
+    metrics = {k: np.asarray(v) for k, v in m.items()}
+    first_bad = int(np.min(metrics.pop("first_nonfinite_iter")))
+    metrics.update({
+        "epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
+        "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1),
+        "env_steps_per_s": length * trainer.num_envs / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+        "epoch_time_s": dt, "wall_time_s": time.time() - t_start,
+    })
+    bad = checkpoint.nonfinite_report(metrics)
+    if not bool(np.all(metrics.pop("params_finite"))):
+        bad.append("params")
+    metrics["nonfinite"] = bad
+    metrics["first_nonfinite_env_step"] = (
+        int(ts.env_steps) - (length - first_bad - 1) * trainer.num_envs if first_bad < length else None)
+    return metrics, ts

@@ -27,3 +27,36 @@ def check_train_args(*, environment: Any, num_timesteps: int, num_envs: int, epi
     if config.batch_size > max(capacity, num_envs):
         raise ValueError(f"batch_size={config.batch_size} is larger than the replay buffer "
                          f"(min(buffer_size={config.buffer_size}, num_timesteps={num_timesteps}))")
+
+
+def estimate_bytes(trainer) -> dict[str, int]:
+    """Per-seed device bytes of the replay buffer and of params + targets + Adam moments."""
+    import jax
+
+    from esac_mjx import replay
+
+    shapes = jax.eval_shape(trainer.agent.init, jax.random.PRNGKey(0))
+    state = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(shapes))
+    return {"replay": replay.nbytes(trainer.capacity, trainer.obs_dim, trainer.action_dim),
+            "agent": int(state)}
+
+
+def check_memory(trainer, num_seeds: int, free_bytes: int | None = None) -> None:
+    """Fail before allocating when buffer + params + optimizer states exceed the device's free memory
+    (where JAX reports it), suggesting a smaller buffer_size or fewer seeds."""
+    import jax
+
+    if free_bytes is None:
+        stats = jax.devices()[0].memory_stats() or {}
+        if "bytes_limit" not in stats:
+            return  # the CPU backend reports nothing
+        free_bytes = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+    per_seed = estimate_bytes(trainer)
+    need = num_seeds * sum(per_seed.values())
+    if need > free_bytes:
+        cap = trainer.capacity
+        fit = max(0, int(free_bytes / num_seeds - per_seed["agent"]) * cap // max(per_seed["replay"], 1))
+        raise MemoryError(
+            f"this run needs about {need / 2**30:.2f} GiB on the device ({num_seeds} seeds x "
+            f"(replay {per_seed['replay'] / 2**30:.2f} GiB + agent {per_seed['agent'] / 2**30:.3f} GiB)) "
+            f"but only {free_bytes / 2**30:.2f} GiB is free; use buffer_size <= {fit} or fewer seeds")

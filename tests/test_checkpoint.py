@@ -1,0 +1,161 @@
+"""Whole-state checkpoints: exact resume, refusal of other configs, fallback past a corrupt latest
+checkpoint, load_policy, the NaN guard and the memory check."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import Wrapper
+
+import esac_mjx
+from esac_mjx import checkpoint, envs, presets
+from esac_mjx.train import make_train
+from esac_mjx.validation import check_memory
+
+CFG = presets.get("quick", num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
+                  num_particles=4, num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000,
+                  warmup_steps=8, alpha_delay=3, tide_window=16)
+ARGS = dict(num_envs=2, episode_length=10, num_evals=2, num_eval_envs=2, num_seeds=2)
+STEPS = 80
+
+
+class Stop(Exception):
+    pass
+
+
+def _train(**kw):
+    return esac_mjx.train("point_mass", STEPS, config=kw.pop("config", CFG), **{**ARGS, **kw})
+
+
+def _leaves(t):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("full")
+    _, params, m = _train(checkpoint_logdir=str(d))
+    return d, params, m
+
+
+def test_resume_is_bit_identical(full_run, tmp_path):
+    _, params, m = full_run
+
+    def stop_after_first(step, metrics):
+        raise Stop()
+
+    with pytest.raises(Stop):
+        _train(checkpoint_logdir=str(tmp_path), progress_fn=stop_after_first)
+    assert sorted(os.listdir(tmp_path)) == ["1"]
+    _, params2, m2 = _train(checkpoint_logdir=str(tmp_path), restore_checkpoint_path=str(tmp_path))
+    for a, b in zip(_leaves(params), _leaves(params2)):
+        np.testing.assert_array_equal(a, b)
+    for k in ("critic_loss", "policy_loss", "eval_return_mean", "alpha"):
+        np.testing.assert_array_equal(m[k], m2[k])
+
+
+def test_other_config_is_refused_by_name(full_run):
+    d, _, _ = full_run
+    with pytest.raises(ValueError, match=r"config.gamma: checkpoint 0.99 vs now 0.9"):
+        _train(config=CFG.replace(gamma=0.9), restore_checkpoint_path=str(d))
+    with pytest.raises(ValueError, match="num_seeds: checkpoint 2 vs now 1"):
+        _train(num_seeds=1, restore_checkpoint_path=str(d))
+
+
+def test_corrupt_latest_falls_back(full_run, tmp_path, capsys):
+    d, _, _ = full_run
+    shutil.copytree(d, tmp_path / "c")
+    state_dir = tmp_path / "c" / "2" / "state"
+    for root, _, files in os.walk(state_dir):
+        for f in files:
+            with open(os.path.join(root, f), "wb") as fh:
+                fh.write(b"garbage")
+    env = envs.make_env("point_mass")
+    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+    like = tr.init(esac_mjx.train.__globals__["seed_keys"](0, 2))
+    meta = checkpoint.run_meta(CFG, "point_mass", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
+    _, step = checkpoint.restore(str(tmp_path / "c"), like, meta)
+    assert step == 1 and "skipped unreadable" in capsys.readouterr().out
+
+
+def test_load_policy_matches_make_policy(full_run):
+    d, params, _ = full_run
+    policy = checkpoint.load_policy(str(d), seed_index=1)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (3, 4))
+    make_policy, _, _ = None, None, None
+    a = np.asarray(policy(obs, jax.random.PRNGKey(1)))
+    assert a.shape == (3, 2) and np.all(np.abs(a) <= 1)
+    p1 = jax.tree_util.tree_map(lambda x: x[1], params)
+    p0 = jax.tree_util.tree_map(lambda x: x[0], params)
+    env = envs.make_env("point_mass")
+    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+    want = tr.agent.deterministic_action(p1["policy"], p1["critic"], obs, jax.random.PRNGKey(1))
+    np.testing.assert_allclose(a, np.asarray(want), rtol=1e-5, atol=1e-6)
+    other = tr.agent.deterministic_action(p0["policy"], p0["critic"], obs, jax.random.PRNGKey(1))
+    assert not np.allclose(a, np.asarray(other))
+
+
+class NaNAfter(Wrapper):
+    """Rewards turn NaN from the 50th step of an episode on."""
+
+    def reset(self, rng):
+        st = self.env.reset(rng)
+        return st.replace(info={**st.info, "t": jnp.zeros(())})
+
+    def step(self, state, action):
+        st = self.env.step(state, action)
+        t = state.info["t"] + 1
+        return st.replace(reward=jnp.where(t >= 50, jnp.nan, st.reward), info={**st.info, "t": t})
+
+
+def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path):
+    env = NaNAfter(envs.make_env("point_mass"))
+    with pytest.raises(FloatingPointError, match=r"non-finite .*critic_loss.* epoch 1 \(first at env step 1\d\d\)"):
+        esac_mjx.train(env, 160, config=CFG, num_envs=2, episode_length=100, num_evals=2,
+                       num_eval_envs=2, checkpoint_logdir=str(tmp_path), eval_env=envs.make_env("point_mass"))
+    assert sorted(os.listdir(tmp_path)) == ["1"]
+
+
+def test_memory_check_names_the_fix():
+    env = envs.make_env("point_mass")
+    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+    with pytest.raises(MemoryError, match=r"use buffer_size <= \d+ or fewer seeds"):
+        check_memory(tr, num_seeds=4, free_bytes=10_000)
+    check_memory(tr, num_seeds=4, free_bytes=10**10)
+
+
+def test_cli_kill_and_resume(tmp_path):
+    run = tmp_path / "run"
+    args = [sys.executable, "-m", "esac_mjx.cli", "--logdir", str(run), "--num-timesteps", "400",
+            "--num-envs", "2", "--num-evals", "4", "--episode-length", "10", "--num-eval-envs", "2",
+            "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2", "--denoise-steps", "4",
+            "--num-particles", "4", "--num-mc", "4", "--batch-size", "16", "--warmup-steps", "8",
+            "--eval-candidates", "4", "--tide-window", "16"]
+    ref = subprocess.run(args[:4] + [str(tmp_path / "ref")] + args[5:], capture_output=True, text=True,
+                         timeout=600)
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 600
+    while not (run / "checkpoints" / "1").is_dir() and p.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = [n for n in os.listdir(run / "checkpoints") if n.isdigit()]
+    assert done and "4" not in done
+    res = subprocess.run([sys.executable, "-m", "esac_mjx.cli", "--resume", str(run)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    last = lambda d: [l for l in (d / "metrics.jsonl").read_text().splitlines()][-1]
+    import json
+    a, b = json.loads(last(tmp_path / "ref")), json.loads(last(run))
+    assert a["env_steps"] == b["env_steps"] == 400
+    for k in ("critic_loss", "policy_loss", "eval_return_mean", "alpha"):
+        assert a[k] == b[k], k
