@@ -112,7 +112,7 @@ def probe_diagnostics(agent, agent_state, probe_obs: jax.Array, probe_actions: j
     use every head's predictions on the pooled chain inputs of all heads' candidates
     (exploration.cross_head_predictions), so every head is evaluated on the same (x, time, s) and
     the distance measures function space, not sampling noise.
-    param_distance is of the online policy (the params the optimiser moves). Delta keys are present
+    param_distance is of the same acting params, so Fig. 2's two panels describe one network. Delta keys are present
     only for generative backbones with K >= 2 (Delta is a ddof=1 std over heads)."""
     cfg = agent.cfg
     pol = agent.acting_policy(agent_state)
@@ -139,7 +139,7 @@ def probe_diagnostics(agent, agent_state, probe_obs: jax.Array, probe_actions: j
     out["diag_head_cosine"] = head_cosine(actions)
     out["diag_action_std"] = action_std(actions)
     out["diag_function_distance"] = function_distance(fn_out)
-    out["diag_param_distance"] = param_distance(agent_state.policy)
+    out["diag_param_distance"] = param_distance(pol)
 
     if preds is not None and preds.shape[0] >= 2:
         per_point = jnp.moveaxis(preds, 2, 1)                               # (K, P, Kc, B, n, d)

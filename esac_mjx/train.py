@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx import envs, replay
+from esac_mjx import diagnostics, envs, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 
@@ -54,6 +54,7 @@ class Trainer:
         self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
         self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one, in_axes=(0, 0, 0)))
+        self._diagnose = jax.jit(jax.vmap(self._diagnose_one))
 
     # ---------------------------------------------------------------- init
     def init_seed(self, key: jax.Array) -> SeedState:
@@ -185,6 +186,22 @@ class Trainer:
         (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, self.episode_length))
         return ret
 
+    def _diagnose_one(self, agent_state: AgentState, init_critic, obs, act, key):
+        q0 = jax.vmap(self.agent.critic_net.apply, in_axes=(0, None, None))(init_critic, obs, act)
+        return diagnostics.probe_diagnostics(self.agent, agent_state, obs, act, key,
+                                             diagnostics.critic_distance(q0))
+
+    def diagnose(self, ts: TrainState, init_critic, probe: tuple[jax.Array, jax.Array],
+                 keys: jax.Array) -> Metrics:
+        """Ensemble diagnostics per seed on a fixed probe batch (obs, actions), each (S, B, ...);
+        critic distance also relative to the critics at initialisation (`init_critic`)."""
+        return self._diagnose(ts.seeds.agent, init_critic, probe[0], probe[1], keys)
+
+    def probe_batch(self, ts: TrainState, size: int = 64):
+        """The first `size` replay slots of each seed: a fixed set of visited states and actions."""
+        n = min(size, self.capacity)
+        return ts.seeds.replay.obs[:, :n], ts.seeds.replay.action[:, :n]
+
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
         ag = ts.seeds.agent
         policy = ag.policy if self.agent.gaussian else ag.policy_target
@@ -254,6 +271,7 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     meta = checkpoint.run_meta(cfg, environment, num_envs, episode_length, num_seeds, seed,
                                num_timesteps, trainer.obs_dim, trainer.action_dim)
     ts = trainer.init(seed_keys(seed, num_seeds))
+    init_critic = jax.tree_util.tree_map(jnp.copy, ts.seeds.agent.critic)  # before donation
     epoch_len = math.ceil(trainer.num_iterations / num_evals)
     num_epochs = math.ceil(trainer.num_iterations / epoch_len)
     start_epoch = 0
@@ -262,11 +280,17 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     manager = (checkpoint.manager(checkpoint_logdir, checkpoint_keep, checkpoint_replay)
                if checkpoint_logdir else None)
     metrics: Metrics = {}
+    probe = None
     t_start = time.time()
     try:
         for ep in range(start_epoch, num_epochs):
             length = min(epoch_len, trainer.num_iterations - ep * epoch_len)
             metrics, ts = _run_epoch(trainer, ts, length, ep, seed, num_seeds, t_start)
+            if probe is None and int(ts.seeds.replay.size[0]) >= 64:
+                probe = trainer.probe_batch(ts)
+            if probe is not None:
+                d = trainer.diagnose(ts, init_critic, probe, _eval_keys(seed + 7, num_seeds, ep))
+                metrics.update({k: np.asarray(v) for k, v in jax.device_get(d).items()})
             if metrics["nonfinite"]:
                 raise FloatingPointError(
                     f"non-finite {metrics['nonfinite']} in epoch {ep} (first at env step "
