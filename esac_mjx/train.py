@@ -66,8 +66,11 @@ class Trainer:
             env=envs.reset(self.env, k_env, self.num_envs),
             key=k_run)
 
-    def init(self, seed_keys: jax.Array) -> TrainState:
-        seeds = jax.jit(jax.vmap(self.init_seed))(seed_keys)
+    def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
+        """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
+        every device, or the most that divide the seed count evenly)."""
+        sharding = seed_sharding(seed_keys.shape[0], devices)
+        seeds = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)(seed_keys)
         return TrainState(seeds, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
     # ---------------------------------------------------------------- one iteration
@@ -206,6 +209,20 @@ class Trainer:
         ag = ts.seeds.agent
         policy = ag.policy if self.agent.gaussian else ag.policy_target
         return self._evaluate(policy, ag.critic, keys)
+
+
+def seed_sharding(num_seeds: int, devices: list | None = None):
+    """Shard the leading seed axis over a 1-D mesh. Seeds never communicate, so each device runs
+    its own seeds and results do not depend on the device count. Uses the largest device count
+    that divides num_seeds (saying so when that leaves devices idle)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(devices if devices is not None else jax.devices())
+    n = max(d for d in range(1, len(devices) + 1) if num_seeds % d == 0)
+    if n < len(devices):
+        print(f"[esac-mjx] note: num_seeds={num_seeds} is not a multiple of the {len(devices)} "
+              f"devices; sharding the seeds over {n} of them")
+    return NamedSharding(Mesh(np.asarray(devices[:n]), ("seed",)), PartitionSpec("seed"))
 
 
 def make_train(config: ESACConfig, env, **kwargs: Any) -> Trainer:
