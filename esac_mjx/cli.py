@@ -1,4 +1,5 @@
-"""`esac-train`: every config field is a flag; writes config.json and metrics.jsonl to a run dir."""
+"""`esac-train` (every config field is a flag; writes a run directory: config.json, metrics.jsonl,
+tb/, plots/, checkpoints/, summary.md) and `esac-eval` (evaluate a run's saved policy)."""
 from __future__ import annotations
 
 import argparse
@@ -7,6 +8,7 @@ import datetime
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from typing import Any, Sequence
@@ -48,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logdir", default=None, help="run directory (default runs/<env>-<preset>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
     p.add_argument("--no-checkpoint", action="store_true", help="do not write checkpoints")
+    p.add_argument("--quiet", action="store_true", help="no per-epoch progress lines (the summary path "
+                   "is still printed)")
     g = p.add_argument_group("config fields (override the preset)")
     docs = field_docs()
     for f in dataclasses.fields(ESACConfig):
@@ -75,15 +79,9 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _jsonable(v: Any) -> Any:
-    import numpy as np
-    a = np.asarray(v)
-    if a.dtype.kind in "fiub":
-        return a.tolist()
-    return v if isinstance(v, (str, list, dict)) else str(v)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = shlex.join(["esac-train", *argv])
     args = build_parser().parse_args(argv)
     if args.resume:
         with open(os.path.join(args.resume, "config.json")) as fh:
@@ -104,6 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     import jax
 
+    from esac_mjx.runlog import RunLog
     from esac_mjx.train import train
 
     os.makedirs(run_dir, exist_ok=True)
@@ -114,35 +113,110 @@ def main(argv: Sequence[str] | None = None) -> int:
         with open(os.path.join(run_dir, "config.json"), "w") as fh:
             json.dump({"cli": cli_args, "overrides": overrides, "config": dataclasses.asdict(cfg),
                        "versions": _versions(), "device": str(jax.devices()[0]),
-                       "started": datetime.datetime.now().isoformat()}, fh, indent=1)
-    metrics_path = os.path.join(run_dir, "metrics.jsonl")
-    print(f"[esac-train] {args.env} / {args.preset}: {args.num_timesteps} steps x {args.num_seeds} "
-          f"seed(s) on {jax.devices()[0].platform}; outputs in {os.path.abspath(run_dir)}", flush=True)
-    t0 = time.time()
-
-    def progress(step: int, m: dict[str, Any]) -> None:
-        with open(metrics_path, "a") as fh:
-            for i in range(args.num_seeds):
-                row = {"seed": args.seed + i}
-                for k, v in m.items():
-                    v = _jsonable(v)
-                    row[k] = v[i] if isinstance(v, list) and len(v) == args.num_seeds else v
-                fh.write(json.dumps(row) + "\n")
-        ret = m["eval_return_mean"]
-        print(f"[esac-train] step {step:>9d}/{args.num_timesteps}  eval return "
-              f"{float(ret.mean()):9.2f} (min {float(ret.min()):.2f}, max {float(ret.max()):.2f})  "
-              f"{m['env_steps_per_s']:8.0f} env-steps/s  {time.time() - t0:7.1f} s", flush=True)
-
+                       "started": datetime.datetime.now().isoformat(), "command": command}, fh, indent=1)
+    log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed, num_timesteps=args.num_timesteps,
+                 command=command, quiet=args.quiet, resumed=bool(args.resume))
+    if not args.quiet:
+        print(f"[esac-train] {args.env} / {args.preset}: {args.num_timesteps} steps x {args.num_seeds} "
+              f"seed(s) on {jax.devices()[0].platform}; outputs in {os.path.abspath(run_dir)}", flush=True)
+    status, rc = "finished", 0
     try:
         train(args.env, args.num_timesteps, config=cfg, num_envs=args.num_envs,
               episode_length=args.episode_length, num_seeds=args.num_seeds, seed=args.seed,
-              num_evals=args.num_evals, num_eval_envs=args.num_eval_envs, progress_fn=progress,
+              num_evals=args.num_evals, num_eval_envs=args.num_eval_envs, progress_fn=log.log,
               checkpoint_logdir=None if args.no_checkpoint else os.path.join(run_dir, "checkpoints"),
               restore_checkpoint_path=os.path.join(run_dir, "checkpoints") if args.resume else None)
     except (ValueError, FloatingPointError, MemoryError) as e:
         print(f"esac-train: error: {e}", file=sys.stderr)
-        return 1
-    print(f"[esac-train] done in {time.time() - t0:.1f} s; metrics: {os.path.abspath(metrics_path)}")
+        status, rc = f"stopped with an error: {type(e).__name__}: {e}", 1
+    except KeyboardInterrupt:
+        status, rc = "interrupted", 130
+    except BaseException as e:  # still leave a summary, then fail as before
+        log.finish(f"crashed: {type(e).__name__}: {e}")
+        raise
+    summary = log.finish(status)
+    print(f"[esac-train] {'done' if rc == 0 else status} in {time.time() - log.t0:.1f} s; "
+          f"summary: {os.path.abspath(summary)}", flush=True)
+    return rc
+
+
+# ---------------------------------------------------------------- esac-eval
+def rollout_returns(policy, env, episodes: int, episode_length: int, key):
+    """Returns of `episodes` parallel episodes (jax.vmap over envs, one jitted lax.scan over at most
+    `episode_length` steps; reward stops counting once an episode is done)."""
+    import jax
+    import jax.numpy as jnp
+
+    @jax.jit
+    def run(key):
+        k_reset, k_run = jax.random.split(key)
+        st = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+
+        def body(c, k):
+            st, ret, alive = c
+            st = jax.vmap(env.step)(st, policy(st.obs, k))
+            return (st, ret + alive * st.reward, alive * (1.0 - st.done)), None
+
+        init = (st, jnp.zeros(episodes), jnp.ones(episodes))
+        (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, episode_length))
+        return ret
+
+    return run(key)
+
+
+def build_eval_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="esac-eval", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        description="Evaluate a run's saved policy (deterministic rule) on its environment.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="an esac-train run directory")
+    p.add_argument("--episodes", type=int, default=10, help="episodes (run in parallel)")
+    p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (0-based)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (epoch); default latest")
+    p.add_argument("--episode-length", type=int, default=None, help="default: the run's")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes' initial states")
+    return p
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    args = build_eval_parser().parse_args(argv)
+    try:
+        with open(os.path.join(args.run_dir, "config.json")) as fh:
+            cli = json.load(fh)["cli"]
+    except (OSError, KeyError, json.JSONDecodeError) as e:
+        print(f"esac-eval: error: {args.run_dir!r} has no readable config.json ({e})", file=sys.stderr)
+        return 2
+    ckpt = os.path.join(args.run_dir, "checkpoints")
+    steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
+    if not steps:
+        print(f"esac-eval: error: no checkpoint under {ckpt!r} (was it run with --no-checkpoint?)",
+              file=sys.stderr)
+        return 2
+    if args.step is not None and args.step not in steps:
+        print(f"esac-eval: error: no checkpoint step {args.step}; kept: {steps}", file=sys.stderr)
+        return 2
+    if not 0 <= args.seed_index < cli["num_seeds"]:
+        print(f"esac-eval: error: --seed-index {args.seed_index} out of range: the run has "
+              f"{cli['num_seeds']} seed(s)", file=sys.stderr)
+        return 2
+    if args.episodes < 1:
+        print(f"esac-eval: error: --episodes {args.episodes} must be >= 1", file=sys.stderr)
+        return 2
+    import jax
+    import numpy as np
+
+    from esac_mjx.checkpoint import load_policy
+    from esac_mjx.envs import make_env
+
+    policy = load_policy(ckpt, step=args.step, seed_index=args.seed_index)
+    env = make_env(cli["env"])
+    length = args.episode_length or cli["episode_length"]
+    t0 = time.time()
+    ret = np.asarray(rollout_returns(policy, env, args.episodes, length, jax.random.PRNGKey(args.seed)))
+    step = args.step if args.step is not None else steps[-1]
+    print(f"[esac-eval] {cli['env']} / {cli['preset']}, seed {cli['seed'] + args.seed_index} "
+          f"(index {args.seed_index}), checkpoint {step}: {args.episodes} episode(s) of <= {length} "
+          f"steps, deterministic: return {ret.mean():.2f} ± {ret.std():.2f} "
+          f"(min {ret.min():.2f}, max {ret.max():.2f}; {time.time() - t0:.1f} s)", flush=True)
     return 0
 
 

@@ -1,0 +1,213 @@
+"""A CLI run's outputs beside config.json and checkpoints/: metrics.jsonl (one row per epoch per
+seed), TensorBoard event files (tb/seed_<n>/, step = env steps), plots/*.png redrawn after each
+evaluation, a progress line per epoch, and summary.md at the end.
+
+Everything here works on the host-side metrics that `train` hands to `progress_fn` (numpy arrays
+with a leading seed axis, or scalars): it never touches a device array, so it adds no host sync.
+TensorBoard and plotting failures are reported as warnings and never stop training."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from typing import Any
+
+import numpy as np
+
+
+def _fmt_time(s: float) -> str:
+    if not math.isfinite(s) or s < 0:
+        return "--"
+    s = int(round(s))
+    h, rem = divmod(s, 3600)
+    m, sec = divmod(rem, 60)
+    return f"{h:d}:{m:02d}:{sec:02d}" if h else f"{m:d}:{sec:02d}"
+
+
+def split_seeds(metrics: dict[str, Any], num_seeds: int) -> list[dict[str, Any]]:
+    """Per-seed JSON-able rows: arrays whose leading axis is the seed axis are sliced, scalars
+    are repeated, anything else (e.g. the list of non-finite names) is copied as is."""
+    rows: list[dict[str, Any]] = [{} for _ in range(num_seeds)]
+    for k, v in metrics.items():
+        if isinstance(v, (np.ndarray, np.generic, int, float, bool)) and not isinstance(v, str):
+            a = np.asarray(v)
+            if a.dtype.kind in "fiub":
+                if a.ndim >= 1 and a.shape[0] == num_seeds:
+                    for i in range(num_seeds):
+                        rows[i][k] = a[i].tolist()
+                else:
+                    for i in range(num_seeds):
+                        rows[i][k] = a.tolist()
+                continue
+        for i in range(num_seeds):
+            rows[i][k] = v if v is None or isinstance(v, (str, int, float, bool, list, dict)) else str(v)
+    return rows
+
+
+def _is_scalar(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class RunLog:
+    """Writer of one run directory. `log(step, metrics)` is the CLI's `progress_fn`; `finish()`
+    writes summary.md and closes the TensorBoard writers."""
+
+    def __init__(self, run_dir: str, *, num_seeds: int, seed: int = 0, num_timesteps: int | None = None,
+                 command: str = "", quiet: bool = False, tensorboard: bool = True, plots: bool = True,
+                 resumed: bool = False, prefix: str = "[esac-train]"):
+        self.run_dir, self.num_seeds, self.seed = run_dir, num_seeds, seed
+        self.num_timesteps, self.command, self.quiet, self.resumed = num_timesteps, command, quiet, resumed
+        self.prefix = prefix
+        self.metrics_path = os.path.join(run_dir, "metrics.jsonl")
+        self.plots_dir = os.path.join(run_dir, "plots")
+        self.summary_path = os.path.join(run_dir, "summary.md")
+        os.makedirs(run_dir, exist_ok=True)
+        # Earlier rows (a resumed run) so the curves and the summary cover the whole run.
+        from esac_mjx.plots import load_rows
+        self.rows: list[dict[str, Any]] = load_rows(run_dir) if resumed else []
+        self.session_epochs: list[dict[str, Any]] = []  # this process's epochs: step, time, rate
+        self.t0 = time.time()
+        self._warned: set[str] = set()
+        self.plots = plots
+        self.writers: list[Any] | None = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+                self.writers = [SummaryWriter(os.path.join(run_dir, "tb", f"seed_{seed + i}"))
+                                for i in range(num_seeds)]
+            except Exception as e:  # noqa: BLE001 - never stop a run for its logs
+                self._warn("tensorboard", f"TensorBoard logging off: {e!r}")
+        self.title = self._title()
+
+    # ---------------------------------------------------------------- helpers
+    def _warn(self, what: str, msg: str) -> None:
+        if what not in self._warned:  # once per kind, not once per epoch
+            self._warned.add(what)
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+            print(f"{self.prefix} warning: {msg}", file=sys.stderr, flush=True)
+
+    def _title(self) -> str:
+        try:
+            with open(os.path.join(self.run_dir, "config.json")) as fh:
+                cli = json.load(fh)["cli"]
+            return f"{cli['env']} / {cli['preset']}"
+        except (OSError, KeyError, TypeError, json.JSONDecodeError):
+            return os.path.basename(os.path.normpath(self.run_dir))
+
+    # ---------------------------------------------------------------- per epoch
+    def log(self, step: int, metrics: dict[str, Any]) -> None:
+        now = time.time()
+        rows = [{"seed": self.seed + i, **r} for i, r in enumerate(split_seeds(metrics, self.num_seeds))]
+        with open(self.metrics_path, "a") as fh:
+            for r in rows:
+                fh.write(json.dumps(r) + "\n")
+        self.rows.extend(rows)
+        rate = metrics.get("env_steps_per_s")
+        self.session_epochs.append({"step": int(step), "time": now,
+                                    "rate": float(rate) if rate is not None else float("nan")})
+        self._tensorboard(int(step), rows)
+        if self.plots:
+            self.redraw()
+        if not self.quiet:
+            print(self.progress_line(int(step), metrics, now), flush=True)
+
+    def _tensorboard(self, step: int, rows: list[dict[str, Any]]) -> None:
+        if not self.writers:
+            return
+        try:
+            for w, r in zip(self.writers, rows):
+                for k, v in r.items():
+                    if k != "seed" and _is_scalar(v):
+                        w.add_scalar(k, v, global_step=step)
+                w.flush()
+        except Exception as e:  # noqa: BLE001
+            self._warn("tensorboard", f"TensorBoard write failed: {e!r}")
+
+    def redraw(self) -> list[str]:
+        """plots/returns.png, diagnostics.png, throughput.png from every row so far."""
+        try:
+            from esac_mjx import plots
+            return plots.plot_run(self.rows, self.plots_dir, self.title)
+        except Exception as e:  # noqa: BLE001 - a plot never stops training
+            self._warn("plots", f"plotting failed ({e!r}); training goes on")
+            return []
+
+    def progress_line(self, step: int, metrics: dict[str, Any], now: float | None = None) -> str:
+        now = time.time() if now is None else now
+        total = self.num_timesteps or step
+        frac = min(step / total, 1.0) if total else 1.0
+        width = 20
+        fill = int(round(frac * width))
+        bar = "#" * fill + "-" * (width - fill)
+        ret = np.asarray(metrics.get("eval_return_mean", np.nan), dtype=float)
+        ret_s = f"eval return {ret.mean():9.2f}"
+        if ret.size > 1:
+            ret_s += f" ± {ret.std():.2f} (min {ret.min():.2f}, max {ret.max():.2f})"
+        # ETA from the epochs of this process after its first (that one includes compilation).
+        first = self.session_epochs[0]
+        if len(self.session_epochs) >= 2 and step > first["step"] and now > first["time"]:
+            eta = (total - step) * (now - first["time"]) / (step - first["step"])
+        else:
+            eta = float("nan") if step < total else 0.0
+        rate = metrics.get("env_steps_per_s")
+        rate_s = f"{float(rate):8.0f} env-steps/s  " if rate is not None else ""
+        return (f"{self.prefix} [{bar}] {100 * frac:3.0f}%  step {step:>9d}/{total}  {ret_s}  {rate_s}"
+                f"elapsed {_fmt_time(now - self.t0)}  ETA {_fmt_time(eta)}")
+
+    # ---------------------------------------------------------------- end of run
+    def summary(self, status: str = "finished") -> str:
+        from esac_mjx.plots import mean_std, series
+
+        steps, seeds, vals = series(self.rows, "eval_return_mean")
+        lines = [f"# Run summary: {self.title}", "", f"Status: {status}.", ""]
+        table: list[tuple[str, str]] = []
+        if len(steps):
+            mean, std = mean_std(vals)
+            table.append(("Final eval return", f"{mean[-1]:.2f} ± {std[-1]:.2f} (mean ± std over "
+                          f"{int(np.sum(np.isfinite(vals[-1])))} seed(s), env step {int(steps[-1])})"))
+            table.append(("Final eval return per seed",
+                          ", ".join(f"seed {s}: {v:.2f}" for s, v in zip(seeds, vals[-1]))))
+            b = int(np.nanargmax(mean)) if np.isfinite(mean).any() else len(mean) - 1
+            table.append(("Best epoch (by mean eval return)",
+                          f"{b + 1} of {len(steps)} (env step {int(steps[b])}): {mean[b]:.2f} ± {std[b]:.2f}"))
+        else:
+            table.append(("Final eval return", "none (no epoch finished)"))
+        wall = time.time() - self.t0
+        table.append(("Wall time", _fmt_time(wall) + f" ({wall:.1f} s" +
+                      ("; this invocation, resumed" if self.resumed else "") + ")"))
+        rates = [e["rate"] for e in self.session_epochs]
+        if len(rates) > 1:
+            table.append(("Throughput", f"{np.nanmean(rates[1:]):.0f} env-steps/s per seed (mean over "
+                          f"the {len(rates) - 1} epoch(s) after the first, which includes compilation)"))
+        elif rates:
+            table.append(("Throughput", f"{rates[0]:.0f} env-steps/s per seed (one epoch, compilation "
+                          "included)"))
+        if self.command:
+            table.append(("Command", f"`{self.command}`"))
+        lines += ["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in table]
+        lines += ["", "Files: `config.json` (full config, versions, device), `metrics.jsonl` (one row "
+                  "per epoch per seed), `tb/seed_<n>/` (`tensorboard --logdir " + self.run_dir + "`), "
+                  "`checkpoints/`, `plots/`.", ""]
+        for name in ("returns.png", "diagnostics.png", "throughput.png"):
+            if os.path.exists(os.path.join(self.plots_dir, name)):
+                lines.append(f"![{name[:-4]}](plots/{name})")
+        return "\n".join(lines) + "\n"
+
+    def finish(self, status: str = "finished") -> str:
+        """Write summary.md (also after an error: `status` says so); close TensorBoard."""
+        if self.writers:
+            for w in self.writers:
+                try:
+                    w.close()
+                except Exception:  # noqa: BLE001
+                    pass
+            self.writers = None
+        text = self.summary(status)
+        tmp = self.summary_path + ".tmp"
+        with open(tmp, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, self.summary_path)
+        return self.summary_path

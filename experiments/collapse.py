@@ -1,0 +1,127 @@
+"""Shared-critic collapse (paper Thm. 1, Fig. 2 and 4): ESAC with critic_mode="shared" vs
+"independent", same seeds and budget, all seeds in one program per mode.
+
+python -m experiments.collapse --env ant --num-timesteps 300000 --num-seeds 3 --out-dir collapse/
+Writes diag.jsonl (per epoch, per seed), curves.png (cosine, function and parameter distance)
+and pca.png (K x N candidate actions at the end, per-head centroids) for each mode."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import esac_mjx
+from esac_mjx import envs, presets
+from esac_mjx.backbones import sample_heads
+
+CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
+
+
+def final_candidates(agent, params: dict, obs: np.ndarray, key: jax.Array, n: int) -> np.ndarray:
+    """K x N candidate actions of each head in one probe state: (K, N, d)."""
+    s = jnp.broadcast_to(jnp.asarray(obs)[None, None], (1, n, obs.shape[-1]))
+    cands, _ = sample_heads(agent.gen, agent.policy_net, params["policy"], s, key, (1, n, agent.action_dim))
+    return np.asarray(cands[:, 0])
+
+
+def pca_plot(cands: dict[str, np.ndarray], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(cands), figsize=(5 * len(cands), 4.5))
+    for ax, (mode, c) in zip(np.atleast_1d(axes), cands.items()):
+        K, N, d = c.shape
+        flat = c.reshape(K * N, d) - c.reshape(K * N, d).mean(0)
+        _, _, vt = np.linalg.svd(flat, full_matrices=False)
+        z = flat @ vt[:2].T
+        for k in range(K):
+            zk = z[k * N:(k + 1) * N]
+            ax.scatter(zk[:, 0], zk[:, 1], s=8, alpha=0.5, label=f"head {k}")
+            ax.scatter(*zk.mean(0), marker="X", s=120, edgecolor="k")
+        ax.set_title(f"critic_mode={mode}: K x N candidates (PCA)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def curves_plot(rows: list[dict], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(5 * len(CURVES), 3.8))
+    for ax, key in zip(axes, CURVES):
+        for mode, color in (("shared", "tab:red"), ("independent", "tab:blue")):
+            rs = [r for r in rows if r["mode"] == mode and key in r]
+            steps = sorted({r["env_steps"] for r in rs})
+            vals = np.array([[r[key] for r in rs if r["env_steps"] == s] for s in steps])
+            if not len(vals):
+                continue
+            m, sd = vals.mean(1), vals.std(1)
+            ax.plot(steps, m, color=color, label=f"{mode} Q")
+            ax.fill_between(steps, m - sd, m + sd, color=color, alpha=0.2)
+        ax.set_title(key.replace("diag_", ""))
+        ax.set_xlabel("env steps")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default="ant")
+    p.add_argument("--preset", default="esac_flow")
+    p.add_argument("--num-timesteps", type=int, default=300_000)
+    p.add_argument("--num-seeds", type=int, default=3)
+    p.add_argument("--num-envs", type=int, default=5)
+    p.add_argument("--num-evals", type=int, default=10)
+    p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--override", action="append", default=[], help="field=value (ints/floats)")
+    p.add_argument("--out-dir", default="collapse")
+    a = p.parse_args(argv)
+    os.makedirs(a.out_dir, exist_ok=True)
+    over = {}
+    for kv in a.override:
+        k, v = kv.split("=", 1)
+        over[k] = tuple(int(x) for x in v.split(",")) if "," in v else (
+            int(v) if v.lstrip("-").isdigit() else (float(v) if v.replace(".", "", 1).replace("e-", "").isdigit() else v))
+    rows, cands = [], {}
+    device = str(jax.devices()[0].device_kind)
+    for mode in ("shared", "independent"):
+        cfg = presets.get(a.preset, critic_mode=mode, **over)
+
+        def progress(step, m, mode=mode):
+            for i in range(a.num_seeds):
+                r = {"mode": mode, "seed": i, "env_steps": step, "device": device,
+                     "date": time.strftime("%Y-%m-%d"), "eval_return": float(m["eval_return_mean"][i])}
+                r.update({k: float(np.asarray(v)[i]) for k, v in m.items() if k.startswith("diag_")})
+                rows.append(r)
+                with open(os.path.join(a.out_dir, "diag.jsonl"), "a") as fh:
+                    fh.write(json.dumps(r) + "\n")
+            print(mode, step, {k: round(float(np.mean(v)), 3) for k, v in m.items()
+                               if k in CURVES + ("eval_return_mean",)}, flush=True)
+
+        env = envs.make_env(a.env)
+        mp, params, _ = esac_mjx.train(env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
+                                       episode_length=a.episode_length, num_seeds=a.num_seeds,
+                                       num_evals=a.num_evals, progress_fn=progress)
+        from esac_mjx.agent import Agent
+        obs_dim, act_dim = envs.env_dims(env)
+        agent = Agent(cfg, obs_dim, act_dim, 1)
+        obs = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(123)).obs)
+        p0 = jax.tree_util.tree_map(lambda x: x[0], params)
+        cands[mode] = final_candidates(agent, p0, obs, jax.random.PRNGKey(7), cfg.num_particles)
+    curves_plot(rows, os.path.join(a.out_dir, "curves.png"))
+    pca_plot(cands, os.path.join(a.out_dir, "pca.png"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""experiments/: the resumable sweep log, report tables and curves, parameter counting, and the
+paper tables' transcription."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import sys
+
+import jax
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # repo root
+
+from esac_mjx import presets  # noqa: E402
+from esac_mjx.agent import Agent  # noqa: E402
+from esac_mjx.networks import param_count  # noqa: E402
+from experiments import capacity, main_table, report, sweep  # noqa: E402
+
+# buffer_size 48 < 64 keeps the replay below the diagnostics probe size (one compile fewer).
+TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=2, denoise_steps=4, num_particles=4,
+            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=48, warmup_steps=8, tide_window=16)
+RUN = dict(num_timesteps=64, num_envs=2, episode_length=8, num_evals=2, num_eval_envs=2, seed=0)
+GRID = {"presets": ["quick"], "envs": ["point_mass"], "num_seeds": 2, "overrides": [TINY]}
+PAPER = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "paper", "esac-paper.txt")
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("sweep") / "results.jsonl")
+    rows = sweep.run_sweep(GRID, out, **RUN)
+    return out, rows
+
+
+def lines(path):
+    with open(path) as f:
+        return [json.loads(x) for x in f if x.strip()]
+
+
+def test_sweep_rows(swept):
+    out, rows = swept
+    assert lines(out) == rows
+    assert not [r for r in rows if "error" in r], rows
+    epochs = [r for r in rows if not r["final"]]
+    finals = [r for r in rows if r["final"]]
+    assert len(epochs) == 4 and len(finals) == 2
+    assert sorted((r["seed"], r["env_steps"]) for r in epochs) == [(0, 32), (0, 64), (1, 32), (1, 64)]
+    assert sorted(r["seed"] for r in finals) == [0, 1]
+    for r in rows:
+        assert {"preset", "env", "overrides", "seed", "env_steps", "eval_return_mean", "wall_time_s",
+                "num_timesteps", "device", "date"} <= set(r)
+        assert r["preset"] == "quick" and r["env"] == "point_mass" and r["num_timesteps"] == 64
+        assert r["overrides"]["hidden"] == [16, 16]
+        assert r["device"] == str(jax.devices()[0].device_kind)
+        assert math.isfinite(r["eval_return_mean"])
+    last = {r["seed"]: r["eval_return_mean"] for r in epochs if r["env_steps"] == 64}
+    assert {r["seed"]: r["eval_return_mean"] for r in finals} == last
+    assert finals[0]["eval_return_mean"] != finals[1]["eval_return_mean"], "seeds must differ"
+
+
+def test_sweep_resume_skips_finished_group(swept):
+    out, _ = swept
+    before = lines(out)
+    assert sweep.run_sweep(GRID, out, **RUN) == []
+    assert lines(out) == before
+
+
+def test_report_table_and_curves(swept, tmp_path):
+    out, _ = swept
+    table = report.tables(out)
+    assert "| method | point_mass |" in table and "**" in table and " ± " in table
+    label = sweep.label_of("quick", TINY)
+    with_paper = report.tables(out, paper={"Q": {"point_mass": (-3.03, 0.87)}}, paper_names={label: "Q"})
+    assert "| Q (paper) | -3.03 ± 0.87 |" in with_paper
+    paths = report.curves(out, str(tmp_path))
+    assert paths == [str(tmp_path / "curves_point_mass.png")]
+    with open(paths[0], "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_marks_best_and_missing():
+    def row(label, env, seed, ret, final=True):
+        return {"preset": label, "env": env, "overrides": {}, "label": label, "seed": seed,
+                "env_steps": 10, "eval_return_mean": ret, "num_timesteps": 10, "num_envs": 1,
+                "episode_length": 5, "run_id": label, "final": final}
+    rows = [row("a", "x", 0, 1.0), row("a", "x", 1, 3.0), row("b", "x", 0, 5.0), row("b", "y", 0, -1.0)]
+    t = report.tables(rows).splitlines()
+    assert t[2] == "| a | 2.00 ± 1.00 | – |"
+    assert t[3] == "| b | **5.00 ± 0.00** (n=1) | **-1.00 ± 0.00** (n=1) |"
+
+
+def test_parse_override():
+    assert sweep.parse_override("hidden=512,512") == {"hidden": (512, 512)}
+    assert sweep.parse_override("hidden=512,512,critic_hidden=512x512 lr=1e-3;num_heads=3") == {
+        "hidden": (512, 512), "critic_hidden": (512, 512), "lr": 1e-3, "num_heads": 3}
+    assert sweep.parse_override("") == {}
+    with pytest.raises(ValueError, match="unknown config field"):
+        sweep.parse_override("no_such_field=1")
+    with pytest.raises(ValueError, match="num_heads"):
+        sweep.parse_override("num_heads=two")
+
+
+def test_capacity_param_counts_match_an_init():
+    cfg = presets.get("quick", hidden=(8, 8), critic_hidden=(12,))  # 3 heads, 3 critics
+    st = jax.jit(Agent(cfg, 5, 3, 1).init)(jax.random.PRNGKey(0))
+    direct = param_count(st.policy) + param_count(st.critic)
+    c = capacity.param_counts(cfg, 5, 3)
+    assert c["total"] == direct and c["actor"] == param_count(st.policy)
+
+
+def test_capacity_groups():
+    rows = capacity.methods(2)
+    sdac = [o for p, o, n in rows if n.startswith("SDAC scaled")][0]
+    assert sdac == {"hidden": (512, 512, 512)}  # actor only: critics keep the preset's width
+    for p, o, _ in rows:
+        presets.get(p, **o)
+    assert all(n in capacity.PAPER_TABLE4 for n in capacity.PAPER_NAMES.values())
+
+
+def _paper_rows(text: str, header: str, count: int) -> dict[str, list[tuple[float, float]]]:
+    lines_ = text.splitlines()
+    i = next(n for n, x in enumerate(lines_) if x.startswith(header))
+    out = {}
+    for line in lines_[i + 1:i + 1 + count]:
+        cols = [c for c in line.split("\t") if c.strip()]
+        name = re.sub(r"\s*\[.*\]", "", [c for c in cols if "\\pm" not in c][-1]).strip()
+        out[name] = [tuple(float(v) for v in c.split("\\pm")) for c in cols if "\\pm" in c]
+    return out
+
+
+def test_paper_tables_transcribed():
+    t1, t4 = main_table.PAPER_TABLE1, capacity.PAPER_TABLE4
+    assert t1["ESAC (FM)"]["ant"] == (5646, 1001) and t1["SAC"]["humanoid"] == (2945, 2415)
+    assert t4["SDAC scaled, h_pi=512 (0.84M)"]["ant"] == (719, 168)
+    if not os.path.exists(PAPER):
+        pytest.skip("paper text not present")
+    with open(PAPER) as f:
+        text = f.read()
+    assert "ESAC (FM)\t5646 \\pm 1001" in text and "719 \\pm 168" in text
+    for header, envs in (("Method\t\tHALFCHEETAH", ["halfcheetah", "reacher", "humanoid", "pusher"]),
+                         ("Method\t\tANT", ["ant", "hopper", "swimmer", "walker2d"])):
+        parsed = _paper_rows(text, header, 12)
+        assert set(parsed) == set(t1)
+        for name, vals in parsed.items():
+            assert [t1[name][e] for e in envs] == vals, name
+    parsed = _paper_rows(text, "Method\tAnt-v4", 6)
+    assert [[tuple(v) for v in t4[k].values()] for k in t4] == list(parsed.values())
