@@ -92,6 +92,7 @@ def _save(fig, path: str) -> str:
 
 def _mean_band(ax, steps, vals, label=None, color=None, per_seed: bool = False):
     mean, std = mean_std(vals)
+    color = color or "C0"  # one colour for the seeds' lines, the mean and the band
     if per_seed and vals.shape[1] > 1:
         for j in range(vals.shape[1]):
             ax.plot(steps, vals[:, j], color=color, alpha=0.3, lw=0.8)
@@ -165,13 +166,17 @@ def plot_throughput(rows: Rows, path: str, title: str = "") -> str | None:
     y = np.asarray([epochs[e] for e in ep])
     fig, axes = _figure(size=(7.0, 3.5))
     ax = axes[0, 0]
+    from matplotlib.ticker import MaxNLocator
+
     ax.plot(np.asarray(ep) + 1, y, marker="o", ms=3)
     pos = y[y > 0]
     if len(pos) > 1 and pos.max() / pos.min() > 20:
         ax.set_yscale("log")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("env steps / s (per seed)")
-    ax.set_title(title or "throughput (first epoch includes compilation)")
+    ax.set_title((f"{title}: " if title else "") + "throughput (a process's first epoch includes compilation)",
+                 fontsize=10)
     ax.grid(alpha=0.3, which="both")
     return _save(fig, path)
 
@@ -203,7 +208,7 @@ def compare(run_dirs: Iterable[str], out: str, metric: str = "eval_return_mean")
             print(f"esac-plot: warning: no {metric!r} in {os.path.join(d, 'metrics.jsonl')}; skipped",
                   file=sys.stderr)
             continue
-        _mean_band(ax, steps, vals, label=f"{lab}, {len(seeds)} seed(s)")
+        _mean_band(ax, steps, vals, label=f"{lab}, {len(seeds)} seed(s)", color=f"C{drawn % 10}")
         drawn += 1
     if not drawn:
         raise ValueError(f"none of the runs has {metric!r} in its metrics.jsonl")

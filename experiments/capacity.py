@@ -1,4 +1,4 @@
-"""The paper's Table 4 (Appendix H): is ESAC's gain capacity? SDAC with a 512-wide actor only
+r"""The paper's Table 4 (Appendix H): is ESAC's gain capacity? SDAC with a 512-wide actor only
 (critics kept at 256: widening SDAC's critics collapses it), SAC widened to 512 (actor and
 critics), against ESAC K=5 (esac_flow, esac_diffusion) and, unless --no-base, the unscaled SDAC
 and SAC. Prints each method's trainable parameter count (actor + critics, no targets or optimizer
@@ -102,9 +102,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.counts_only:
         return 0
     out = []
-    for preset, ov, _ in rows:
-        out += run_sweep({"presets": [preset], "envs": args.envs, "num_seeds": args.num_seeds,
-                          "overrides": [ov]}, args.out, **run_kwargs(args))
+    try:
+        for preset, ov, _ in rows:
+            out += run_sweep({"presets": [preset], "envs": args.envs, "num_seeds": args.num_seeds,
+                              "overrides": [ov]}, args.out, **run_kwargs(args))
+    except ValueError as e:  # raised before that group trains
+        p.error(str(e))
     paper = (PAPER_TABLE4, PAPER_NAMES) if args.with_paper else (None, None)
     if args.report_dir:
         table = report.write_report(args.out, args.report_dir, paper=paper[0], paper_names=paper[1])

@@ -1,4 +1,4 @@
-"""The paper's Table 1: ESAC (FM), ESAC (Diff), SDAC and SAC on seven MuJoCo tasks, 5 seeds,
+r"""The paper's Table 1: ESAC (FM), ESAC (Diff), SDAC and SAC on seven MuJoCo tasks, 5 seeds,
 1M env steps (5 vectorised envs, episodes of 1000 steps, 10 evaluations).
 
     python -m experiments.main_table --out results/main.jsonl [--envs ant,hopper] \
@@ -52,9 +52,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--report-only", action="store_true", help="print the table of --out; train nothing")
     add_run_args(p)
     args = p.parse_args(argv)
-    rows = [] if args.report_only else run_sweep(
-        {"presets": args.presets, "envs": args.envs, "num_seeds": args.num_seeds}, args.out,
-        **run_kwargs(args))
+    try:
+        rows = [] if args.report_only else run_sweep(
+            {"presets": args.presets, "envs": args.envs, "num_seeds": args.num_seeds}, args.out,
+            **run_kwargs(args))
+    except ValueError as e:  # raised before anything trains
+        p.error(str(e))
     paper = (PAPER_TABLE1, PAPER_NAMES) if args.with_paper else (None, None)
     if args.report_dir:
         table = report.write_report(args.out, args.report_dir, paper=paper[0], paper_names=paper[1])

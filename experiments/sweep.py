@@ -1,4 +1,4 @@
-"""Resumable sweeps: every (preset, env, overrides) group is one `train()` call with all seeds
+r"""Resumable sweeps: every (preset, env, overrides) group is one `train()` call with all seeds
 vmapped, logged to JSONL one row per seed per epoch plus a final row per seed.
 
     python -m experiments.sweep --presets esac_flow,sac --envs ant,hopper --num-seeds 5 \
@@ -177,6 +177,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
 
     from esac_mjx import envs, presets
     from esac_mjx.train import train
+    from esac_mjx.validation import check_train_args
 
     num_seeds = int(grid.get("num_seeds", 1))
     override_sets = [dict(o) for o in (grid.get("overrides") or [{}])]
@@ -192,6 +193,9 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                     cfg = presets.get(preset, **ov)
                 except TypeError as e:  # an unknown field name
                     raise ValueError(f"overrides {ov!r} for preset {preset!r}: {e}") from None
+                check_train_args(environment=env, num_timesteps=num_timesteps, num_envs=num_envs,
+                                 episode_length=episode_length, num_seeds=num_seeds,
+                                 num_evals=num_evals, num_eval_envs=num_eval_envs, config=cfg)
                 groups.append((preset, env, ov, cfg))
 
     writer = _Writer(out_jsonl)
@@ -293,7 +297,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(str(e))
     grid = {"presets": args.presets, "envs": args.envs, "num_seeds": args.num_seeds,
             "overrides": overrides}
-    rows = run_sweep(grid, args.out, **run_kwargs(args))
+    try:
+        rows = run_sweep(grid, args.out, **run_kwargs(args))
+    except ValueError as e:  # raised before anything trains (bad env, preset, field or size)
+        p.error(str(e))
     errors = [r for r in rows if "error" in r]
     for r in errors:
         print(f"[sweep] failed: {r['label']} on {r['env']}: {r['error']}", file=sys.stderr)

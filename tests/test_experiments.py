@@ -146,3 +146,15 @@ def test_paper_tables_transcribed():
             assert [t1[name][e] for e in envs] == vals, name
     parsed = _paper_rows(text, "Method\tAnt-v4", 6)
     assert [[tuple(v) for v in t4[k].values()] for k in t4] == list(parsed.values())
+
+
+def test_resume_needs_every_seed_and_survives_a_torn_line(tmp_path):
+    base = {"preset": "quick", "env": "point_mass", "overrides": {"hidden": [16, 16]},
+            "num_timesteps": 64, "num_envs": 2, "episode_length": 8}
+    path = tmp_path / "r.jsonl"
+    path.write_text(json.dumps({**base, "seed": 0, "final": True}) + "\n" + '{"preset": "qu')
+    rows = sweep.read_rows(str(path))  # the torn last line is skipped
+    done = sweep.finished_seeds(rows)
+    assert done == {sweep.group_key({**base, "overrides": {"hidden": (16, 16)}}): {0}}
+    sweep._Writer(str(path)).write([{**base, "seed": 1, "final": True}])
+    assert [r["seed"] for r in sweep.read_rows(str(path))] == [0, 1]
