@@ -1,0 +1,47 @@
+"""Table 3: thompson / ucb / tide x diffusion / flow (and SDAC's best-of-N with K = 1), seeds
+vmapped, on Ant, Hopper and Walker2d; final return mean ± std and learning curves.
+
+python -m experiments.exploration_ablation --num-timesteps 1000000 --num-seeds 5 --out ablation.jsonl"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from experiments import report
+from experiments.sweep import _csv, add_run_args, run_kwargs, run_sweep
+
+RULES = ("thompson", "ucb", "tide")
+# Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).
+PAPER_TABLE3 = {
+    ("ant", "diffusion"): (2412, 3308, 4186), ("ant", "flow"): (4391, 4357, 5733),
+    ("walker2d", "diffusion"): (3987, 3697, 4555), ("walker2d", "flow"): (4120, 2722, 4489),
+    ("hopper", "diffusion"): (2197, 2696, 3263), ("hopper", "flow"): (2200, 2554, 2817),
+    ("humanoid", "diffusion"): (6044, 6631, 6493), ("humanoid", "flow"): (5578, 6674, 6597),
+    ("halfcheetah", "diffusion"): (12054, 12431, 12186), ("halfcheetah", "flow"): (11816, 11717, 10328),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.exploration_ablation", description=__doc__)
+    p.add_argument("--envs", type=_csv, default=["ant", "hopper", "walker2d"])
+    p.add_argument("--backbones", type=_csv, default=["esac_diffusion", "esac_flow"])
+    p.add_argument("--rules", type=_csv, default=list(RULES))
+    p.add_argument("--no-sdac", action="store_true", help="leave out SDAC (best_of_n, K = 1)")
+    p.add_argument("--out", default="ablation.jsonl")
+    p.add_argument("--report-dir", default=None)
+    add_run_args(p)
+    a = p.parse_args(argv)
+    grid = {"presets": a.backbones, "envs": a.envs, "num_seeds": a.num_seeds,
+            "overrides": [{"exploration": r} for r in a.rules]}
+    run_sweep(grid, a.out, **run_kwargs(a))
+    if not a.no_sdac:
+        run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds}, a.out, **run_kwargs(a))
+    print(report.tables(a.out))
+    if a.report_dir:
+        report.curves(a.out, a.report_dir)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
