@@ -135,7 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.finish(f"crashed: {type(e).__name__}: {e}")
         raise
     summary = log.finish(status)
-    print(f"[esac-train] {'done' if rc == 0 else status} in {time.time() - log.t0:.1f} s; "
+    word = {0: "done", 1: "stopped by an error", 130: "interrupted"}[rc]
+    print(f"[esac-train] {word} in {time.time() - log.t0:.1f} s; "
           f"summary: {os.path.abspath(summary)}", flush=True)
     return rc
 

@@ -89,12 +89,19 @@ class RunLog:
             warnings.warn(msg, RuntimeWarning, stacklevel=2)
             print(f"{self.prefix} warning: {msg}", file=sys.stderr, flush=True)
 
-    def _title(self) -> str:
+    def _config(self) -> dict[str, Any]:
         try:
             with open(os.path.join(self.run_dir, "config.json")) as fh:
-                cli = json.load(fh)["cli"]
+                cfg = json.load(fh)
+            return cfg if isinstance(cfg, dict) else {}
+        except (OSError, json.JSONDecodeError):
+            return {}
+
+    def _title(self) -> str:
+        try:
+            cli = self._config()["cli"]
             return f"{cli['env']} / {cli['preset']}"
-        except (OSError, KeyError, TypeError, json.JSONDecodeError):
+        except (KeyError, TypeError):
             return os.path.basename(os.path.normpath(self.run_dir))
 
     # ---------------------------------------------------------------- per epoch
@@ -187,7 +194,11 @@ class RunLog:
                           "included)"))
         if self.command:
             table.append(("Command", f"`{self.command}`"))
-        lines += ["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in table]
+        first = self._config().get("command")
+        if self.resumed and first and first != self.command:
+            table.append(("Started as", f"`{first}`"))
+        cell = lambda v: v.replace("|", "\\|")  # noqa: E731 - a '|' would end the table cell
+        lines += ["| | |", "|---|---|"] + [f"| {k} | {cell(v)} |" for k, v in table]
         lines += ["", "Files: `config.json` (full config, versions, device), `metrics.jsonl` (one row "
                   "per epoch per seed), `tb/seed_<n>/` (`tensorboard --logdir " + self.run_dir + "`), "
                   "`checkpoints/`, `plots/`.", ""]

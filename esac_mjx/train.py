@@ -71,7 +71,14 @@ class Trainer:
         every device, or the most that divide the seed count evenly)."""
         sharding = seed_sharding(seed_keys.shape[0], devices)
         seeds = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)(seed_keys)
-        return TrainState(seeds, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+        # Committed placements exactly as epoch outputs come back, so epoch 2 reuses epoch 1's program.
+        if len(sharding.device_set) == 1:
+            seeds = jax.device_put(seeds, next(iter(sharding.device_set)))
+            rep = next(iter(sharding.device_set))
+        else:
+            rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+        zero = jax.device_put(jnp.zeros((), jnp.int32), rep)
+        return TrainState(seeds, zero, jnp.copy(zero))
 
     # ---------------------------------------------------------------- one iteration
     def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
@@ -168,7 +175,15 @@ class Trainer:
         return ts, metrics
 
     def epoch(self, ts: TrainState, length: int) -> tuple[TrainState, Metrics]:
-        return self._epoch(ts, length)
+        sharding = ts.seeds.key.sharding
+        ts, m = self._epoch(ts, length)
+        if len(sharding.device_set) > 1:
+            # Keep the seed axis laid out as it came in: the next epoch then hits the same compiled
+            # program instead of recompiling for the layout XLA happened to pick for the output.
+            rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+            ts = TrainState(jax.device_put(ts.seeds, sharding), jax.device_put(ts.env_steps, rep),
+                            jax.device_put(ts.grad_steps, rep))
+        return ts, m
 
     # ---------------------------------------------------------------- evaluation
     def _evaluate_one(self, policy, critic, key: jax.Array) -> jax.Array:

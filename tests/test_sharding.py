@@ -18,7 +18,8 @@ tr = make_train(cfg, envs.make_env("point_mass"), num_envs=2, episode_length=10,
 out = {}
 for name, devs in (("four", jax.devices()), ("one", jax.devices()[:1])):
     ts = tr.init(seed_keys(0, 4), devices=devs)
-    ts, m = tr.epoch(ts, 20)
+    ts, m = tr.epoch(ts, 10)
+    ts, m = tr.epoch(ts, 10)
     out[name] = (ts, m, tr.evaluate(ts, seed_keys(5, 4)))
     print(name, len(ts.seeds.agent.log_alpha.sharding.device_set))
 assert len(out["four"][0].seeds.agent.log_alpha.sharding.device_set) == 4

@@ -58,9 +58,10 @@ def test_env_traced_once_per_compiled_epoch(trainer):
     before = env.steps
     run(trainer, 0, 1)
     assert env.steps - before == 1, "one compiled epoch must trace env.step exactly once"
-    before = env.steps
-    run(trainer, 5, 1)  # same shapes: cached program, no new trace
+    before, compiled = env.steps, trainer._epoch._cache_size()
+    run(trainer, 5, 1, lengths=(20, 20))  # same shapes, and the state an epoch returns: no retrace
     assert env.steps == before
+    assert trainer._epoch._cache_size() == compiled, "epoch 2 must reuse epoch 1's compiled program"
 
 
 def test_seed_axis_equals_separate_runs(trainer):
