@@ -84,6 +84,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = shlex.join(["esac-train", *argv])
     args = build_parser().parse_args(argv)
     if args.resume:
+        if not os.path.isfile(os.path.join(args.resume, "config.json")):
+            print(f"esac-train: error: --resume {args.resume!r} is not a run directory "
+                  "(no config.json in it)", file=sys.stderr)
+            return 2
         with open(os.path.join(args.resume, "config.json")) as fh:
             saved = json.load(fh)
         cli = saved["cli"]

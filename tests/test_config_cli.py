@@ -56,9 +56,11 @@ def test_help_lists_every_field(capsys):
         assert name in out
 
 
-def test_cli_rejects_bad_value(capsys):
-    assert cli.main(["--num-heads", "0", "--logdir", "/tmp/never"]) == 2
+def test_cli_rejects_bad_value(capsys, tmp_path):
+    assert cli.main(["--num-heads", "0", "--logdir", str(tmp_path / "never")]) == 2
     assert "num_heads=0" in capsys.readouterr().err
+    assert cli.main(["--resume", str(tmp_path / "missing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
 
 
 def test_cli_tiny_run_writes_outputs(tmp_path):
