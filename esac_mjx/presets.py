@@ -19,10 +19,12 @@ _PRESETS: dict[str, dict[str, Any]] = {
         "reward_scale": 1.0, "lr_final": 3e-4, "target_entropy_scale": -1.0,
     },
     # esac_flow shrunk to run in minutes on a CPU: the CLI's no-flag demo and the test suite.
-    # point_mass rewards are ~1 per step, so reward_scale 0.2 would leave the importance weights
-    # flat; alpha starts at its equilibrium (~1) because 20k steps allow few alpha updates.
+    # point_mass rewards are ~1 per step and its Q varies little across one state's candidate
+    # actions, so reward_scale 0.2 and c = 5 leave the importance weights flat and the heads drift
+    # (measured with c = 5: eval return -8.7 at 10k steps, -405 at 20k; with c = 50: -9.8 at 20k).
+    # alpha starts at its equilibrium (~1) because 20k steps allow few alpha updates.
     "quick": {
-        "reward_scale": 1.0, "init_alpha": 1.0,
+        "reward_scale": 1.0, "init_alpha": 1.0, "weight_temperature": 50.0,
         "num_heads": 3, "hidden": (64, 64), "critic_hidden": (64, 64), "denoise_steps": 4,
         "num_particles": 8, "num_mc": 8, "eval_candidates": 8, "batch_size": 128,
         "buffer_size": 50_000, "warmup_steps": 1000, "alpha_delay": 25, "tide_window": 512,
