@@ -109,11 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:  # raised before that group trains
         p.error(str(e))
     paper = (PAPER_TABLE4, PAPER_NAMES) if args.with_paper else (None, None)
-    if args.report_dir:
-        table = report.write_report(args.out, args.report_dir, paper=paper[0], paper_names=paper[1])
-    else:
-        table = report.tables(args.out, paper=paper[0], paper_names=paper[1])
-    print(table, end="")
+    print(report.render(args.out, args.report_dir, paper=paper[0], paper_names=paper[1]), end="")
     return 1 if any("error" in r for r in out) else 0
 
 

@@ -37,9 +37,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     run_sweep(grid, a.out, **run_kwargs(a))
     if not a.no_sdac:
         run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds}, a.out, **run_kwargs(a))
-    print(report.tables(a.out))
-    if a.report_dir:
-        report.curves(a.out, a.report_dir)
+    print(report.render(a.out, a.report_dir), end="")
     return 0
 
 

@@ -210,6 +210,14 @@ def write_report(jsonl: str, out_dir: str, *, paper: Paper | None = None,
     return table
 
 
+def render(jsonl: str, out_dir: str | None = None, *, paper: Paper | None = None,
+           paper_names: dict[str, str] | None = None) -> str:
+    """The table, also written with the curves to out_dir when one is given."""
+    if out_dir:
+        return write_report(jsonl, out_dir, paper=paper, paper_names=paper_names)
+    return tables(jsonl, paper=paper, paper_names=paper_names)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
