@@ -17,7 +17,7 @@ from brax.envs.base import Wrapper
 
 import esac_mjx
 from esac_mjx import checkpoint, envs, presets
-from esac_mjx.train import make_train
+from esac_mjx.train import make_train, seed_keys
 from esac_mjx.validation import check_memory
 
 CFG = presets.get("quick", num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
@@ -80,7 +80,7 @@ def test_corrupt_latest_falls_back(full_run, tmp_path, capsys):
                 fh.write(b"garbage")
     env = envs.make_env("point_mass")
     tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
-    like = tr.init(esac_mjx.train.__globals__["seed_keys"](0, 2))
+    like = tr.init(seed_keys(0, 2))
     meta = checkpoint.run_meta(CFG, "point_mass", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
     _, step = checkpoint.restore(str(tmp_path / "c"), like, meta)
     assert step == 1 and "skipped unreadable" in capsys.readouterr().out
@@ -90,7 +90,6 @@ def test_load_policy_matches_make_policy(full_run):
     d, params, _ = full_run
     policy = checkpoint.load_policy(str(d), seed_index=1)
     obs = jax.random.normal(jax.random.PRNGKey(0), (3, 4))
-    make_policy, _, _ = None, None, None
     a = np.asarray(policy(obs, jax.random.PRNGKey(1)))
     assert a.shape == (3, 2) and np.all(np.abs(a) <= 1)
     p1 = jax.tree_util.tree_map(lambda x: x[1], params)
