@@ -19,6 +19,7 @@ import numpy as np
 import esac_mjx
 from esac_mjx import envs, presets
 from esac_mjx.backbones import sample_heads
+from experiments.sweep import parse_override
 
 CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
 
@@ -83,15 +84,11 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=5)
     p.add_argument("--num-evals", type=int, default=10)
     p.add_argument("--episode-length", type=int, default=1000)
-    p.add_argument("--override", action="append", default=[], help="field=value (ints/floats)")
+    p.add_argument("--override", action="append", default=[], help="field=value, repeatable (parsed as by experiments.sweep)")
     p.add_argument("--out-dir", default="collapse")
     a = p.parse_args(argv)
     os.makedirs(a.out_dir, exist_ok=True)
-    over = {}
-    for kv in a.override:
-        k, v = kv.split("=", 1)
-        over[k] = tuple(int(x) for x in v.split(",")) if "," in v else (
-            int(v) if v.lstrip("-").isdigit() else (float(v) if v.replace(".", "", 1).replace("e-", "").isdigit() else v))
+    over = parse_override(" ".join(a.override))
     rows, cands = [], {}
     device = str(jax.devices()[0].device_kind)
     for mode in ("shared", "independent"):
