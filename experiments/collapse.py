@@ -43,8 +43,9 @@ def pca_plot(cands: dict[str, np.ndarray], path: str) -> None:
         z = flat @ vt[:2].T
         for k in range(K):
             zk = z[k * N:(k + 1) * N]
-            ax.scatter(zk[:, 0], zk[:, 1], s=8, alpha=0.5, label=f"head {k}")
-            ax.scatter(*zk.mean(0), marker="X", s=120, edgecolor="k")
+            color = f"C{k}"  # centroid in its head's colour
+            ax.scatter(zk[:, 0], zk[:, 1], s=8, alpha=0.5, color=color, label=f"head {k}")
+            ax.scatter(*zk.mean(0), marker="X", s=120, color=color, edgecolor="k")
         ax.set_title(f"critic_mode={mode}: K x N candidates (PCA)")
         ax.legend(fontsize=7)
     fig.tight_layout()
