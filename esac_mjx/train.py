@@ -71,14 +71,8 @@ class Trainer:
         every device, or the most that divide the seed count evenly)."""
         sharding = seed_sharding(seed_keys.shape[0], devices)
         seeds = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)(seed_keys)
-        # Committed placements exactly as epoch outputs come back, so epoch 2 reuses epoch 1's program.
-        if len(sharding.device_set) == 1:
-            seeds = jax.device_put(seeds, next(iter(sharding.device_set)))
-            rep = next(iter(sharding.device_set))
-        else:
-            rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
-        zero = jax.device_put(jnp.zeros((), jnp.int32), rep)
-        return TrainState(seeds, zero, jnp.copy(zero))
+        zero = jnp.zeros((), jnp.int32)
+        return _placed(TrainState(seeds, zero, jnp.copy(zero)), sharding)
 
     # ---------------------------------------------------------------- one iteration
     def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
@@ -178,11 +172,7 @@ class Trainer:
         sharding = ts.seeds.key.sharding
         ts, m = self._epoch(ts, length)
         if len(sharding.device_set) > 1:
-            # Keep the seed axis laid out as it came in: the next epoch then hits the same compiled
-            # program instead of recompiling for the layout XLA happened to pick for the output.
-            rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
-            ts = TrainState(jax.device_put(ts.seeds, sharding), jax.device_put(ts.env_steps, rep),
-                            jax.device_put(ts.grad_steps, rep))
+            ts = _placed(ts, sharding)
         return ts, m
 
     # ---------------------------------------------------------------- evaluation
@@ -222,8 +212,19 @@ class Trainer:
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
         ag = ts.seeds.agent
-        policy = ag.policy if self.agent.gaussian else ag.policy_target
-        return self._evaluate(policy, ag.critic, keys)
+        return self._evaluate(self.agent.acting_policy(ag), ag.critic, keys)
+
+
+def _placed(ts: TrainState, sharding) -> TrainState:
+    """Commit the state where epoch outputs come back (seed axis on `sharding`, counters
+    replicated), so every epoch hits the same compiled program instead of recompiling for
+    whatever layout or placement XLA picked."""
+    if len(sharding.device_set) == 1:
+        dev = next(iter(sharding.device_set))
+        return jax.device_put(ts, dev)
+    rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+    return TrainState(jax.device_put(ts.seeds, sharding), jax.device_put(ts.env_steps, rep),
+                      jax.device_put(ts.grad_steps, rep))
 
 
 def seed_sharding(num_seeds: int, devices: list | None = None):
