@@ -27,7 +27,11 @@ METHODS = {
     "sdac": ("sdac", {}),
     "esac_flow_tide": ("esac_flow", {}),
     "esac_flow_best_of_n": ("esac_flow", {"exploration": "best_of_n"}),
+    "esac_flow_tide_bf16": ("esac_flow", {"precision": "bf16"}),
+    "esac_flow_tide_float32": ("esac_flow", {"precision": "float32"}),
+    "sac_bf16": ("sac", {"precision": "bf16"}),
 }
+DEFAULT_METHODS = "sac,sdac,esac_flow_tide,esac_flow_best_of_n"
 
 
 def raw_env_rate(env, num_envs: int, iters: int) -> float:
@@ -74,7 +78,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--env", default="ant")
     p.add_argument("--settings", default="paper,parallel")
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma list of {list(METHODS)}")
     p.add_argument("--brax", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--out", default="throughput.jsonl")
     a = p.parse_args(argv)

@@ -11,6 +11,7 @@ CRITIC_MODES = ("independent", "shared")
 POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
+PRECISIONS = ("float32", "tf32", "bf16")
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:
@@ -66,6 +67,9 @@ class ESACConfig:
     activation: str = _f("mish", f"hidden activation, one of {ACTIVATIONS}")
     time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> Dense(x))")
     flow_time_scale: float = _f(20.0, "flow's t is multiplied by this before the sinusoidal embedding")
+    precision: str = _f("tf32", f"MLP matmul operands, one of {PRECISIONS}: float32 = exact f32 "
+                        "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; all accumulate "
+                        "in f32 and keep f32 params/activations (identical on CPU for f32/tf32)")
     # --- diffusion schedule
     beta_scale: float = _f(0.8, "DDPM betas = beta_scale * linspace(beta_min, beta_max, T)")
     beta_min: float = _f(1e-4, "first DDPM beta before scaling")
@@ -95,6 +99,7 @@ class ESACConfig:
         enums = {
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS, "activation": ACTIVATIONS,
+            "precision": PRECISIONS,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)

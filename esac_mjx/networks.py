@@ -1,6 +1,7 @@
 """Policy and critic MLPs, and the stacked (leading head axis) init/apply used for every ensemble."""
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable, Sequence
 
@@ -24,17 +25,33 @@ def activation(name: str) -> Callable[[jax.Array], jax.Array]:
     return _ACTIVATIONS[name]
 
 
+def dense(features: int, precision: str = "tf32") -> nn.Dense:
+    """A Dense layer whose matmul runs at `precision` (config.PRECISIONS); params stay f32 and the
+    output is f32 in every mode (bf16 casts only the operands, accumulating in f32), so switching
+    precision changes no parameter tree and no checkpoint."""
+    if precision == "bf16":
+        return nn.Dense(features, dtype=jnp.bfloat16,
+                        dot_general=functools.partial(jax.lax.dot_general,
+                                                      preferred_element_type=jnp.float32))
+    if precision == "float32":
+        return nn.Dense(features, precision=jax.lax.Precision.HIGHEST)
+    if precision == "tf32":
+        return nn.Dense(features)
+    raise ValueError(f"precision={precision!r} is not allowed; choose float32, tf32 or bf16")
+
+
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
     act: str = "mish"
+    precision: str = "tf32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         f = activation(self.act)
         for h in self.hidden:
-            x = f(nn.Dense(h)(x))
-        return nn.Dense(self.out)(x)
+            x = f(dense(h, self.precision)(x).astype(jnp.float32))
+        return dense(self.out, self.precision)(x).astype(jnp.float32)
 
 
 def sinusoidal(t: jax.Array, dim: int) -> jax.Array:
@@ -52,22 +69,25 @@ class PolicyNet(nn.Module):
     act: str = "mish"
     temb_dim: int = 16
     time_scale: float = 1.0
+    precision: str = "tf32"
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
         e = sinusoidal(jnp.asarray(time, x.dtype) * self.time_scale, self.temb_dim)
         e = nn.Dense(self.temb_dim)(activation("mish")(nn.Dense(2 * self.temb_dim)(e)))
         e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
-        return MLP(self.hidden, self.action_dim, self.act)(jnp.concatenate([s, x, e], axis=-1))
+        return MLP(self.hidden, self.action_dim, self.act, self.precision)(
+            jnp.concatenate([s, x, e], axis=-1))
 
 
 class CriticNet(nn.Module):
     hidden: Sequence[int]
     act: str = "mish"
+    precision: str = "tf32"
 
     @nn.compact
     def __call__(self, s: jax.Array, a: jax.Array) -> jax.Array:
-        return MLP(self.hidden, 1, self.act)(jnp.concatenate([s, a], axis=-1))[..., 0]
+        return MLP(self.hidden, 1, self.act, self.precision)(jnp.concatenate([s, a], axis=-1))[..., 0]
 
 
 class GaussianActor(nn.Module):
@@ -77,23 +97,25 @@ class GaussianActor(nn.Module):
     act: str = "relu"
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    precision: str = "tf32"
 
     @nn.compact
     def __call__(self, s: jax.Array) -> tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.action_dim, self.act)(s)
+        out = MLP(self.hidden, 2 * self.action_dim, self.act, self.precision)(s)
         mean, log_std = jnp.split(out, 2, axis=-1)
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
 def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module:
     if cfg.backbone == "gaussian":
-        return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max)
+        return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max,
+                             cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
-    return PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale)
+    return PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision)
 
 
 def make_critic_net(cfg: ESACConfig) -> nn.Module:
-    return CriticNet(cfg.critic_hidden, cfg.activation)
+    return CriticNet(cfg.critic_hidden, cfg.activation, cfg.precision)
 
 
 def init_stacked(module: nn.Module, key: jax.Array, num: int, *example: jax.Array) -> Params:

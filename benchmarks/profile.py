@@ -1,0 +1,141 @@
+"""Break one training iteration into its parts: time, counted MLP FLOPs and utilisation of the
+matmul ceilings measured in the same process.
+
+python -m benchmarks.profile --env ant --precision tf32,bf16 --out profile.jsonl
+
+Parts (one seed, the paper protocol unless overridden): env step, acting chains alone, the whole
+act step for best_of_n and for TIDE (their difference is TIDE's extra passes), the critic step
+(with its a' chains), the policy loss's candidate sampling alone, the whole policy step (sampling,
+critic weights, loss forward/backward, Adam, Polyak), replay insert + sample. FLOPs count only the
+MLP matmuls (2 * fan_in * fan_out per row per layer; backward counted as 2x forward)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from esac_mjx import envs, presets, replay
+from esac_mjx.agent import Agent, Batch
+from esac_mjx.backbones import sample_heads
+from esac_mjx.config import ESACConfig
+
+
+def mlp_flops(fan_in: int, hidden: tuple[int, ...], out: int) -> int:
+    dims = (fan_in, *hidden, out)
+    return 2 * sum(a * b for a, b in zip(dims[:-1], dims[1:]))
+
+
+def timeit(fn: Callable, *args: Any, reps: int = 20) -> float:
+    """Median seconds of a steady-state call (compiled once before timing)."""
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return sorted(ts)[len(ts) // 2]
+
+
+def matmul_ceilings(n: int = 8192) -> dict[str, float]:
+    """TFLOP/s of one n x n x n matmul at each precision (f32 accumulation for bf16)."""
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    a, b = jax.random.normal(k1, (n, n)), jax.random.normal(k2, (n, n))
+    runs = {
+        "float32": jax.jit(lambda x, y: jnp.dot(x, y, precision=jax.lax.Precision.HIGHEST)),
+        "tf32": jax.jit(jnp.dot),
+        "bf16": jax.jit(lambda x, y: jax.lax.dot(x.astype(jnp.bfloat16), y.astype(jnp.bfloat16),
+                                                 preferred_element_type=jnp.float32)),
+    }
+    return {k: 2 * n**3 / timeit(f, a, b, reps=10) / 1e12 for k, f in runs.items()}
+
+
+def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tuple, float]]:
+    """name -> (jitted fn, args, counted MLP FLOPs of one call)."""
+    obs_dim, d = envs.env_dims(env)
+    K, C, E, N, T, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
+                           cfg.denoise_steps, cfg.batch_size, cfg.num_mc)
+    P = len(cfg.tide_points)
+    f_pol = mlp_flops(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
+    f_q = mlp_flops(obs_dim + d, cfg.critic_hidden, 1)
+    key = jax.random.PRNGKey(0)
+    agents = {x: Agent(cfg.replace(exploration=x), obs_dim, d, 10**6) for x in ("best_of_n", "tide")}
+    ag = agents["tide"]
+    st = ag.init(key)
+    ex = ag.init_explore(key, E)
+    carry = envs.reset(env, key, E)
+    obs = carry.state.obs
+    ks = jax.random.split(key, 4)
+    batch = Batch(jax.random.normal(ks[0], (B, obs_dim)), jax.random.uniform(ks[1], (B, d), minval=-1),
+                  jax.random.normal(ks[2], (B,)), jax.random.normal(ks[3], (B, obs_dim)), jnp.zeros(B))
+    rb = replay.create(100_000, obs_dim, d)
+    a_rand = jax.random.uniform(key, (E, d), minval=-1)
+
+    def chains(st, obs, k):
+        s = jnp.broadcast_to(obs[:, None], (E, N, obs_dim))
+        return sample_heads(ag.gen, ag.policy_net, st.policy_target, s, k, (E, N, d))[0]
+
+    def cand_sampling(st, s, k):
+        sb = jnp.broadcast_to(s[:, None], (B, M, obs_dim))
+        return sample_heads(ag.gen, ag.policy_net, st.policy, sb, k, (B, M, d))[0]
+
+    def buffer(rb, k):
+        rb = replay.insert(rb, obs, a_rand, jnp.zeros(E), obs, jnp.zeros(E), jnp.zeros(E))
+        return rb, replay.sample(rb, k, B)
+
+    chain_f = K * E * N * T * f_pol
+    return {
+        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]), (carry, a_rand, key), 0.0),
+        "act_chains": (jax.jit(chains), (st, obs, key), chain_f),
+        "act_best_of_n": (jax.jit(agents["best_of_n"].act), (st, ex, obs, key),
+                          chain_f + 2 * K * E * N * f_q),
+        "act_tide": (jax.jit(ag.act), (st, ex, obs, key),
+                     chain_f + K * (K - 1) * P * E * N * f_pol + C * K * E * N * f_q),
+        "critic_step": (jax.jit(ag.critic_step), (st, batch, key),
+                        B * N * T * f_pol + 2 * B * N * f_q + C * B * f_q + 3 * C * B * f_q),
+        "candidate_sampling": (jax.jit(cand_sampling), (st, batch.obs, key), K * B * M * T * f_pol),
+        "policy_step": (jax.jit(ag.policy_step), (st, batch, key),
+                        K * B * M * T * f_pol + 2 * K * B * M * f_q + 3 * K * B * M * f_pol),
+        "buffer_insert_sample": (jax.jit(buffer), (rb, key), 0.0),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default="ant")
+    p.add_argument("--preset", default="esac_flow")
+    p.add_argument("--num-envs", type=int, default=5)
+    p.add_argument("--precision", default="tf32", help="comma list of config.PRECISIONS")
+    p.add_argument("--out", default="profile.jsonl")
+    a = p.parse_args(argv)
+    env = envs.make_env(a.env)
+    device = str(jax.devices()[0].device_kind)
+    ceil = matmul_ceilings()
+
+    def emit(row: dict[str, Any]) -> None:
+        row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
+        print(json.dumps(row), flush=True)
+        with open(a.out, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+    emit({"part": "matmul_ceiling_tflops", **ceil})
+    for prec in a.precision.split(","):
+        cfg = presets.get(a.preset, precision=prec)
+        for name, (fn, args, flops) in parts(cfg, env, a.num_envs).items():
+            try:
+                dt = timeit(fn, *args)
+                row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
+                ref = ceil["bf16" if prec == "bf16" else prec]
+                row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
+            except Exception as e:  # keep measuring the other parts; the row says what broke
+                row = {"error": f"{type(e).__name__}: {e}"[:300]}
+            emit({"preset": a.preset, "precision": prec, "num_envs": a.num_envs, "part": name, **row})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
