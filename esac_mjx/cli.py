@@ -52,6 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-checkpoint", action="store_true", help="do not write checkpoints")
     p.add_argument("--quiet", action="store_true", help="no per-epoch progress lines (the summary path "
                    "is still printed)")
+    h = p.add_argument_group("multi-host (one process per host; see esac_mjx.hosts)")
+    h.add_argument("--distributed", action="store_true",
+                   help="jax.distributed.initialize() with cluster auto-detection (SLURM, Open MPI, TPU)")
+    h.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (explicit launch)")
+    h.add_argument("--num-processes", type=int, default=None, help="processes in the run (explicit launch)")
+    h.add_argument("--process-id", type=int, default=None, help="this process's index (explicit launch)")
     g = p.add_argument_group("config fields (override the preset)")
     docs = field_docs()
     for f in dataclasses.fields(ESACConfig):
@@ -106,28 +112,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     import jax
 
+    from esac_mjx import hosts
     from esac_mjx.runlog import RunLog
     from esac_mjx.train import train
 
+    if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
+        try:
+            hosts.initialize(args.coordinator, args.num_processes, args.process_id)
+        except ValueError as e:
+            print(f"esac-train: error: {e}", file=sys.stderr)
+            return 2
+    main_process = hosts.is_main()
     os.makedirs(run_dir, exist_ok=True)
     cli_args = {k: getattr(args, k) for k in ("env", "preset", "num_timesteps", "num_envs",
                                               "episode_length", "num_seeds", "seed", "num_evals",
                                               "num_eval_envs", "no_checkpoint")}
-    if not args.resume:
+    if not args.resume and main_process:
         with open(os.path.join(run_dir, "config.json"), "w") as fh:
             json.dump({"cli": cli_args, "overrides": overrides, "config": dataclasses.asdict(cfg),
                        "versions": _versions(), "device": str(jax.devices()[0]),
                        "started": datetime.datetime.now().isoformat(), "command": command}, fh, indent=1)
+    # Every process trains its share of the seeds; only process 0 writes logs, plots and summary.
     log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed, num_timesteps=args.num_timesteps,
-                 command=command, quiet=args.quiet, resumed=bool(args.resume))
-    if not args.quiet:
+                 command=command, quiet=args.quiet, resumed=bool(args.resume)) if main_process else None
+    if not args.quiet and main_process:
         print(f"[esac-train] {args.env} / {args.preset}: {args.num_timesteps} steps x {args.num_seeds} "
               f"seed(s) on {jax.devices()[0].platform}; outputs in {os.path.abspath(run_dir)}", flush=True)
     status, rc = "finished", 0
     try:
         train(args.env, args.num_timesteps, config=cfg, num_envs=args.num_envs,
               episode_length=args.episode_length, num_seeds=args.num_seeds, seed=args.seed,
-              num_evals=args.num_evals, num_eval_envs=args.num_eval_envs, progress_fn=log.log,
+              num_evals=args.num_evals, num_eval_envs=args.num_eval_envs,
+              progress_fn=log.log if log is not None else None,
               checkpoint_logdir=None if args.no_checkpoint else os.path.join(run_dir, "checkpoints"),
               restore_checkpoint_path=os.path.join(run_dir, "checkpoints") if args.resume else None)
     except (ValueError, FloatingPointError, MemoryError) as e:
@@ -136,8 +152,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         status, rc = "interrupted", 130
     except BaseException as e:  # still leave a summary, then fail as before
-        log.finish(f"crashed: {type(e).__name__}: {e}")
+        if log is not None:
+            log.finish(f"crashed: {type(e).__name__}: {e}")
         raise
+    if log is None:
+        return rc
     summary = log.finish(status)
     word = {0: "done", 1: "stopped by an error", 130: "interrupted"}[rc]
     print(f"[esac-train] {word} in {time.time() - log.t0:.1f} s; "

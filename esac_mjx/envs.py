@@ -1,7 +1,10 @@
-"""Environments: Brax's MJX envs by name, one embedded MJX task, and the vectorised env step with
+"""Environments: Brax's MJX envs by name, one embedded MJX task, MuJoCo Playground's envs as
+`playground:<Name>` (optional extra, see `esac_mjx.playground`), and the vectorised env step with
 auto-reset that keeps the true next observation (truncation bootstraps, termination does not)."""
 from __future__ import annotations
 
+import contextlib
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -10,6 +13,7 @@ import jax.numpy as jnp
 BRAX_ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher",
              "inverted_pendulum", "inverted_double_pendulum")
 EMBEDDED_ENVS = ("point_mass",)
+PLAYGROUND_PREFIX = "playground:"   # + a Playground env name, e.g. playground:CheetahRun
 
 _POINT_MASS_XML = """
 <mujoco model="point_mass">
@@ -29,8 +33,22 @@ _POINT_MASS_XML = """
 """
 
 
+class _KnownEnvs(list):
+    """The known names, plus the pattern `playground:<Name>`. `name in known_envs()` (how argument
+    checks test a name) also accepts `playground:<Name>` after checking it against the installed
+    Playground, raising its clear error when it cannot be built: ImportError with the install
+    command when the extra is missing, ValueError naming the suite's envs when the name is unknown."""
+
+    def __contains__(self, name: object) -> bool:
+        if isinstance(name, str) and name.startswith(PLAYGROUND_PREFIX):
+            from esac_mjx import playground
+            playground.check_name(name)
+            return True
+        return list.__contains__(self, name)
+
+
 def known_envs() -> list[str]:
-    return list(EMBEDDED_ENVS + BRAX_ENVS)
+    return _KnownEnvs(EMBEDDED_ENVS + BRAX_ENVS + (PLAYGROUND_PREFIX + "<Name>",))
 
 
 def _point_mass_cls():
@@ -64,15 +82,41 @@ def _point_mass_cls():
     return PointMass
 
 
+@contextlib.contextmanager
+def _model_on_local_device():
+    """MJX's put_model defaults to jax.devices()[0], which in a multi-process run belongs to
+    process 0: every other process would hold a model whose data it cannot address. Put it on
+    this process's first local device instead (a no-op in a single-process run)."""
+    if jax.process_count() == 1:
+        yield
+        return
+    from brax.io import mjcf
+    orig = mjcf.mjx.put_model
+    mjcf.mjx.put_model = functools.partial(orig, device=jax.local_devices()[0])
+    try:
+        yield
+    finally:
+        mjcf.mjx.put_model = orig
+
+
 def make_env(environment: Any, backend: str = "mjx"):
-    """A `brax.envs.Env` from an instance (returned as is) or a known name."""
+    """A `brax.envs.Env` from an instance (returned as is) or a known name; `playground:<Name>`
+    gives a MuJoCo Playground env wrapped for the trainer (`esac_mjx.playground.PlaygroundEnv`)."""
     if not isinstance(environment, str):
         return environment
+    with _model_on_local_device():
+        return _make_named(environment, backend)
+
+
+def _make_named(environment: str, backend: str):
     if environment in EMBEDDED_ENVS:
         return _point_mass_cls()(backend=backend)
     if environment in BRAX_ENVS:
         from brax import envs as brax_envs
         return brax_envs.get_environment(environment, backend=backend)
+    if environment.startswith(PLAYGROUND_PREFIX):
+        from esac_mjx import playground  # imports mujoco_playground only now
+        return playground.make(environment)
     raise ValueError(f"unknown environment {environment!r}; known environments: {known_envs()}")
 
 
@@ -104,8 +148,10 @@ def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
 
 
 def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int):
-    """Step every env; finished episodes restart from a fresh reset (new randomness each time).
-    Returns (carry, transition, done, return of each episode that ended here (else 0))."""
+    """Step every env; finished episodes restart from a freshly drawn reset state.
+    Returns (carry, transition, done, return of each episode that ended here (else 0)).
+    Restart states come from `env.auto_reset(key, E)` where the env has one (Playground envs: a
+    pool of reset states, their resets being costly), else from `env.reset` on E fresh keys."""
     nst = jax.vmap(env.step)(c.state, action)
     steps = c.steps + 1
     terminal = nst.done.astype(jnp.float32)
@@ -113,7 +159,9 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
     done = jnp.maximum(terminal, truncation)
     ep_return = c.ep_return + nst.reward
     tr = Transition(c.state.obs, action, nst.reward, nst.obs, terminal, truncation)
-    fresh = jax.vmap(env.reset)(jax.random.split(key, action.shape[0]))
+    auto_reset = getattr(env, "auto_reset", None)
+    fresh = (auto_reset(key, action.shape[0]) if auto_reset is not None
+             else jax.vmap(env.reset)(jax.random.split(key, action.shape[0])))
     sel = lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)) > 0, f, o)
     # Reset states replace finished ones leaf by leaf (the pytrees have identical structure).
     nst = jax.tree_util.tree_map(sel, fresh, nst.replace(done=jnp.zeros_like(nst.done)))

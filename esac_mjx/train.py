@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx import diagnostics, envs, replay
+from esac_mjx import diagnostics, envs, hosts, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 
@@ -70,7 +70,8 @@ class Trainer:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
         every device, or the most that divide the seed count evenly)."""
         sharding = seed_sharding(seed_keys.shape[0], devices)
-        seeds = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)(seed_keys)
+        # numpy in: every process passes the same keys, which jit then treats as replicated
+        seeds = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)(np.asarray(seed_keys))
         zero = jnp.zeros((), jnp.int32)
         return _placed(TrainState(seeds, zero, jnp.copy(zero)), sharding)
 
@@ -203,7 +204,7 @@ class Trainer:
                  keys: jax.Array) -> Metrics:
         """Ensemble diagnostics per seed on a fixed probe batch (obs, actions), each (S, B, ...);
         critic distance also relative to the critics at initialisation (`init_critic`)."""
-        return self._diagnose(ts.seeds.agent, init_critic, probe[0], probe[1], keys)
+        return self._diagnose(ts.seeds.agent, init_critic, probe[0], probe[1], np.asarray(keys))
 
     def probe_batch(self, ts: TrainState, size: int = 64):
         """The first `size` replay slots of each seed: a fixed set of visited states and actions."""
@@ -212,7 +213,7 @@ class Trainer:
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
         ag = ts.seeds.agent
-        return self._evaluate(self.agent.acting_policy(ag), ag.critic, keys)
+        return self._evaluate(self.agent.acting_policy(ag), ag.critic, np.asarray(keys))
 
 
 def _placed(ts: TrainState, sharding) -> TrainState:
@@ -319,11 +320,11 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
         for ep in range(start_epoch, num_epochs):
             length = min(epoch_len, trainer.num_iterations - ep * epoch_len)
             metrics, ts = _run_epoch(trainer, ts, length, ep, seed, num_seeds, t_start)
-            if probe is None and int(ts.seeds.replay.size[0]) >= 64:
+            if probe is None and int(hosts.to_host(ts.seeds.replay.size)[0]) >= 64:
                 probe = trainer.probe_batch(ts)
             if probe is not None:
                 d = trainer.diagnose(ts, init_critic, probe, _eval_keys(seed + 7, num_seeds, ep))
-                metrics.update({k: np.asarray(v) for k, v in jax.device_get(d).items()})
+                metrics.update({k: np.asarray(v) for k, v in hosts.to_host(d).items()})
             if metrics["nonfinite"]:
                 raise FloatingPointError(
                     f"non-finite {metrics['nonfinite']} in epoch {ep} (first at env step "
@@ -336,7 +337,7 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     finally:
         if manager is not None:
             manager.close()
-    return policy_factory(trainer), jax.device_get(params_of(trainer, ts)), metrics
+    return policy_factory(trainer), hosts.to_host(params_of(trainer, ts)), metrics
 
 
 def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int, num_seeds: int,
@@ -347,9 +348,9 @@ def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int
     t0 = time.time()
     g0 = int(ts.grad_steps)
     ts, m = trainer.epoch(ts, length)
-    m = jax.device_get(m)
+    m = hosts.to_host(m)
     dt = time.time() - t0
-    returns = np.asarray(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
+    returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
     metrics = {k: np.asarray(v) for k, v in m.items()}
     first_bad = int(np.min(metrics.pop("first_nonfinite_iter")))
     metrics.update({

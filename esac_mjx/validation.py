@@ -47,16 +47,19 @@ def check_memory(trainer, num_seeds: int, free_bytes: int | None = None) -> None
     import jax
 
     if free_bytes is None:
-        stats = jax.devices()[0].memory_stats() or {}
+        stats = jax.local_devices()[0].memory_stats() or {}
         if "bytes_limit" not in stats:
             return  # the CPU backend reports nothing
         free_bytes = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+    # Seeds are sharded over the devices (train.seed_sharding): each holds its share.
+    ndev = max(d for d in range(1, len(jax.devices()) + 1) if num_seeds % d == 0)
+    num_seeds = num_seeds // ndev
     per_seed = estimate_bytes(trainer)
     need = num_seeds * sum(per_seed.values())
     if need > free_bytes:
         cap = trainer.capacity
         fit = max(0, int(free_bytes / num_seeds - per_seed["agent"]) * cap // max(per_seed["replay"], 1))
         raise MemoryError(
-            f"this run needs about {need / 2**30:.2f} GiB on the device ({num_seeds} seeds x "
+            f"this run needs about {need / 2**30:.2f} GiB on each device ({num_seeds} seed(s) per device x "
             f"(replay {per_seed['replay'] / 2**30:.2f} GiB + agent {per_seed['agent'] / 2**30:.3f} GiB)) "
             f"but only {free_bytes / 2**30:.2f} GiB is free; use buffer_size <= {fit} or fewer seeds")
