@@ -2,3 +2,24 @@ import os
 
 # Deterministic CPU numerics and few threads: CI has 2 cores.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
+import pytest
+
+# One tiny CLI run shared by the run-output and render tests (each training costs a compile).
+TINY_RUN = ["--num-timesteps", "64", "--num-envs", "2", "--num-evals", "2", "--episode-length", "8",
+            "--num-eval-envs", "2", "--num-seeds", "2", "--hidden", "16,16", "--critic-hidden", "16,16",
+            "--num-heads", "2", "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4",
+            "--batch-size", "8", "--warmup-steps", "16", "--eval-candidates", "4", "--tide-window", "8"]
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    from esac_mjx import cli
+    d = tmp_path_factory.mktemp("tiny") / "run"
+    here = os.getcwd()
+    os.chdir(d.parent)  # MuJoCo writes MUJOCO_LOG.TXT (a compiler warning) into the cwd
+    try:
+        assert cli.main(["--logdir", str(d), "--quiet", *TINY_RUN]) == 0
+    finally:
+        os.chdir(here)
+    return d

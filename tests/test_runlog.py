@@ -12,17 +12,12 @@ import pytest
 
 from esac_mjx import cli, plots, runlog
 
-TINY = ["--num-timesteps", "64", "--num-envs", "2", "--num-evals", "2", "--episode-length", "8",
-        "--num-eval-envs", "2", "--num-seeds", "2", "--hidden", "16,16", "--critic-hidden", "16,16",
-        "--num-heads", "2", "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4",
-        "--batch-size", "8", "--warmup-steps", "16", "--eval-candidates", "4", "--tide-window", "8"]
+from conftest import TINY_RUN as TINY
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    d = tmp_path_factory.mktemp("runlog") / "run"
-    assert cli.main(["--logdir", str(d), "--quiet", *TINY]) == 0
-    return d
+def run(tiny_run):
+    return tiny_run
 
 
 def _png(path) -> bool:
