@@ -25,6 +25,10 @@ from esac_mjx.backbones import sample_heads
 from esac_mjx.config import ESACConfig
 
 
+# Parts the fused kernel does not touch: not re-timed in the fused variant.
+FUSED_SKIP = ("env_step", "buffer_insert_sample")
+
+
 def mlp_flops(fan_in: int, hidden: tuple[int, ...], out: int) -> int:
     dims = (fan_in, *hidden, out)
     return 2 * sum(a * b for a, b in zip(dims[:-1], dims[1:]))
@@ -110,11 +114,13 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="esac_flow")
     p.add_argument("--num-envs", type=int, default=5)
     p.add_argument("--precision", default="tf32", help="comma list of config.PRECISIONS")
+    p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
+                   help="also time the sampling parts with fused_sampling (tf32/bf16 only)")
     p.add_argument("--out", default="profile.jsonl")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     device = str(jax.devices()[0].device_kind)
-    ceil = matmul_ceilings()
+    ceil = matmul_ceilings(8192 if jax.default_backend() != "cpu" else 1024)
 
     def emit(row: dict[str, Any]) -> None:
         row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
@@ -123,9 +129,14 @@ def main(argv=None) -> int:
             fh.write(json.dumps(row) + "\n")
 
     emit({"part": "matmul_ceiling_tflops", **ceil})
-    for prec in a.precision.split(","):
-        cfg = presets.get(a.preset, precision=prec)
+    variants = [(p, False) for p in a.precision.split(",")]
+    if a.fused:
+        variants += [(p, True) for p in a.precision.split(",") if p != "float32"]
+    for prec, fused in variants:
+        cfg = presets.get(a.preset, precision=prec, fused_sampling=fused)
         for name, (fn, args, flops) in parts(cfg, env, a.num_envs).items():
+            if fused and name in FUSED_SKIP:
+                continue
             try:
                 dt = timeit(fn, *args)
                 row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
@@ -133,7 +144,8 @@ def main(argv=None) -> int:
                 row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
             except Exception as e:  # keep measuring the other parts; the row says what broke
                 row = {"error": f"{type(e).__name__}: {e}"[:300]}
-            emit({"preset": a.preset, "precision": prec, "num_envs": a.num_envs, "part": name, **row})
+            emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
+                  "num_envs": a.num_envs, "part": name, **row})
     return 0
 
 

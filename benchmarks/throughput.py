@@ -30,6 +30,8 @@ METHODS = {
     "esac_flow_tide_bf16": ("esac_flow", {"precision": "bf16"}),
     "esac_flow_tide_float32": ("esac_flow", {"precision": "float32"}),
     "sac_bf16": ("sac", {"precision": "bf16"}),
+    "esac_flow_tide_fused_bf16": ("esac_flow", {"precision": "bf16", "fused_sampling": True}),
+    "esac_flow_tide_fused_tf32": ("esac_flow", {"fused_sampling": True}),
 }
 DEFAULT_METHODS = "sac,sdac,esac_flow_tide,esac_flow_best_of_n"
 

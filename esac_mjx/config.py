@@ -70,6 +70,9 @@ class ESACConfig:
     precision: str = _f("tf32", f"MLP matmul operands, one of {PRECISIONS}: float32 = exact f32 "
                         "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; all accumulate "
                         "in f32 and keep f32 params/activations (identical on CPU for f32/tf32)")
+    fused_sampling: bool = _f(False, "run the no-gradient sampling chains (acting, policy-loss "
+                              "candidates, TD-target a', TIDE passes) through the fused Pallas MLP "
+                              "kernel; needs activation='mish' and precision tf32 or bf16")
     # --- diffusion schedule
     beta_scale: float = _f(0.8, "DDPM betas = beta_scale * linspace(beta_min, beta_max, T)")
     beta_min: float = _f(1e-4, "first DDPM beta before scaling")
@@ -125,6 +128,11 @@ class ESACConfig:
             v = getattr(self, name)
             if len(v) < 1 or any((not isinstance(h, int)) or h < 1 for h in v):
                 raise ValueError(f"{name}={v!r} must be a non-empty tuple of integers >= 1")
+        if self.fused_sampling and (self.activation != "mish" or self.precision == "float32"
+                                    or self.backbone == "gaussian"):
+            raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' and "
+                             f"precision 'tf32' or 'bf16' (got backbone={self.backbone!r}, "
+                             f"activation={self.activation!r}, precision={self.precision!r})")
         if self.redq_subset > self.num_critics:
             raise ValueError(f"redq_subset={self.redq_subset} exceeds the number of critics "
                              f"({self.num_critics} for num_heads={self.num_heads}); allowed 1..{self.num_critics}")

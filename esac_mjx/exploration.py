@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from esac_mjx.backbones import Trajectory
 from esac_mjx.losses import pair_min_q
+from esac_mjx.networks import policy_forward
 
 Params = Any
 NUM_STATS = 6  # n, sum x, sum y, sum xx, sum yy, sum xy
@@ -102,7 +103,8 @@ def cross_head_predictions(policy_net, policy_params: Params, traj: Trajectory,
     x_off = traj.x[cand_of]                                             # (K, K-1, P, E, N, d)
     t = jnp.broadcast_to(traj.time[0][None, :, None, None], x_off.shape[1:-1])  # (K-1, P, E, N)
     sb = jnp.broadcast_to(s[None, None, :, None], x_off.shape[1:-1] + s.shape[-1:])
-    off = jax.vmap(policy_net.apply, in_axes=(0, 0, None, None))(policy_params, x_off, t, sb)
+    fwd = lambda p, x, t, s: policy_forward(policy_net, p, x, t, s)
+    off = jax.vmap(fwd, in_axes=(0, 0, None, None))(policy_params, x_off, t, sb)
     ext = jnp.concatenate([traj.pred[:, None], off], axis=1)            # ext[h, j]: head h on cand (h+j)%K
     idx = (jnp.arange(K)[None, :] - jnp.arange(K)[:, None]) % K         # full[h, c] = ext[h, (c-h)%K]
     return ext[jnp.arange(K)[:, None], idx]

@@ -70,6 +70,7 @@ class PolicyNet(nn.Module):
     temb_dim: int = 16
     time_scale: float = 1.0
     precision: str = "tf32"
+    fused: bool = False  # policy_forward runs the MLP through kernels.fused_mlp (no gradient)
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
@@ -78,6 +79,29 @@ class PolicyNet(nn.Module):
         e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
         return MLP(self.hidden, self.action_dim, self.act, self.precision)(
             jnp.concatenate([s, x, e], axis=-1))
+
+
+def _dense_apply(p: Params, x: jax.Array) -> jax.Array:
+    return x @ p["kernel"] + p["bias"]
+
+
+def policy_forward(net: "PolicyNet", params: Params, x: jax.Array, time: jax.Array,
+                   s: jax.Array) -> jax.Array:
+    """net.apply(params, x, time, s), or with `net.fused` the same function through the fused
+    Pallas kernel (forward only: for chains under stop_gradient)."""
+    if not net.fused:
+        return net.apply(params, x, time, s)
+    from esac_mjx import kernels
+
+    p = params["params"]
+    # Same layers as PolicyNet.__call__; flax named the inner Dense(2 * temb) "Dense_1" because
+    # the outer Dense(temb) was constructed first.
+    e = sinusoidal(jnp.asarray(time, x.dtype) * net.time_scale, net.temb_dim)
+    e = _dense_apply(p["Dense_0"], activation("mish")(_dense_apply(p["Dense_1"], e)))
+    e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
+    ks, bs = kernels.mlp_layers(p["MLP_0"])
+    cd = jnp.bfloat16 if net.precision == "bf16" else jnp.float32
+    return kernels.fused_mlp(jnp.concatenate([s, x, e], axis=-1), ks, bs, compute_dtype=cd)
 
 
 class CriticNet(nn.Module):
@@ -111,7 +135,8 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module:
         return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max,
                              cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
-    return PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision)
+    return PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision,
+                     cfg.fused_sampling)
 
 
 def make_critic_net(cfg: ESACConfig) -> nn.Module:

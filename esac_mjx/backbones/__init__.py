@@ -6,6 +6,7 @@ from typing import Callable, NamedTuple
 import jax
 
 from esac_mjx.config import ESACConfig
+from esac_mjx.networks import policy_forward
 
 # f(x, time, s) -> prediction, already bound to one head's params.
 PredictFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -53,6 +54,6 @@ def sample_heads(gen: Generative, net, params, s: jax.Array, key: jax.Array,
     keys = jax.random.split(key, K)
 
     def one(p, k, s_k):
-        return gen.sample(lambda x, t, ss: net.apply(p, x, t, ss), s_k, k, shape)
+        return gen.sample(lambda x, t, ss: policy_forward(net, p, x, t, ss), s_k, k, shape)
 
     return jax.vmap(one, in_axes=(0, 0, 0 if stacked_inputs else None))(params, keys, s)

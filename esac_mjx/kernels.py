@@ -1,0 +1,83 @@
+"""A fused MLP forward kernel (Pallas) for the no-gradient sampling chains.
+
+Why: a T-step chain calls a [256, 256, 256] MLP T times on up to K x B x N_mc rows. Unfused, every
+layer writes its (rows, 256) activations to HBM, then reads them back for the activation and the
+next matmul, so the chain is bound by memory traffic, not by the tensor cores. The kernel keeps one
+block of rows in registers / shared memory through every layer and writes only the d outputs.
+
+`fused_mlp` is forward-only (no VJP): it is used where the chain is under stop_gradient (acting,
+the policy loss's candidates, the TD target's a', TIDE's cross-head passes). On CPU it runs in
+Pallas' interpreter, which tests use to check it against the plain JAX path."""
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+_MIN_DIM = 16  # Triton's dot needs every dimension >= 16 and a power of two
+
+
+def _pow2(n: int) -> int:
+    return max(_MIN_DIM, 1 << (int(n) - 1).bit_length())
+
+
+def mish(x: jax.Array) -> jax.Array:
+    """x tanh(softplus(x)) with one exp: tanh(log(1 + e^x)) = n / (n + 2), n = e^x (e^x + 2).
+    Above x = 20 the ratio is 1 to float32 precision, so clamp there instead of overflowing."""
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return x * (n / (n + 2.0))
+
+
+def _kernel(num_layers: int, compute_dtype, x_ref, *refs):
+    w_refs, b_refs, o_ref = refs[:num_layers], refs[num_layers:2 * num_layers], refs[-1]
+    h = x_ref[...]
+    for i in range(num_layers):
+        h = jnp.dot(h.astype(compute_dtype), w_refs[i][...].astype(compute_dtype),
+                    preferred_element_type=jnp.float32) + b_refs[i][...].astype(jnp.float32)
+        if i < num_layers - 1:
+            h = mish(h)
+    o_ref[...] = h.astype(o_ref.dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "interpret"))
+def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
+              block_rows: int = 64, compute_dtype=jnp.bfloat16, interpret: bool | None = None) -> jax.Array:
+    """Mish MLP forward: x (..., in) -> (..., out), layers given as kernels[i] (a, b), biases[i] (b,).
+    Dimensions are zero-padded to powers of two (zeros stay zero through Mish, so padding never
+    leaks into real outputs); rows are cut into blocks of `block_rows`, one kernel program each."""
+    if interpret is None:
+        interpret = jax.default_backend() == "cpu"
+    lead, fan_in = x.shape[:-1], x.shape[-1]
+    out_dim = kernels[-1].shape[1]
+    rows = x.reshape(-1, fan_in)
+    R = rows.shape[0]
+    br = min(block_rows, _pow2(R))
+    Rp = -(-R // br) * br
+    dims = [fan_in] + [k.shape[1] for k in kernels]
+    pdims = [_pow2(d) for d in dims]
+    rows = jnp.pad(rows, ((0, Rp - R), (0, pdims[0] - fan_in)))
+    ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1])))
+          for i, k in enumerate(kernels)]
+    bs = [jnp.pad(b, (0, pdims[i + 1] - b.shape[0]))[None] for i, b in enumerate(biases)]
+    L = len(kernels)
+    whole = lambda shape: pl.BlockSpec(shape, lambda r: (0, 0))
+    out = pl.pallas_call(
+        functools.partial(_kernel, L, compute_dtype),
+        out_shape=jax.ShapeDtypeStruct((Rp, pdims[-1]), jnp.float32),
+        grid=(Rp // br,),
+        in_specs=[pl.BlockSpec((br, pdims[0]), lambda r: (r, 0))]
+                 + [whole(k.shape) for k in ks] + [whole(b.shape) for b in bs],
+        out_specs=pl.BlockSpec((br, pdims[-1]), lambda r: (r, 0)),
+        interpret=interpret,
+    )(rows, *ks, *bs)
+    return out[:R, :out_dim].reshape(*lead, out_dim)
+
+
+def mlp_layers(mlp_params) -> tuple[list[jax.Array], list[jax.Array]]:
+    """(kernels, biases) of a flax `networks.MLP` parameter dict, in layer order."""
+    names = sorted(mlp_params, key=lambda n: int(n.split("_")[-1]))
+    return [mlp_params[n]["kernel"] for n in names], [mlp_params[n]["bias"] for n in names]

@@ -1,0 +1,67 @@
+"""The fused Pallas MLP (interpreted on CPU) computes the plain JAX path's function."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from esac_mjx import kernels, presets
+from esac_mjx.agent import Agent, Batch
+from esac_mjx.networks import MLP, PolicyNet, policy_forward
+
+
+def test_mish_matches_definition():
+    x = jnp.linspace(-30.0, 60.0, 2001)
+    ref = np.asarray(x, np.float64) * np.tanh(np.logaddexp(0.0, np.asarray(x, np.float64)))
+    np.testing.assert_allclose(np.asarray(kernels.mish(x)), ref, rtol=2e-6, atol=2e-6)
+
+
+@pytest.mark.parametrize("rows,fan_in,hidden,out", [(37, 11, (32, 24), 3), (130, 20, (64,), 6)])
+def test_fused_mlp_matches_flax(rows, fan_in, hidden, out):
+    x = jax.random.normal(jax.random.PRNGKey(0), (rows, fan_in))
+    net = MLP(hidden, out, "mish", "float32")
+    params = net.init(jax.random.PRNGKey(1), x)
+    ks, bs = kernels.mlp_layers(params["params"])
+    ref = np.asarray(net.apply(params, x))
+    f32 = np.asarray(kernels.fused_mlp(x, ks, bs, block_rows=32, compute_dtype=jnp.float32))
+    np.testing.assert_allclose(f32, ref, rtol=1e-5, atol=1e-5)
+    bf = np.asarray(kernels.fused_mlp(x, ks, bs, block_rows=32))
+    assert np.abs(bf - ref).max() < 3e-2 * np.abs(ref).max()
+
+
+def test_policy_forward_fused_equals_apply_under_vmap():
+    """Stacked heads through vmap (the way sample_heads calls it), random inputs."""
+    cfg = presets.get("quick", hidden=(32, 32))
+    plain = PolicyNet(cfg.hidden, 2, "mish", cfg.time_embed_dim, 20.0, "tf32", False)
+    fused = plain.clone(fused=True)
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    x, t, s = jax.random.normal(k[0], (3, 5, 2)), jax.random.uniform(k[1], (3, 5)), jax.random.normal(k[2], (3, 5, 4))
+    params = jax.vmap(lambda kk: plain.init(kk, x[0], t[0], s[0]))(jax.random.split(k[3], 3))
+    a = jax.vmap(lambda p, *i: policy_forward(plain, p, *i))(params, x, t, s)
+    b = jax.vmap(lambda p, *i: policy_forward(fused, p, *i))(params, x, t, s)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-5)
+
+
+def test_fused_sampling_agent_acts_like_plain():
+    """TIDE acting (chains + cross-head passes) with and without the kernel: same action."""
+    base = presets.get("quick", hidden=(16, 16), num_heads=3, denoise_steps=4, num_particles=4)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (2, 4))
+    out = []
+    for fused in (False, True):
+        ag = Agent(base.replace(fused_sampling=fused), 4, 2, 100)
+        st, ex = ag.init(jax.random.PRNGKey(1)), ag.init_explore(jax.random.PRNGKey(2), 2)
+        a, ex, info = jax.jit(ag.act)(st, ex, obs, jax.random.PRNGKey(4))
+        out.append((np.asarray(a), np.asarray(info["delta_traj"])))
+        if fused:  # the policy loss samples its candidates through the kernel inside value_and_grad
+            batch = Batch(obs, jnp.zeros((2, 2)), jnp.ones(2), obs, jnp.zeros(2))
+            st2, m = jax.jit(ag.policy_step)(st, batch, jax.random.PRNGKey(5))
+            plain_st, pm = jax.jit(Agent(base, 4, 2, 100).policy_step)(st, batch, jax.random.PRNGKey(5))
+            np.testing.assert_allclose(float(m["policy_loss"]), float(pm["policy_loss"]), rtol=1e-4)
+    np.testing.assert_allclose(out[1][0], out[0][0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-4, atol=1e-5)
+
+
+def test_fused_sampling_needs_mish_and_fast_precision():
+    with pytest.raises(ValueError, match="fused_sampling=True needs"):
+        presets.get("quick", fused_sampling=True, precision="float32")
+    with pytest.raises(ValueError, match="activation='relu'"):
+        presets.get("quick", fused_sampling=True, activation="relu")
