@@ -33,22 +33,19 @@ _POINT_MASS_XML = """
 """
 
 
-class _KnownEnvs(list):
-    """The known names, plus the pattern `playground:<Name>`. `name in known_envs()` (how argument
-    checks test a name) also accepts `playground:<Name>` after checking it against the installed
-    Playground, raising its clear error when it cannot be built: ImportError with the install
-    command when the extra is missing, ValueError naming the suite's envs when the name is unknown."""
-
-    def __contains__(self, name: object) -> bool:
-        if isinstance(name, str) and name.startswith(PLAYGROUND_PREFIX):
-            from esac_mjx import playground
-            playground.check_name(name)
-            return True
-        return list.__contains__(self, name)
-
-
 def known_envs() -> list[str]:
-    return _KnownEnvs(EMBEDDED_ENVS + BRAX_ENVS + (PLAYGROUND_PREFIX + "<Name>",))
+    return list(EMBEDDED_ENVS + BRAX_ENVS + (PLAYGROUND_PREFIX + "<Name>",))
+
+
+def check_name(name: str) -> None:
+    """Raise before anything is built: ValueError naming the allowed envs for an unknown name;
+    for `playground:<Name>`, Playground's own check (ImportError with the install command when the
+    extra is missing, ValueError listing the suite, RuntimeError for an offline download)."""
+    if name.startswith(PLAYGROUND_PREFIX):
+        from esac_mjx import playground
+        playground.check_name(name)
+    elif name not in EMBEDDED_ENVS + BRAX_ENVS:
+        raise ValueError(f"unknown environment {name!r}; known environments: {known_envs()}")
 
 
 def _point_mass_cls():

@@ -14,8 +14,8 @@ def _int_at_least(name: str, value: Any, low: int) -> None:
 
 def check_train_args(*, environment: Any, num_timesteps: int, num_envs: int, episode_length: int,
                      num_seeds: int, num_evals: int, num_eval_envs: int, config: ESACConfig) -> None:
-    if isinstance(environment, str) and environment not in envs.known_envs():
-        raise ValueError(f"unknown environment {environment!r}; known environments: {envs.known_envs()}")
+    if isinstance(environment, str):
+        envs.check_name(environment)
     for name, value in (("num_timesteps", num_timesteps), ("num_envs", num_envs),
                         ("episode_length", episode_length), ("num_seeds", num_seeds),
                         ("num_evals", num_evals), ("num_eval_envs", num_eval_envs)):

@@ -181,10 +181,8 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
 
     num_seeds = int(grid.get("num_seeds", 1))
     override_sets = [dict(o) for o in (grid.get("overrides") or [{}])]
-    known = envs.known_envs()
     for env in grid["envs"]:
-        if env not in known:
-            raise ValueError(f"unknown environment {env!r}; known environments: {known}")
+        envs.check_name(env)
     groups = []
     for env in grid["envs"]:                 # env-major: an interrupted sweep has whole columns
         for preset in grid["presets"]:
