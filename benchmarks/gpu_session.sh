@@ -1,19 +1,29 @@
 #!/usr/bin/env bash
-# Device call 1: throughput tables (paper protocol, then 1024 envs) and the per-part profile.
-# Usage (after the install line): bash benchmarks/gpu_session.sh $OUT 570
+# One device call. Usage (after the install line): bash benchmarks/gpu_session.sh MODE $OUT SECONDS
+#   core: paper-protocol throughput table, then a 3-seed esac_flow Ant learning run until the time is up
+#   perf: per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
 set -u
-out=$1; budget=${2:-570}; t0=$(date +%s)
+mode=$1; out=$2; budget=${3:-560}; t0=$(date +%s)
 left() { echo $((budget - ($(date +%s) - t0) - 10)); }
 quiet() { grep -v -i "warp\|warning\|warn(" ; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" | tee -a "$out/device.txt"
-M=sac,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_float32
-timeout $(( $(left) * 45 / 100 )) python3 -m benchmarks.throughput --env ant --settings paper \
-  --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
-timeout $(( $(left) * 50 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
-  --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
-timeout $(left) python3 -m benchmarks.throughput --env ant --settings parallel \
-  --methods sac,esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sac_bf16 --out "$out/throughput.jsonl" 2>&1 | quiet \
-  | tee "$out/throughput_parallel.log"
+if [ "$mode" = core ]; then
+  M=sac,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16
+  timeout $(( $(left) * 50 / 100 )) python3 -m benchmarks.throughput --env ant --settings paper \
+    --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
+  echo "learning run with $(left)s left"
+  # Short epochs (5k env steps) so a run cut by the time limit still leaves its curve.
+  timeout $(left) python3 -m esac_mjx.cli --env ant --preset esac_flow --num-timesteps 1000000 \
+    --num-seeds 3 --num-envs 5 --num-evals 200 --num-eval-envs 5 --no-checkpoint \
+    --logdir "$out/ant_esac_flow" 2>&1 | quiet | tail -40
+  rm -rf "$out/ant_esac_flow/tb"
+else
+  timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
+    --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
+  timeout $(left) python3 -m benchmarks.throughput --env ant --settings parallel \
+    --methods sac,esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
+    --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_parallel.log"
+fi
 echo "total $(( $(date +%s) - t0 ))s"
