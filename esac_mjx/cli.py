@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logdir", default=None, help="run directory (default runs/<env>-<preset>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
     p.add_argument("--no-checkpoint", action="store_true", help="do not write checkpoints")
+    p.add_argument("--no-render", action="store_true", help="do not render a rollout of the final "
+                   "policy into the run directory at the end (esac-render RUN_DIR does it later)")
     p.add_argument("--quiet", action="store_true", help="no per-epoch progress lines (the summary path "
                    "is still printed)")
     h = p.add_argument_group("multi-host (one process per host; see esac_mjx.hosts)")
@@ -161,7 +163,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     word = {0: "done", 1: "stopped by an error", 130: "interrupted"}[rc]
     print(f"[esac-train] {word} in {time.time() - log.t0:.1f} s; "
           f"summary: {os.path.abspath(summary)}", flush=True)
+    if rc == 0 and not args.no_render and not args.no_checkpoint:
+        _render_rollout(run_dir)
     return rc
+
+
+def _render_rollout(run_dir: str) -> None:
+    """One episode of the final policy into RUN_DIR/rollout.* (video, GIF or Brax HTML). In a fresh
+    process: MuJoCo chose its GL backend when training imported it, and esac-render must choose."""
+    import subprocess
+    run_dir = os.path.abspath(run_dir)
+    p = subprocess.run([sys.executable, "-m", "esac_mjx.render", run_dir], capture_output=True,
+                       text=True, cwd=run_dir)
+    lines = [l for l in (p.stdout + p.stderr).splitlines() if l.startswith("[esac-render]")
+             or l.startswith("esac-render:")]
+    print(lines[-1] if lines else f"[esac-train] rendering the rollout failed (exit {p.returncode}); "
+          f"try esac-render {run_dir}", flush=True)
 
 
 # ---------------------------------------------------------------- esac-eval

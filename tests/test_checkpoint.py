@@ -137,7 +137,7 @@ def test_cli_kill_and_resume(tmp_path):
             "--num-envs", "2", "--num-evals", "4", "--episode-length", "10", "--num-eval-envs", "2",
             "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2", "--denoise-steps", "4",
             "--num-particles", "4", "--num-mc", "4", "--batch-size", "16", "--warmup-steps", "8",
-            "--eval-candidates", "4", "--tide-window", "16"]
+            "--eval-candidates", "4", "--tide-window", "16", "--no-render"]
     ref = subprocess.run(args[:4] + [str(tmp_path / "ref")] + args[5:], capture_output=True, text=True,
                          timeout=600)
     assert ref.returncode == 0, ref.stderr[-2000:]

@@ -63,14 +63,8 @@ def test_cli_rejects_bad_value(capsys, tmp_path):
     assert "not a run directory" in capsys.readouterr().err
 
 
-def test_cli_tiny_run_writes_outputs(tmp_path):
-    d = tmp_path / "run"
-    rc = cli.main(["--logdir", str(d), "--num-timesteps", "64", "--num-envs", "2", "--num-evals", "2",
-                   "--episode-length", "8", "--num-eval-envs", "2", "--num-seeds", "2",
-                   "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2",
-                   "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4", "--batch-size", "8",
-                   "--warmup-steps", "16", "--eval-candidates", "4", "--tide-window", "8"])
-    assert rc == 0
+def test_cli_tiny_run_writes_outputs(tiny_run):
+    d = tiny_run
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["config"]["hidden"] == [16, 16] and cfg["cli"]["num_seeds"] == 2
     rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines()]
@@ -78,3 +72,5 @@ def test_cli_tiny_run_writes_outputs(tmp_path):
     assert rows[-1]["env_steps"] == 64 and "eval_return_mean" in rows[-1] and "tide_rho" in rows[-1]
     assert 0 < rows[-1]["diag_head_cosine"] <= 1 and rows[-1]["diag_critic_distance_ratio"] > 0
     assert os.path.isdir(d / "checkpoints")
+    # the final policy's rollout, rendered at the end (video, GIF, or the HTML fallback without GL)
+    assert any(f.startswith("rollout.") for f in os.listdir(d)), os.listdir(d)

@@ -40,7 +40,7 @@ TINY = ["--env", "point_mass", "--preset", "quick", "--num-timesteps", "96", "--
         "--warmup-steps", "16", "--batch-size", "8", "--buffer-size", "96", "--num-heads", "2",
         "--hidden", "16,16", "--critic-hidden", "16,16", "--denoise-steps", "4",
         "--num-particles", "4", "--num-mc", "4", "--eval-candidates", "4", "--tide-window", "16",
-        "--quiet"]
+        "--quiet", "--no-render"]
 
 
 def _returns(run_dir):
