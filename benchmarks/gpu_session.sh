@@ -2,6 +2,7 @@
 # One device call. Usage (after the install line): bash benchmarks/gpu_session.sh MODE $OUT SECONDS
 #   core: paper-protocol throughput table, then a 3-seed esac_flow Ant learning run until the time is up
 #   perf: per-part profile (tf32, bf16, fused), then the 1024-env throughput table
+#   table: the paper-protocol throughput table alone (for a short call)
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
 set -u
 mode=$1; out=$2; budget=${3:-560}; t0=$(date +%s)
@@ -9,7 +10,11 @@ left() { echo $((budget - ($(date +%s) - t0) - 10)); }
 quiet() { grep -v -i "warp\|warning\|warn(" ; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" | tee -a "$out/device.txt"
-if [ "$mode" = core ]; then
+if [ "$mode" = table ]; then
+  timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper \
+    --methods sac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sdac \
+    --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
+elif [ "$mode" = core ]; then
   M=sac,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16
   timeout $(( $(left) * 50 / 100 )) python3 -m benchmarks.throughput --env ant --settings paper \
     --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
