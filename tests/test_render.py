@@ -37,6 +37,8 @@ def _render(args: list[str], cwd, **env_changes: str | None) -> subprocess.Compl
 
 
 def test_bad_run_dirs_fail_clearly(run, tmp_path, capsys):
+    # esac-train rendered its own rollout into the run; a refused call must add or touch nothing
+    before = {p: p.stat().st_mtime_ns for p in run.glob("rollout.*")}
     assert render.main([str(tmp_path / "missing")]) == 2
     assert "no readable config.json" in capsys.readouterr().err
     bare = tmp_path / "bare"
@@ -48,7 +50,8 @@ def test_bad_run_dirs_fail_clearly(run, tmp_path, capsys):
     assert "out of range: the run has 2 seed(s)" in capsys.readouterr().err
     assert render.main([str(run), "--step", "7"]) == 2
     assert "no checkpoint step 7; kept: [1, 2]" in capsys.readouterr().err
-    assert not list(tmp_path.rglob("rollout.*")) and not list(run.glob("rollout.*"))
+    assert not list(tmp_path.rglob("rollout.*"))
+    assert {p: p.stat().st_mtime_ns for p in run.glob("rollout.*")} == before
 
 
 def test_no_gl_writes_brax_html(run, tmp_path):
