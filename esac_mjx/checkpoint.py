@@ -121,6 +121,26 @@ def nonfinite_report(metrics: dict[str, Any]) -> list[str]:
     return bad
 
 
+def check_run_dir(run_dir: str, seed_index: int = 0,
+                  step: int | None = None) -> tuple[dict[str, Any], list[int]]:
+    """(the run's CLI args from config.json, its checkpoint steps) of an esac-train run directory;
+    ValueError naming what is wrong (no config, no checkpoint, unknown step, seed out of range)."""
+    try:
+        with open(os.path.join(run_dir, "config.json")) as fh:
+            cli = json.load(fh)["cli"]
+    except (OSError, KeyError, json.JSONDecodeError) as e:
+        raise ValueError(f"{run_dir!r} has no readable config.json ({e})") from None
+    ckpt = os.path.join(run_dir, "checkpoints")
+    steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
+    if not steps:
+        raise ValueError(f"no checkpoint under {ckpt!r} (was it run with --no-checkpoint?)")
+    if step is not None and step not in steps:
+        raise ValueError(f"no checkpoint step {step}; kept: {steps}")
+    if not 0 <= seed_index < cli["num_seeds"]:
+        raise ValueError(f"--seed-index {seed_index} out of range: the run has {cli['num_seeds']} seed(s)")
+    return cli, steps
+
+
 def load_policy(path: str, step: int | None = None, seed_index: int = 0):
     """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
     from the checkpoint's config and its policy/critic params alone: no training state needed."""

@@ -220,24 +220,12 @@ def build_eval_parser() -> argparse.ArgumentParser:
 
 def eval_main(argv: Sequence[str] | None = None) -> int:
     args = build_eval_parser().parse_args(argv)
+    from esac_mjx.checkpoint import check_run_dir, load_policy
+
     try:
-        with open(os.path.join(args.run_dir, "config.json")) as fh:
-            cli = json.load(fh)["cli"]
-    except (OSError, KeyError, json.JSONDecodeError) as e:
-        print(f"esac-eval: error: {args.run_dir!r} has no readable config.json ({e})", file=sys.stderr)
-        return 2
-    ckpt = os.path.join(args.run_dir, "checkpoints")
-    steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
-    if not steps:
-        print(f"esac-eval: error: no checkpoint under {ckpt!r} (was it run with --no-checkpoint?)",
-              file=sys.stderr)
-        return 2
-    if args.step is not None and args.step not in steps:
-        print(f"esac-eval: error: no checkpoint step {args.step}; kept: {steps}", file=sys.stderr)
-        return 2
-    if not 0 <= args.seed_index < cli["num_seeds"]:
-        print(f"esac-eval: error: --seed-index {args.seed_index} out of range: the run has "
-              f"{cli['num_seeds']} seed(s)", file=sys.stderr)
+        cli, steps = check_run_dir(args.run_dir, args.seed_index, args.step)
+    except ValueError as e:
+        print(f"esac-eval: error: {e}", file=sys.stderr)
         return 2
     if args.episodes < 1:
         print(f"esac-eval: error: --episodes {args.episodes} must be >= 1", file=sys.stderr)
@@ -245,10 +233,10 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     import jax
     import numpy as np
 
-    from esac_mjx.checkpoint import load_policy
     from esac_mjx.envs import make_env
 
-    policy = load_policy(ckpt, step=args.step, seed_index=args.seed_index)
+    policy = load_policy(os.path.join(args.run_dir, "checkpoints"), step=args.step,
+                         seed_index=args.seed_index)
     env = make_env(cli["env"])
     length = args.episode_length or cli["episode_length"]
     t0 = time.time()

@@ -51,30 +51,13 @@ def choose_gl() -> tuple[str | None, str]:
     return None, "; ".join(errors)
 
 
-def check_run_dir(run_dir: str, seed_index: int = 0) -> tuple[dict[str, Any], list[int]]:
-    """(the run's CLI args, its checkpoint steps); ValueError naming what is wrong otherwise."""
-    import json
-    try:
-        with open(os.path.join(run_dir, "config.json")) as fh:
-            cli = json.load(fh)["cli"]
-    except (OSError, KeyError, json.JSONDecodeError) as e:
-        raise ValueError(f"{run_dir!r} has no readable config.json ({e})") from None
-    ckpt = os.path.join(run_dir, "checkpoints")
-    steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
-    if not steps:
-        raise ValueError(f"no checkpoint under {ckpt!r} (was it run with --no-checkpoint?)")
-    if not 0 <= seed_index < cli["num_seeds"]:
-        raise ValueError(f"--seed-index {seed_index} out of range: the run has {cli['num_seeds']} seed(s)")
-    return cli, steps
-
-
 def rollout(run_dir: str, seed_index: int = 0, episode_length: int | None = None, key: int = 0,
             env: Any = None, step: int | None = None) -> list[Any]:
     """Pipeline states (on host) after each step of one episode of the saved deterministic policy on
     one env, loaded as esac-eval loads it. Stops at the first `done` or after episode_length steps."""
     import jax
 
-    from esac_mjx.checkpoint import load_policy
+    from esac_mjx.checkpoint import check_run_dir, load_policy
     from esac_mjx.envs import make_env
 
     cli, _ = check_run_dir(run_dir, seed_index)
@@ -212,9 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        cli, steps = check_run_dir(args.run_dir, args.seed_index)
-        if args.step is not None and args.step not in steps:
-            raise ValueError(f"no checkpoint step {args.step}; kept: {steps}")
+        from esac_mjx.checkpoint import check_run_dir  # imports no mujoco: GL is still unchosen
+        cli, steps = check_run_dir(args.run_dir, args.seed_index, args.step)
         width, height = args.width - args.width % 2, args.height - args.height % 2
         if width < 2 or height < 2 or (args.episode_length is not None and args.episode_length < 1):
             raise ValueError("--width/--height must be >= 2 and --episode-length >= 1")
