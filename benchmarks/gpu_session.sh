@@ -3,6 +3,7 @@
 #   core: paper-protocol throughput table, then a 3-seed esac_flow Ant learning run until the time is up
 #   perf: per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
+#   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
 set -u
 mode=$1; out=$2; budget=${3:-560}; t0=$(date +%s)
@@ -14,6 +15,9 @@ if [ "$mode" = table ]; then
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper \
     --methods sac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
+elif [ "$mode" = flags ]; then
+  timeout $(left) python3 -m benchmarks.xla_flags --env ant --setting paper --methods esac_flow_tide \
+    --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"
 elif [ "$mode" = core ]; then
   M=sac,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16
   timeout $(( $(left) * 50 / 100 )) python3 -m benchmarks.throughput --env ant --settings paper \

@@ -1,0 +1,50 @@
+"""benchmarks/: the XLA flag sets are flags this jaxlib knows, and ratios pair each row with its
+own baseline."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # repo root
+
+from benchmarks import xla_flags  # noqa: E402
+
+
+def test_every_flag_set_parses():
+    # XLA aborts at backend start on an unknown flag (on CPU too: GPU flags are parsed everywhere),
+    # so one process with every set's flags checks all names against this jaxlib.
+    flags = " ".join(f for f in xla_flags.FLAG_SETS.values() if f and "command_buffer=" not in f)
+    for cb in [f for f in xla_flags.FLAG_SETS.values() if "command_buffer=" in f]:
+        env = dict(os.environ, XLA_FLAGS=f"{flags} {cb}")
+        p = subprocess.run([sys.executable, "-c", "import jax.numpy as j; print(float(j.ones(2).sum()))"],
+                           env=env, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0 and p.stdout.strip() == "2.0", p.stderr[-500:]
+
+
+def test_bogus_flag_is_caught_by_the_same_check():
+    env = dict(os.environ, XLA_FLAGS="--xla_gpu_no_such_flag_esac=1")
+    p = subprocess.run([sys.executable, "-c", "import jax.numpy as j; j.ones(2).sum()"],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode != 0 and "xla_gpu_no_such_flag_esac" in p.stderr
+
+
+def test_ratios_pair_rows_with_their_own_baseline():
+    base = {("paper", "sac"): 100.0, ("paper", "raw_mjx"): 1000.0}
+    rows = [{"setting": "paper", "method": "sac", "env_steps_per_s": 150.0},
+            {"setting": "paper", "method": "raw_mjx", "env_steps_per_s": 500.0},
+            {"setting": "parallel", "method": "sac", "env_steps_per_s": 7.0},
+            {"setting": "paper", "method": "sac", "error": "boom"}]
+    out = xla_flags.add_ratios(rows, base)
+    assert out[0]["vs_default"] == pytest.approx(1.5)
+    assert out[1]["vs_default"] == pytest.approx(0.5)
+    assert "vs_default" not in out[2] and "vs_default" not in out[3]
+
+
+def test_flag_set_names_are_checked():
+    with pytest.raises(SystemExit, match="no_such_set"):
+        xla_flags.check_sets(["default", "no_such_set"])
+    with pytest.raises(SystemExit, match="default"):
+        xla_flags.check_sets(["graph_loops"])
