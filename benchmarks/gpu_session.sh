@@ -3,6 +3,8 @@
 #   core: paper-protocol throughput table, then a 3-seed esac_flow Ant learning run until the time is up
 #   perf: per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
+#   collapse: experiments.collapse, shared and independent critics as two concurrent processes
+#             (STEPS env steps each, default 50000; 3 seeds), then the figures
 #   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
 set -u
@@ -15,6 +17,14 @@ if [ "$mode" = table ]; then
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper \
     --methods sac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
+elif [ "$mode" = collapse ]; then
+  for m in shared independent; do
+    timeout $(( $(left) - 30 )) python3 -m experiments.collapse --env ant --num-timesteps ${STEPS:-50000} \
+      --num-seeds 3 --num-evals 10 --modes $m --out-dir "$out/collapse" > "$out/collapse_$m.log" 2>&1 &
+  done
+  wait
+  python3 -m experiments.collapse --plot-only --out-dir "$out/collapse" 2>&1 | quiet | tail -5
+  tail -n 15 "$out"/collapse_*.log | quiet
 elif [ "$mode" = flags ]; then
   timeout $(left) python3 -m benchmarks.xla_flags --env ant --setting paper --methods esac_flow_tide \
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"

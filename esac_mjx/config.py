@@ -29,7 +29,9 @@ class ESACConfig:
     num_heads: int = _f(5, "K: number of (policy, critic) heads; 1 is SDAC (keeps twin critics)")
     backbone: str = _f("flow", f"generative policy class, one of {BACKBONES}")
     exploration: str = _f("tide", f"acting rule, one of {EXPLORATIONS} ('sample': one policy draw)")
-    critic_mode: str = _f("independent", f"importance-weight critics, one of {CRITIC_MODES}")
+    critic_mode: str = _f("independent", f"importance-weight critics, one of {CRITIC_MODES}: head k's "
+                          "pessimistic pair (k, k+1 mod K), or (0, 1) for every head; at K <= 2 the "
+                          "two coincide")
     policy_candidates: str = _f("policy", f"Q-weighted loss candidates, one of {POLICY_CANDIDATES}")
     bootstrap: str = _f("scalar", f"per-head loss mask (paper Thm. 1), one of {BOOTSTRAPS}")
     bootstrap_p: float = _f(0.8, "Bernoulli keep probability of the bootstrap mask")

@@ -3,7 +3,10 @@
 
 python -m experiments.collapse --env ant --num-timesteps 300000 --num-seeds 3 --out-dir collapse/
 Writes diag.jsonl (per epoch, per seed), curves.png (cosine, function and parameter distance)
-and pca.png (K x N candidate actions at the end, per-head centroids) for each mode."""
+and pca.png (K x N candidate actions at the end, per-head centroids) for each mode.
+`--modes shared` and `--modes independent` may run as two processes at once into one out-dir
+(on one GPU at 5 envs each is latency-bound, so the two overlap); `--plot-only` then draws the
+figures from what both wrote (diag.jsonl, cands_<mode>.npy)."""
 from __future__ import annotations
 
 import argparse
@@ -21,6 +24,7 @@ from esac_mjx import envs, presets
 from esac_mjx.backbones import sample_heads
 from experiments.sweep import parse_override
 
+MODES = ("shared", "independent")
 CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
 
 
@@ -87,12 +91,18 @@ def main(argv=None) -> int:
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--override", action="append", default=[], help="field=value, repeatable (parsed as by experiments.sweep)")
     p.add_argument("--out-dir", default="collapse")
+    p.add_argument("--modes", default=",".join(MODES), help="comma list of critic modes to run")
+    p.add_argument("--plot-only", action="store_true", help="only draw the figures from --out-dir")
     a = p.parse_args(argv)
+    modes = a.modes.split(",")
+    if any(m not in MODES for m in modes):
+        raise SystemExit(f"--modes {a.modes!r}: each must be one of {MODES}")
     os.makedirs(a.out_dir, exist_ok=True)
+    if a.plot_only:
+        return plot_dir(a.out_dir)
     over = parse_override(" ".join(a.override))
-    rows, cands = [], {}
     device = str(jax.devices()[0].device_kind)
-    for mode in ("shared", "independent"):
+    for mode in modes:
         cfg = presets.get(a.preset, critic_mode=mode, **over)
 
         def progress(step, m, mode=mode):
@@ -100,7 +110,6 @@ def main(argv=None) -> int:
                 r = {"mode": mode, "seed": i, "env_steps": step, "device": device,
                      "date": time.strftime("%Y-%m-%d"), "eval_return": float(m["eval_return_mean"][i])}
                 r.update({k: float(np.asarray(v)[i]) for k, v in m.items() if k.startswith("diag_")})
-                rows.append(r)
                 with open(os.path.join(a.out_dir, "diag.jsonl"), "a") as fh:
                     fh.write(json.dumps(r) + "\n")
             print(mode, step, {k: round(float(np.mean(v)), 3) for k, v in m.items()
@@ -115,9 +124,24 @@ def main(argv=None) -> int:
         agent = Agent(cfg, obs_dim, act_dim, 1)
         obs = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(123)).obs)
         p0 = jax.tree_util.tree_map(lambda x: x[0], params)
-        cands[mode] = final_candidates(agent, p0, obs, jax.random.PRNGKey(7), cfg.num_particles)
-    curves_plot(rows, os.path.join(a.out_dir, "curves.png"))
-    pca_plot(cands, os.path.join(a.out_dir, "pca.png"))
+        np.save(os.path.join(a.out_dir, f"cands_{mode}.npy"),
+                final_candidates(agent, p0, obs, jax.random.PRNGKey(7), cfg.num_particles))
+        plot_dir(a.out_dir)  # after each mode, so a run cut short still leaves its figures
+    return 0
+
+
+def plot_dir(out_dir: str) -> int:
+    """curves.png and pca.png from whatever modes out_dir holds."""
+    path = os.path.join(out_dir, "diag.jsonl")
+    if not os.path.exists(path):
+        raise SystemExit(f"{path} does not exist: run the experiment into {out_dir} first")
+    with open(path) as fh:
+        rows = [json.loads(x) for x in fh if x.strip()]
+    curves_plot(rows, os.path.join(out_dir, "curves.png"))
+    cands = {m: np.load(os.path.join(out_dir, f"cands_{m}.npy")) for m in MODES
+             if os.path.exists(os.path.join(out_dir, f"cands_{m}.npy"))}
+    if cands:
+        pca_plot(cands, os.path.join(out_dir, "pca.png"))
     return 0
 
 

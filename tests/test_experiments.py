@@ -158,3 +158,35 @@ def test_resume_needs_every_seed_and_survives_a_torn_line(tmp_path):
     assert done == {sweep.group_key({**base, "overrides": {"hidden": (16, 16)}}): {0}}
     sweep._Writer(str(path)).write([{**base, "seed": 1, "final": True}])
     assert [r["seed"] for r in sweep.read_rows(str(path))] == [0, 1]
+
+
+def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
+    # The GPU recipe runs the two critic modes as two processes into one directory, then plots.
+    from experiments import collapse
+    # K = 3: at K = 2 the circular pairs (0,1), (1,0) are the shared pair, so the modes coincide.
+    over = ["hidden=16,16", "critic_hidden=16,16", "num_heads=3", "denoise_steps=2", "num_particles=4",
+            "num_mc=4", "eval_candidates=4", "batch_size=8", "buffer_size=128", "warmup_steps=8"]
+    base = ["--env", "point_mass", "--preset", "quick", "--num-timesteps", "128", "--num-seeds", "2",
+            "--num-envs", "4", "--num-evals", "2", "--episode-length", "8", "--out-dir", str(tmp_path)]
+    for o in over:
+        base += ["--override", o]
+    with pytest.raises(SystemExit, match="diag.jsonl"):
+        collapse.main(base + ["--plot-only"])          # nothing run yet: a clear refusal
+    with pytest.raises(SystemExit, match="both"):
+        collapse.main(base + ["--modes", "shared,both"])
+    collapse.main(base + ["--modes", "shared"])
+    assert (tmp_path / "curves.png").exists() and (tmp_path / "pca.png").exists()
+    collapse.main(base + ["--modes", "independent"])
+    rows = lines(tmp_path / "diag.jsonl")
+    assert {(r["mode"], r["seed"]) for r in rows} == {(m, s) for m in collapse.MODES for s in (0, 1)}
+    assert all(math.isfinite(r["diag_head_cosine"]) for r in rows if r["env_steps"] >= 64)  # probe: 64 states
+    from esac_mjx import envs
+    act_dim = envs.env_dims(envs.make_env("point_mass"))[1]
+    for m in collapse.MODES:
+        c = __import__("numpy").load(tmp_path / f"cands_{m}.npy")
+        assert c.shape == (3, 4, act_dim)  # K heads x N candidates x action dims
+    final = {m: [r["diag_function_distance"] for r in rows if r["mode"] == m and r["env_steps"] == 128]
+             for m in collapse.MODES}
+    assert final["shared"] != final["independent"]  # the mode reached the trainer
+    os.remove(tmp_path / "pca.png")
+    assert collapse.main(base + ["--plot-only"]) == 0 and (tmp_path / "pca.png").exists()
