@@ -18,8 +18,8 @@ if [ "$mode" = table ]; then
     --methods sac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = collapse ]; then
-  for m in shared independent; do
-    timeout $(( $(left) - 30 )) python3 -m experiments.collapse --env ant --num-timesteps ${STEPS:-50000} \
+  for m in shared independent; do  # two JAX processes on one GPU: each takes at most 45% of its memory
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout $(( $(left) - 30 )) python3 -m experiments.collapse --env ant --num-timesteps ${STEPS:-50000} \
       --num-seeds 3 --num-evals 10 --modes $m --out-dir "$out/collapse" > "$out/collapse_$m.log" 2>&1 &
   done
   wait
