@@ -5,6 +5,8 @@
 #   table: the paper-protocol throughput table alone (for a short call)
 #   collapse: experiments.collapse, shared and independent critics as two concurrent processes
 #             (STEPS env steps each, default 50000; 3 seeds), then the figures
+#   ablation: experiments.exploration_ablation on Ant, flow backbone: tide, ucb, thompson and SDAC
+#             as four concurrent processes (STEPS env steps each, default 50000; 3 seeds), then the table
 #   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
 set -u
@@ -25,6 +27,15 @@ elif [ "$mode" = collapse ]; then
   wait
   python3 -m experiments.collapse --plot-only --out-dir "$out/collapse" 2>&1 | quiet | tail -5
   tail -n 15 "$out"/collapse_*.log | quiet
+elif [ "$mode" = ablation ]; then
+  for r in tide ucb thompson sdac; do  # four JAX processes on one GPU: 22% of its memory each
+    if [ $r = sdac ]; then sel="--backbones="; else sel="--backbones esac_flow --rules $r --no-sdac"; fi
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.22 timeout $(( $(left) - 30 )) python3 -m experiments.exploration_ablation \
+      --envs ant $sel --num-timesteps ${STEPS:-50000} --num-seeds 3 --num-evals 10 \
+      --out "$out/ablation.jsonl" > "$out/ablation_$r.log" 2>&1 &
+  done
+  wait
+  python3 -m experiments.report "$out/ablation.jsonl" --out-dir "$out/ablation" 2>&1 | quiet | tail -30
 elif [ "$mode" = flags ]; then
   timeout $(left) python3 -m benchmarks.xla_flags --env ant --setting paper --methods esac_flow_tide \
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"

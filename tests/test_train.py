@@ -64,6 +64,21 @@ def test_env_traced_once_per_compiled_epoch(trainer):
     assert trainer._epoch._cache_size() == compiled, "epoch 2 must reuse epoch 1's compiled program"
 
 
+HOST_OPS = ("callback", "infeed", "outfeed", "stablehlo.send", "stablehlo.recv")
+
+
+def host_ops(lowered_text: str) -> list[str]:
+    return [op for op in HOST_OPS if op in lowered_text]
+
+
+def test_epoch_program_has_no_host_round_trip(trainer):
+    ts = trainer.init(seed_keys(0, 1))
+    assert host_ops(trainer._epoch.lower(ts, 20).as_text()) == []
+    # the detector sees a host callback where there is one
+    probe = jax.jit(lambda x: jax.pure_callback(np.sin, jax.ShapeDtypeStruct((2,), jnp.float32), x))
+    assert host_ops(probe.lower(jnp.ones(2)).as_text()) == ["callback"]
+
+
 def test_seed_axis_equals_separate_runs(trainer):
     ts2, m2 = run(trainer, 3, 2)
     for i in range(2):
