@@ -40,7 +40,7 @@ elif [ "$mode" = flags ]; then
   timeout $(left) python3 -m benchmarks.xla_flags --env ant --setting paper --methods esac_flow_tide \
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"
 elif [ "$mode" = core ]; then
-  M=sac,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16
+  M=sac,sdac,esac_flow_tide,esac_flow_best_of_n  # the core table; precision/fused variants: table, perf
   timeout $(( $(left) * 50 / 100 )) python3 -m benchmarks.throughput --env ant --settings paper \
     --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
   echo "learning run with $(left)s left"
