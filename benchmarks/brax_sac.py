@@ -1,6 +1,7 @@
 """Baseline: Brax's own SAC on an MJX-backed Brax env, timed for comparison with esac-mjx.
 
-Run: python -m benchmarks.brax_sac --env inverted_pendulum --num-timesteps 4000 ...
+Run: python -m benchmarks.brax_sac --env inverted_pendulum --num-timesteps 4000 --min-replay-size 500 \
+     --num-envs 5 --batch-size 64 --num-evals 2
 """
 
 from __future__ import annotations
