@@ -48,3 +48,19 @@ def test_flag_set_names_are_checked():
         xla_flags.check_sets(["default", "no_such_set"])
     with pytest.raises(SystemExit, match="default"):
         xla_flags.check_sets(["graph_loops"])
+
+
+def test_table_ratios_stay_within_one_run():
+    from benchmarks import table
+    rows = [{"setting": "paper", "method": "raw_mjx", "env_steps_per_s": 3000.0, "device": "H100", "date": "d"},
+            {"setting": "paper", "method": "brax_sac", "env_steps_per_s": 500.0, "device": "H100", "date": "d"},
+            {"setting": "paper", "method": "sac", "env_steps_per_s": 1500.0, "device": "H100", "date": "d"},
+            {"setting": "paper", "method": "sac", "env_steps_per_s": 1500.0, "device": "H200", "date": "d"},
+            {"setting": "paper", "method": "sdac", "error": "Boom | at\nline", "device": "H100", "date": "d"}]
+    out = table.with_baselines(rows)
+    assert out[2]["vs_raw_mjx"] == pytest.approx(0.5) and out[2]["vs_brax_sac"] == pytest.approx(3.0)
+    assert "vs_raw_mjx" not in out[3]          # another device: not the same run
+    assert "vs_brax_sac" not in out[1]         # no ratio of a baseline to itself
+    md = table.markdown(rows)
+    assert md.count("\n") == 2 + len(rows) and "Boom / at line" in md
+    assert "| paper | sac |" in md and "| 3 |" in md
