@@ -17,7 +17,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" | tee -a "$out/device.txt"
 if [ "$mode" = table ]; then
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper \
-    --methods sac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sdac \
+    --methods esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sac,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = collapse ]; then
   for m in shared independent; do  # two JAX processes on one GPU: each takes at most 45% of its memory
@@ -53,7 +53,7 @@ else
   timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
     --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings parallel \
-    --methods sac,esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
+    --methods sac,esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_parallel.log"
 fi
 echo "total $(( $(date +%s) - t0 ))s"

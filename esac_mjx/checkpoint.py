@@ -10,7 +10,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from esac_mjx.config import ESACConfig
+from esac_mjx.config import EXECUTION_ONLY, ESACConfig
 
 
 def run_meta(cfg: ESACConfig, environment: Any, num_envs: int, episode_length: int, num_seeds: int,
@@ -73,7 +73,7 @@ def _mismatch(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
     for k, v in meta.items():
         if k == "config":
             for f, fv in v.items():
-                if saved["config"].get(f) != fv:
+                if f not in EXECUTION_ONLY and saved["config"].get(f) != fv:
                     out.append(f"config.{f}: checkpoint {saved['config'].get(f)!r} vs now {fv!r}")
         elif saved.get(k) != v:
             out.append(f"{k}: checkpoint {saved.get(k)!r} vs now {v!r}")

@@ -12,6 +12,9 @@ POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
 PRECISIONS = ("float32", "tf32", "bf16")
+# Fields that change how the same function is computed, not what it is: a checkpoint may be
+# resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
+EXECUTION_ONLY = ("chain_unroll", "fused_sampling")
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:
@@ -72,6 +75,9 @@ class ESACConfig:
     precision: str = _f("tf32", f"MLP matmul operands, one of {PRECISIONS}: float32 = exact f32 "
                         "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; all accumulate "
                         "in f32 and keep f32 params/activations (identical on CPU for f32/tf32)")
+    chain_unroll: int = _f(1, "lax.scan unroll factor of every T-step sampling chain: 1 keeps a "
+                           "loop; T makes it straight-line code (no per-step loop trip on the GPU, "
+                           "fusion across steps) at a longer compile; same function either way")
     fused_sampling: bool = _f(False, "run the no-gradient sampling chains (acting, policy-loss "
                               "candidates, TD-target a', TIDE passes) through the fused Pallas MLP "
                               "kernel; needs activation='mish' and precision tf32 or bf16")
@@ -112,7 +118,7 @@ class ESACConfig:
                 raise ValueError(f"{name}={v!r} is not allowed; choose one of {list(allowed)}")
         positive = ("num_heads", "num_particles", "num_mc", "denoise_steps", "batch_size",
                     "buffer_size", "updates_per_step", "policy_delay", "alpha_delay", "tide_window",
-                    "redq_subset", "eval_candidates", "time_embed_dim")
+                    "redq_subset", "eval_candidates", "time_embed_dim", "chain_unroll")
         for name in positive:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:

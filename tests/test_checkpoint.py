@@ -70,6 +70,17 @@ def test_other_config_is_refused_by_name(full_run):
         _train(num_seeds=1, restore_checkpoint_path=str(d))
 
 
+def test_execution_only_fields_may_change_on_resume():
+    import dataclasses
+    from esac_mjx.checkpoint import _mismatch
+    now = {"config": dataclasses.asdict(CFG.replace(chain_unroll=4)), "env": "point_mass"}
+    old = {"config": {k: v for k, v in now["config"].items() if k != "chain_unroll"}, "env": "point_mass"}
+    old["config"]["fused_sampling"] = not now["config"]["fused_sampling"]
+    assert _mismatch(old, now) == []          # a checkpoint from before the field, other kernel path
+    old["config"]["gamma"] = 0.5
+    assert _mismatch(old, now) == [f"config.gamma: checkpoint 0.5 vs now {CFG.gamma!r}"]
+
+
 def test_corrupt_latest_falls_back(full_run, tmp_path, capsys):
     d, _, _ = full_run
     shutil.copytree(d, tmp_path / "c")

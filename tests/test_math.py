@@ -168,8 +168,8 @@ def test_pair_min_q_real_critic(pairs):
 
 
 # ----------------------------------------------------------------------------- 5. diffusion
-def diffusion_gen(T: int):
-    cfg = ESACConfig(backbone="diffusion", denoise_steps=T)
+def diffusion_gen(T: int, unroll: int = 1):
+    cfg = ESACConfig(backbone="diffusion", denoise_steps=T, chain_unroll=unroll)
     return cfg, diffusion.make(cfg)
 
 
@@ -249,11 +249,12 @@ def np_ddpm_chain(T, x_T, noises, predictor):
     return np.clip(x, -1, 1), xs, preds
 
 
-@pytest.mark.parametrize("T", [1, 2, 3, 5])
-def test_diffusion_ancestral_steps_match_numpy(T):
+@pytest.mark.parametrize("T,unroll", [(1, 1), (2, 1), (3, 1), (5, 1), (5, 2), (5, 5)])
+def test_diffusion_ancestral_steps_match_numpy(T, unroll):
     """A linear predictor f(x, n, s) = W x + b (n + 1) + s u; the chain's PRNG noise is re-drawn
-    from the documented splits (k0 -> x_T, kz -> one key per call) and the math done in numpy."""
-    cfg, gen = diffusion_gen(T)
+    from the documented splits (k0 -> x_T, kz -> one key per call) and the math done in numpy.
+    chain_unroll > 1 must compute the same chain."""
+    cfg, gen = diffusion_gen(T, unroll)
     r = rng(60 + T)
     E, d, obs = 4, 3, 2
     W = r.normal(size=(d, d)) * 0.7
@@ -304,8 +305,8 @@ def test_diffusion_last_step_coefficient_is_one():
 
 
 # ----------------------------------------------------------------------------- 6. flow
-def flow_gen(T: int):
-    cfg = ESACConfig(backbone="flow", denoise_steps=T)
+def flow_gen(T: int, unroll: int = 1):
+    cfg = ESACConfig(backbone="flow", denoise_steps=T, chain_unroll=unroll)
     return cfg, flow.make(cfg)
 
 
@@ -323,10 +324,11 @@ def test_flow_noise_target_invert():
     assert tt.min() > 0.0 and tt.max() <= 1.0
 
 
-@pytest.mark.parametrize("T", [4, 8])
-def test_flow_euler_matches_numpy(T):
-    """A nonlinear velocity field v(x, t, s) = sin(x) t + (x - a*) + 0.1 s_0; x_1 = normal(key)."""
-    cfg, gen = flow_gen(T)
+@pytest.mark.parametrize("T,unroll", [(4, 1), (8, 1), (8, 3), (8, 8)])
+def test_flow_euler_matches_numpy(T, unroll):
+    """A nonlinear velocity field v(x, t, s) = sin(x) t + (x - a*) + 0.1 s_0; x_1 = normal(key).
+    chain_unroll > 1 (3: a remainder step; 8: straight-line) must compute the same chain."""
+    cfg, gen = flow_gen(T, unroll)
     r = rng(80 + T)
     E, d = 5, 3
     a_star = r.uniform(-0.8, 0.8, size=(E, d))
@@ -350,6 +352,19 @@ def test_flow_euler_matches_numpy(T):
     for i, n in enumerate(ns):
         np.testing.assert_allclose(np.asarray(traj.x[i]), xs[n], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(np.asarray(traj.pred[i]), vs[n], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("backbone", ["flow", "diffusion"])
+def test_chain_unroll_reaches_the_chain_scan(backbone):
+    # (The lowered text cannot show it on CPU: threefry itself lowers to a while loop there.)
+    make = flow_gen if backbone == "flow" else diffusion_gen
+    f = lambda x, t, s: jnp.sin(x) * t + s
+    for unroll, want in ((1, 1), (6, 6), (50, 6)):
+        _, gen = make(6, unroll)
+        jaxpr = jax.make_jaxpr(lambda s, k: gen.sample(f, s, k, (3, 2))[0])(jnp.ones((3, 2)),
+                                                                           jax.random.PRNGKey(0))
+        scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" and e.params["length"] == 6]
+        assert [int(e.params["unroll"]) for e in scans] == [want], (unroll, scans)
 
 
 def test_flow_exact_velocity_reaches_target():

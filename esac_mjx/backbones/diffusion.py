@@ -29,6 +29,7 @@ def make(cfg: ESACConfig) -> Generative:
     post_std = f32(np.sqrt(b64 * (1.0 - ap64) / (1.0 - a64)))
     sqrt_ab, sqrt_1mab = f32(np.sqrt(a64)), f32(np.sqrt(1.0 - a64))
     points = tide_indices(cfg)
+    unroll = min(cfg.chain_unroll, T)
 
     def predict_x0(x, n, eps):
         return jnp.clip((x - sqrt_1mab[n] * eps) / sqrt_ab[n], -1.0, 1.0)
@@ -46,7 +47,7 @@ def make(cfg: ESACConfig) -> Generative:
             return x_new, (x, tn, eps)
 
         ns = jnp.arange(T - 1, -1, -1)
-        x, (xs, ts, preds) = jax.lax.scan(step, x, (ns, jax.random.split(kz, T)))
+        x, (xs, ts, preds) = jax.lax.scan(step, x, (ns, jax.random.split(kz, T)), unroll=unroll)
         return jnp.clip(x, -1.0, 1.0), Trajectory(xs[points], ts[points], preds[points])
 
     def noise(a0, n, eps):

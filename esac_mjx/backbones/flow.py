@@ -14,6 +14,7 @@ T_MAX_INVERT = 0.999
 def make(cfg: ESACConfig) -> Generative:
     T = cfg.denoise_steps
     points = tide_indices(cfg)
+    unroll = min(cfg.chain_unroll, T)
 
     def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
         x = jax.random.normal(key, shape)
@@ -23,7 +24,7 @@ def make(cfg: ESACConfig) -> Generative:
             v = f(x, t, s)
             return x - v / T, (x, t, v)
 
-        x, (xs, ts, preds) = jax.lax.scan(step, x, jnp.arange(T - 1, -1, -1))
+        x, (xs, ts, preds) = jax.lax.scan(step, x, jnp.arange(T - 1, -1, -1), unroll=unroll)
         return jnp.clip(x, -1.0, 1.0), Trajectory(xs[points], ts[points], preds[points])
 
     def noise(a0, t, eps):
