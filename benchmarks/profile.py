@@ -58,14 +58,39 @@ def matmul_ceilings(n: int = 8192) -> dict[str, float]:
     return {k: 2 * n**3 / timeit(f, a, b, reps=10) / 1e12 for k, f in runs.items()}
 
 
-def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tuple, float]]:
-    """name -> (jitted fn, args, counted MLP FLOPs of one call)."""
-    obs_dim, d = envs.env_dims(env)
+def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
+    """Counted MLP FLOPs of one call of each part (the time-embedding MLP left out: 2 x 16 wide)."""
     K, C, E, N, T, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
                            cfg.denoise_steps, cfg.batch_size, cfg.num_mc)
     P = len(cfg.tide_points)
     f_pol = mlp_flops(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
     f_q = mlp_flops(obs_dim + d, cfg.critic_hidden, 1)
+    chain_f = K * E * N * T * f_pol
+    return {
+        "env_step": 0.0,
+        "act_chains": chain_f,
+        "act_best_of_n": chain_f + 2 * K * E * N * f_q,
+        "act_tide": chain_f + K * (K - 1) * P * E * N * f_pol + C * K * E * N * f_q,
+        "critic_step": B * N * T * f_pol + 2 * B * N * f_q + C * B * f_q + 3 * C * B * f_q,
+        "candidate_sampling": K * B * M * T * f_pol,
+        "policy_step": K * B * M * T * f_pol + 2 * K * B * M * f_q + 3 * K * B * M * f_pol,
+        "buffer_insert_sample": 0.0,
+    }
+
+
+def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per_step: int) -> float:
+    """Counted FLOPs of one vectorised env step of training: acting plus its share of updates
+    (a policy step every policy_delay critic steps)."""
+    f = flop_counts(cfg, obs_dim, d, num_envs)
+    act = f["act_tide"] if cfg.exploration == "tide" else f["act_best_of_n"]
+    return act + updates_per_step * (f["critic_step"] + f["policy_step"] / cfg.policy_delay)
+
+
+def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tuple, float]]:
+    """name -> (jitted fn, args, counted MLP FLOPs of one call)."""
+    obs_dim, d = envs.env_dims(env)
+    K, E, N, B, M = cfg.num_heads, num_envs, cfg.num_particles, cfg.batch_size, cfg.num_mc
+    flops = flop_counts(cfg, obs_dim, d, num_envs)
     key = jax.random.PRNGKey(0)
     agents = {x: Agent(cfg.replace(exploration=x), obs_dim, d, 10**6) for x in ("best_of_n", "tide")}
     ag = agents["tide"]
@@ -91,21 +116,17 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
         rb = replay.insert(rb, obs, a_rand, jnp.zeros(E), obs, jnp.zeros(E), jnp.zeros(E))
         return rb, replay.sample(rb, k, B)
 
-    chain_f = K * E * N * T * f_pol
-    return {
-        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]), (carry, a_rand, key), 0.0),
-        "act_chains": (jax.jit(chains), (st, obs, key), chain_f),
-        "act_best_of_n": (jax.jit(agents["best_of_n"].act), (st, ex, obs, key),
-                          chain_f + 2 * K * E * N * f_q),
-        "act_tide": (jax.jit(ag.act), (st, ex, obs, key),
-                     chain_f + K * (K - 1) * P * E * N * f_pol + C * K * E * N * f_q),
-        "critic_step": (jax.jit(ag.critic_step), (st, batch, key),
-                        B * N * T * f_pol + 2 * B * N * f_q + C * B * f_q + 3 * C * B * f_q),
-        "candidate_sampling": (jax.jit(cand_sampling), (st, batch.obs, key), K * B * M * T * f_pol),
-        "policy_step": (jax.jit(ag.policy_step), (st, batch, key),
-                        K * B * M * T * f_pol + 2 * K * B * M * f_q + 3 * K * B * M * f_pol),
-        "buffer_insert_sample": (jax.jit(buffer), (rb, key), 0.0),
+    fns = {
+        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]), (carry, a_rand, key)),
+        "act_chains": (jax.jit(chains), (st, obs, key)),
+        "act_best_of_n": (jax.jit(agents["best_of_n"].act), (st, ex, obs, key)),
+        "act_tide": (jax.jit(ag.act), (st, ex, obs, key)),
+        "critic_step": (jax.jit(ag.critic_step), (st, batch, key)),
+        "candidate_sampling": (jax.jit(cand_sampling), (st, batch.obs, key)),
+        "policy_step": (jax.jit(ag.policy_step), (st, batch, key)),
+        "buffer_insert_sample": (jax.jit(buffer), (rb, key)),
     }
+    return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
 
 def main(argv=None) -> int:
@@ -117,8 +138,14 @@ def main(argv=None) -> int:
     p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the sampling parts with fused_sampling (tf32/bf16 only)")
     p.add_argument("--out", default="profile.jsonl")
+    p.add_argument("--flops-only", action="store_true",
+                   help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run nothing")
+    p.add_argument("--updates-per-step", type=int, default=1, help="with --flops-only")
+    p.add_argument("--at", default="325,615", help="TFLOP/s for --flops-only's bounds")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
+    if a.flops_only:
+        return print_bounds(env, a)
     device = str(jax.devices()[0].device_kind)
     ceil = matmul_ceilings(8192 if jax.default_backend() != "cpu" else 1024)
 
@@ -146,6 +173,23 @@ def main(argv=None) -> int:
                 row = {"error": f"{type(e).__name__}: {e}"[:300]}
             emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
                   "num_envs": a.num_envs, "part": name, **row})
+    return 0
+
+
+def print_bounds(env, a: argparse.Namespace) -> int:
+    """Counted FLOPs per part, per vectorised training step, and the env-steps/s upper bound at each
+    --at rate (FLOPs alone: memory traffic and launches only lower it)."""
+    obs_dim, d = envs.env_dims(env)
+    cfg = presets.get(a.preset)
+    row = {"env": a.env, "preset": a.preset, "num_envs": a.num_envs,
+           "updates_per_step": a.updates_per_step,
+           **{f"gflop_{k}": v / 1e9 for k, v in flop_counts(cfg, obs_dim, d, a.num_envs).items() if v}}
+    per_step = step_flops(cfg, obs_dim, d, a.num_envs, a.updates_per_step)
+    row["tflop_per_vector_step"] = per_step / 1e12
+    row["gflop_per_env_step"] = per_step / a.num_envs / 1e9
+    for r in a.at.split(","):
+        row[f"max_env_steps_per_s_at_{r}_tflops"] = a.num_envs * float(r) * 1e12 / per_step
+    print(json.dumps(row, indent=1))
     return 0
 
 

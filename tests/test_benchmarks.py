@@ -64,3 +64,33 @@ def test_table_ratios_stay_within_one_run():
     md = table.markdown(rows)
     assert md.count("\n") == 2 + len(rows) and "Boom / at line" in md
     assert "| paper | sac |" in md and "| 3 |" in md
+
+
+@pytest.mark.parametrize("part", ["act_chains", "act_tide", "candidate_sampling", "policy_step"])
+def test_counted_flops_match_xla_cost_analysis(part, profile_parts):
+    # XLA counts a while body once, so the chains are unrolled (chain_unroll = T) for the check.
+    # XLA also counts elementwise ops and the tiny time-embedding MLP that the count leaves out:
+    # hence a little above 1, never below.
+    fn, args, counted = profile_parts[part]
+    ca = fn.lower(*args).compile().cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    assert 1.0 <= ca["flops"] / counted <= 1.35, (part, ca["flops"], counted)
+
+
+@pytest.fixture(scope="module")
+def profile_parts():
+    from benchmarks import profile
+    from esac_mjx import envs, presets
+    cfg = presets.get("quick", chain_unroll=4, batch_size=32, num_mc=8)
+    return profile.parts(cfg, envs.make_env("point_mass"), 3)
+
+
+def test_step_flops_adds_the_update_share():
+    from benchmarks import profile
+    from esac_mjx import presets
+    cfg = presets.get("esac_flow")
+    f = profile.flop_counts(cfg, 27, 8, 5)
+    want = f["act_tide"] + 3 * (f["critic_step"] + f["policy_step"] / cfg.policy_delay)
+    assert profile.step_flops(cfg, 27, 8, 5, 3) == pytest.approx(want)
+    # the paper protocol's figure from the performance issue: ~73 PFLOP per 1M env steps per seed
+    assert profile.step_flops(cfg, 27, 8, 5, 1) / 5 * 1e6 == pytest.approx(72.4e15, rel=0.01)
