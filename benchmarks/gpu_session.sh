@@ -8,6 +8,7 @@
 #   ablation: experiments.exploration_ablation on Ant, flow backbone: tide, ucb, thompson and SDAC
 #             as four concurrent processes (STEPS env steps each, default 50000; 3 seeds), then the table
 #   scaling: benchmarks.scaling (throughput vs seeds in one program, then vs num_envs)
+#   devices: benchmarks.devices, an 8-seed esac_flow Ant sweep on one GPU and on all GPUs (multi-GPU kinds)
 #   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
 set -u
@@ -39,6 +40,10 @@ elif [ "$mode" = ablation ]; then
   python3 -m experiments.report "$out/ablation.jsonl" --out-dir "$out/ablation" 2>&1 | quiet | tail -30
 elif [ "$mode" = scaling ]; then
   timeout $(left) python3 -m benchmarks.scaling --env ant --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/scaling.log"
+elif [ "$mode" = devices ]; then
+  nvidia-smi -L | tee -a "$out/device.txt"
+  timeout $(left) python3 -m benchmarks.devices --env ant --preset esac_flow --num-seeds ${SEEDS:-8} \
+    --num-timesteps ${STEPS:-20000} --out "$out/devices.jsonl" 2>&1 | quiet | tee "$out/devices.log"
 elif [ "$mode" = flags ]; then
   timeout $(left) python3 -m benchmarks.xla_flags --env ant --setting paper --methods esac_flow_tide \
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"
