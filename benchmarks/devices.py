@@ -50,6 +50,11 @@ def compare(one: dict[str, Any], all_: dict[str, Any], rtol: float) -> dict[str,
             "same_per_seed": diffs["eval_return"] <= rtol * scale}
 
 
+def check_seeds(num_seeds: int, num_devices: int) -> None:
+    if num_seeds % num_devices:
+        raise SystemExit(f"--num-seeds {num_seeds} must be a multiple of the {num_devices} local devices")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--env", default="ant")
@@ -64,8 +69,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="devices.jsonl")
     a = p.parse_args(argv)
     devs = jax.local_devices()
-    if a.num_seeds % len(devs):
-        raise SystemExit(f"--num-seeds {a.num_seeds} must be a multiple of the {len(devs)} local devices")
+    check_seeds(a.num_seeds, len(devs))
     cfg = presets.get(a.preset, **parse_override(" ".join(a.override)))
     length = a.num_timesteps // (a.num_envs * a.epochs)
     if length < 1:

@@ -96,22 +96,26 @@ def test_step_flops_adds_the_update_share():
     assert profile.step_flops(cfg, 27, 8, 5, 1) / 5 * 1e6 == pytest.approx(72.4e15, rel=0.01)
 
 
-def test_devices_benchmark_compares_one_and_all_devices(tmp_path):
-    out = tmp_path / "devices.jsonl"
+def test_devices_benchmark_runs_and_compares(tmp_path):
+    # In-process on this one CPU device (test_sharding covers 4 forced devices vs 1): the run, its
+    # rows, and the comparison logic on the one-device result against itself and a perturbed copy.
+    import json
+    from benchmarks import devices
     tiny = ("num_heads=2 hidden=16,16 critic_hidden=16,16 denoise_steps=4 num_particles=4 num_mc=4 "
             "eval_candidates=4 batch_size=8 buffer_size=96 warmup_steps=8 tide_window=16")
-    cmd = [sys.executable, "-m", "benchmarks.devices", "--env", "point_mass", "--preset", "quick",
-           "--num-seeds", "2", "--num-timesteps", "96", "--num-envs", "2", "--epochs", "3",
-           "--episode-length", "10", "--override", tiny, "--out", str(out)]
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    p = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-2000:]
-    import json
-    rows = [json.loads(x) for x in open(out)]
-    assert [r.get("num_devices") for r in rows[:2]] == [1, 2]
-    assert rows[2]["same_per_seed"] is True and rows[2]["max_abs_diff_eval_return"] <= 1e-3
-    assert len(rows[0]["eval_return"]) == 2 and rows[0]["env_steps_per_s"] > 0
-    bad = subprocess.run(cmd[:-2] + ["--num-seeds", "3", "--out", str(out)], env=env, cwd=root,
-                         capture_output=True, text=True, timeout=600)
-    assert bad.returncode != 0 and "--num-seeds 3 must be a multiple of the 2" in bad.stderr
+    out = tmp_path / "devices.jsonl"
+    devices.main(["--env", "point_mass", "--preset", "quick", "--num-seeds", "2", "--num-timesteps", "96",
+                  "--num-envs", "2", "--epochs", "3", "--episode-length", "10", "--override", tiny,
+                  "--out", str(out)])
+    (row,) = [json.loads(x) for x in open(out)]
+    assert row["num_devices"] == 1 and len(row["eval_return"]) == 2 and row["env_steps_per_s"] > 0
+    assert row["env_steps_per_seed"] == 96
+    same = devices.compare(row, row, 1e-4)
+    assert same["same_per_seed"] and same["speedup_wall"] == pytest.approx(1.0)
+    off = {**row, "eval_return": [row["eval_return"][0], row["eval_return"][1] + 10.0], "wall_s": row["wall_s"] / 2,
+           "env_steps_per_s": 3 * row["env_steps_per_s"]}
+    diff = devices.compare(row, off, 1e-4)
+    assert not diff["same_per_seed"] and diff["max_abs_diff_eval_return"] == pytest.approx(10.0)
+    assert diff["speedup_wall"] == pytest.approx(2.0) and diff["speedup_steady"] == pytest.approx(3.0)
+    with pytest.raises(SystemExit, match="--num-seeds 3 must be a multiple of the 2 local devices"):
+        devices.check_seeds(3, 2)
