@@ -1,7 +1,15 @@
 import os
+import tempfile
 
 # Deterministic CPU numerics and few threads: CI has 2 cores.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+# The same programs recur across tests, test workers and the CLI subprocesses they start (e.g. a
+# killed run and its resume): a persistent compilation cache, inherited by the subprocesses,
+# compiles each once (measured: a tiny epoch's first call 32.8 s -> 12.1 s). Keys hash the whole
+# program, so entries from older code are simply never hit.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(tempfile.gettempdir(), f"esac-mjx-test-jax-cache-{os.getuid()}"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import pytest
 
