@@ -8,7 +8,6 @@ row with the speed-up and the largest per-seed difference in eval return and cri
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
@@ -16,6 +15,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
 from esac_mjx.train import make_train, seed_keys
 from experiments.sweep import parse_override
@@ -81,9 +81,7 @@ def main(argv=None) -> int:
 
     def emit(row: dict[str, Any]) -> None:
         row = {**base, **row}
-        print(json.dumps(row), flush=True)
-        with open(a.out, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        emit_row(a.out, row)
 
     one = run_on(tr, devs[:1], a.num_seeds, a.epochs, length)
     emit(one)

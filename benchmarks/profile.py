@@ -19,6 +19,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
+from benchmarks.rows import emit_row
 from esac_mjx import envs, presets, replay
 from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
@@ -151,9 +152,7 @@ def main(argv=None) -> int:
 
     def emit(row: dict[str, Any]) -> None:
         row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
-        print(json.dumps(row), flush=True)
-        with open(a.out, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        emit_row(a.out, row)
 
     emit({"part": "matmul_ceiling_tflops", **ceil})
     variants = [(p, False) for p in a.precision.split(",")]

@@ -4,12 +4,12 @@ python -m benchmarks.scaling --env ant --out scaling.jsonl"""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
 import jax
 
+from benchmarks.rows import emit_row
 from benchmarks.throughput import SETTINGS, ours_rate
 from esac_mjx import envs
 
@@ -28,9 +28,7 @@ def main(argv=None) -> int:
 
     def emit(row):
         row = {"env": a.env, "preset": a.preset, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
-        print(json.dumps(row), flush=True)
-        with open(a.out, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        emit_row(a.out, row)
 
     base = {**SETTINGS["paper"], "iters": a.iters}
     for n in [int(x) for x in a.seeds.split(",") if x]:

@@ -5,7 +5,6 @@ Each row: setting, method, env-steps/s and updates/s of a steady-state epoch (co
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
@@ -13,6 +12,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
 from esac_mjx.train import make_train, seed_keys
 
@@ -91,9 +91,7 @@ def main(argv=None) -> int:
 
     def emit(row: dict[str, Any]) -> None:
         row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
-        print(json.dumps(row), flush=True)
-        with open(a.out, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        emit_row(a.out, row)
 
     for name in a.settings.split(","):
         s = SETTINGS[name]

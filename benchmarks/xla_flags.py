@@ -13,6 +13,8 @@ import sys
 import tempfile
 from typing import Any
 
+from benchmarks.rows import emit_row
+
 # Why each set might help the epoch scan: at the paper protocol (5 envs) an iteration is ~hundreds
 # of small kernels, so launch latency rules; CUDA graphs over whole loop bodies (WHILE/CONDITIONAL
 # command buffers) remove most launches. The latency-hiding scheduler overlaps independent work
@@ -81,10 +83,8 @@ def main(argv=None) -> int:
         if n == "default":
             base = {(r.get("setting"), r.get("method")): r["env_steps_per_s"]
                     for r in rows if "env_steps_per_s" in r}
-        with open(a.out, "a") as fh:
-            for r in add_ratios(rows, base):
-                print(json.dumps(r), flush=True)
-                fh.write(json.dumps(r) + "\n")
+        for r in add_ratios(rows, base):
+            emit_row(a.out, r)
     return 0
 
 
