@@ -106,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        run_dir = args.logdir or os.path.join("runs", f"{args.env}-{args.preset}-{stamp}")
+        run_dir = args.logdir or os.path.join("runs", f"{args.env.replace(':', '_')}-{args.preset}-{stamp}")  # ':' of playground:Name is not a portable file name
     try:
         cfg = presets.get(args.preset, **overrides)
     except (ValueError, TypeError) as e:

@@ -100,6 +100,11 @@ class ESACConfig:
         return max(self.num_heads, 2)
 
     @property
+    def chain_scan_unroll(self) -> int:
+        """chain_unroll as the chains' lax.scan gets it: at most T (a full unroll)."""
+        return min(self.chain_unroll, self.denoise_steps)
+
+    @property
     def tide_points(self) -> tuple[int, ...]:
         """0-based chain step indices n where TIDE measures disagreement: {0, T/4, T/2, 3T/4}."""
         T = self.denoise_steps

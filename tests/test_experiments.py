@@ -9,6 +9,7 @@ import re
 import sys
 
 import jax
+import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # repo root
@@ -183,7 +184,7 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
     from esac_mjx import envs
     act_dim = envs.env_dims(envs.make_env("point_mass"))[1]
     for m in collapse.MODES:
-        c = __import__("numpy").load(tmp_path / f"cands_{m}.npy")
+        c = np.load(tmp_path / f"cands_{m}.npy")
         assert c.shape == (3, 4, act_dim)  # K heads x N candidates x action dims
     final = {m: [r["diag_function_distance"] for r in rows if r["mode"] == m and r["env_steps"] == 128]
              for m in collapse.MODES}

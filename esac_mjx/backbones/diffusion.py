@@ -29,7 +29,7 @@ def make(cfg: ESACConfig) -> Generative:
     post_std = f32(np.sqrt(b64 * (1.0 - ap64) / (1.0 - a64)))
     sqrt_ab, sqrt_1mab = f32(np.sqrt(a64)), f32(np.sqrt(1.0 - a64))
     points = tide_indices(cfg)
-    unroll = min(cfg.chain_unroll, T)
+    unroll = cfg.chain_scan_unroll
 
     def predict_x0(x, n, eps):
         return jnp.clip((x - sqrt_1mab[n] * eps) / sqrt_ab[n], -1.0, 1.0)

@@ -14,7 +14,7 @@ T_MAX_INVERT = 0.999
 def make(cfg: ESACConfig) -> Generative:
     T = cfg.denoise_steps
     points = tide_indices(cfg)
-    unroll = min(cfg.chain_unroll, T)
+    unroll = cfg.chain_scan_unroll
 
     def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
         x = jax.random.normal(key, shape)
