@@ -15,10 +15,10 @@ from typing import Any, Sequence
 
 from esac_mjx import presets
 from esac_mjx.config import ESACConfig, field_docs
-from esac_mjx.envs import known_envs
+from esac_mjx.envs import default_episode_length, known_envs
 
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
-            "episode_length": 100, "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
+            "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
 
 
 def _parse_tuple(text: str) -> tuple[int, ...]:
@@ -33,6 +33,11 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"{text!r} is not a boolean (use true/false)")
 
 
+def episode_length_of(args: argparse.Namespace) -> int:
+    """--episode-length, else the env's default (100 on the embedded toy task, else 1000)."""
+    return args.episode_length if args.episode_length is not None else default_episode_length(args.env)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -42,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default=DEFAULTS["preset"], help=f"named config, one of {presets.names()}")
     p.add_argument("--num-timesteps", type=int, default=DEFAULTS["num_timesteps"], help="env steps per seed")
     p.add_argument("--num-envs", type=int, default=DEFAULTS["num_envs"], help="parallel envs per seed")
-    p.add_argument("--episode-length", type=int, default=DEFAULTS["episode_length"], help="time limit")
+    p.add_argument("--episode-length", type=int, default=None,
+                   help="time limit (default: 100 on point_mass, 1000 on the Brax and Playground envs)")
     p.add_argument("--num-seeds", type=int, default=DEFAULTS["num_seeds"], help="seeds in one program")
     p.add_argument("--seed", type=int, default=0, help="first seed (seeds are seed..seed+n-1)")
     p.add_argument("--num-evals", type=int, default=DEFAULTS["num_evals"], help="epochs (one eval after each)")
@@ -106,7 +112,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-        run_dir = args.logdir or os.path.join("runs", f"{args.env.replace(':', '_')}-{args.preset}-{stamp}")  # ':' of playground:Name is not a portable file name
+        # ':' of playground:<Name> is not a portable file name
+        run_dir = args.logdir or os.path.join("runs", f"{args.env.replace(':', '_')}-{args.preset}-{stamp}")
+        args.episode_length = episode_length_of(args)
     try:
         cfg = presets.get(args.preset, **overrides)
     except (ValueError, TypeError) as e:

@@ -37,6 +37,12 @@ def known_envs() -> list[str]:
     return list(EMBEDDED_ENVS + BRAX_ENVS + (PLAYGROUND_PREFIX + "<Name>",))
 
 
+def default_episode_length(name: str) -> int:
+    """Time limit when none is given: 100 for the embedded toy task (its episodes are short by
+    design), else 1000, Brax's and Playground's episode length for their suites (and the paper's)."""
+    return 100 if name in EMBEDDED_ENVS else 1000
+
+
 def check_name(name: str) -> None:
     """Raise before anything is built: ValueError naming the allowed envs for an unknown name;
     for `playground:<Name>`, Playground's own check (ImportError with the install command when the

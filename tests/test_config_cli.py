@@ -56,6 +56,14 @@ def test_help_lists_every_field(capsys):
         assert name in out
 
 
+def test_episode_length_default_follows_env():
+    parse = cli.build_parser().parse_args
+    assert cli.episode_length_of(parse([])) == 100  # point_mass, the embedded default
+    assert cli.episode_length_of(parse(["--env", "ant"])) == 1000
+    assert cli.episode_length_of(parse(["--env", "playground:CheetahRun"])) == 1000
+    assert cli.episode_length_of(parse(["--env", "ant", "--episode-length", "50"])) == 50
+
+
 def test_cli_rejects_bad_value(capsys, tmp_path):
     assert cli.main(["--num-heads", "0", "--logdir", str(tmp_path / "never")]) == 2
     assert "num_heads=0" in capsys.readouterr().err
