@@ -150,11 +150,13 @@ def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
     return EnvCarry(st, jnp.zeros((num_envs,), jnp.int32), z)
 
 
-def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int):
+def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int,
+         skip_idle_reset: bool = True):
     """Step every env; finished episodes restart from a freshly drawn reset state.
     Returns (carry, transition, done, return of each episode that ended here (else 0)).
     Restart states come from `env.auto_reset(key, E)` where the env has one (Playground envs: a
-    pool of reset states, their resets being costly), else from `env.reset` on E fresh keys."""
+    pool of reset states, their resets being costly), else from `env.reset` on E fresh keys;
+    drawn only on steps where some episode ends unless `skip_idle_reset=False` (same function)."""
     nst = jax.vmap(env.step)(c.state, action)
     steps = c.steps + 1
     terminal = nst.done.astype(jnp.float32)
@@ -163,11 +165,15 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
     ep_return = c.ep_return + nst.reward
     tr = Transition(c.state.obs, action, nst.reward, nst.obs, terminal, truncation)
     auto_reset = getattr(env, "auto_reset", None)
-    fresh = (auto_reset(key, action.shape[0]) if auto_reset is not None
-             else jax.vmap(env.reset)(jax.random.split(key, action.shape[0])))
+    nst = nst.replace(done=jnp.zeros_like(nst.done))
+    draw = lambda: (auto_reset(key, action.shape[0]) if auto_reset is not None
+                    else jax.vmap(env.reset)(jax.random.split(key, action.shape[0])))
+    # Most steps end no episode: skip the reset then (it costs about a physics step; under a vmap
+    # over seeds the cond becomes a select and both branches run, as before).
+    fresh = jax.lax.cond(done.any(), draw, lambda: nst) if skip_idle_reset else draw()
     sel = lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)) > 0, f, o)
     # Reset states replace finished ones leaf by leaf (the pytrees have identical structure).
-    nst = jax.tree_util.tree_map(sel, fresh, nst.replace(done=jnp.zeros_like(nst.done)))
+    nst = jax.tree_util.tree_map(sel, fresh, nst)
     done_b = done > 0
     carry = EnvCarry(nst, jnp.where(done_b, 0, steps), jnp.where(done_b, 0.0, ep_return))
     return carry, tr, done, jnp.where(done_b, ep_return, 0.0)

@@ -119,3 +119,16 @@ def test_devices_benchmark_runs_and_compares(tmp_path):
     assert diff["speedup_wall"] == pytest.approx(2.0) and diff["speedup_steady"] == pytest.approx(3.0)
     with pytest.raises(SystemExit, match="--num-seeds 3 must be a multiple of the 2 local devices"):
         devices.check_seeds(3, 2)
+
+
+def test_overheads_rows(tmp_path):
+    import json
+
+    from benchmarks import overheads
+    out = tmp_path / "o.jsonl"
+    assert overheads.main(["--env", "point_mass", "--num-envs", "2", "--iters", "4", "--batch-size", "8",
+                           "--out", str(out)]) == 0
+    rows = [json.loads(l) for l in out.read_text().splitlines()]
+    assert [(r["part"], r["variant"]) for r in rows] == [
+        ("env_step", "envs_step"), ("env_step", "always_reset"), ("sac_update", "vmap_1")]
+    assert all(r["ms"] > 0 and r.get("vs_raw_step", r.get("vs_plain")) > 0 for r in rows)

@@ -128,3 +128,25 @@ def test_learns_point_mass(preset, steps, threshold):
                                   episode_length=100, num_evals=2, num_eval_envs=8)
     assert float(m["eval_return_mean"][0]) > threshold, m["eval_return_mean"]
     assert jax.tree_util.tree_leaves(params["policy"])[0].shape[0] == 1  # seed axis kept
+
+
+def test_skipping_idle_resets_is_the_same_function():
+    """envs.step draws restart states only on steps where an episode ends; drawing them every
+    step (skip_idle_reset=False) must give the same rollout. Episodes of 3 steps over 7 steps
+    include both kinds of step."""
+    env = envs.make_env("point_mass")
+    _, d = envs.env_dims(env)
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (7, 3, d), minval=-1, maxval=1)
+
+    def rollout(skip):
+        def body(c, xs):
+            a, k = xs
+            c, tr, done, fin = envs.step(env, c, a, k, 3, skip_idle_reset=skip)
+            return c, (c.state.obs, tr.next_obs, done, fin)
+        c = envs.reset(env, jax.random.PRNGKey(0), 3)
+        return jax.jit(lambda c: jax.lax.scan(body, c, (acts, jax.random.split(jax.random.PRNGKey(2), 7))))(c)[1]
+
+    a, b = rollout(True), rollout(False)
+    assert 0 < float(a[2].sum()) < 7 * 3 and not (a[2].sum(1) > 0).all()  # some steps end no episode
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
