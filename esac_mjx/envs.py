@@ -151,12 +151,12 @@ def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
 
 
 def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int,
-         skip_idle_reset: bool = True):
+         skip_idle_reset: bool = False):
     """Step every env; finished episodes restart from a freshly drawn reset state.
     Returns (carry, transition, done, return of each episode that ended here (else 0)).
     Restart states come from `env.auto_reset(key, E)` where the env has one (Playground envs: a
     pool of reset states, their resets being costly), else from `env.reset` on E fresh keys;
-    drawn only on steps where some episode ends unless `skip_idle_reset=False` (same function)."""
+    with `skip_idle_reset`, drawn only on steps where some episode ends (same function)."""
     nst = jax.vmap(env.step)(c.state, action)
     steps = c.steps + 1
     terminal = nst.done.astype(jnp.float32)
@@ -168,8 +168,8 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
     nst = nst.replace(done=jnp.zeros_like(nst.done))
     draw = lambda: (auto_reset(key, action.shape[0]) if auto_reset is not None
                     else jax.vmap(env.reset)(jax.random.split(key, action.shape[0])))
-    # Most steps end no episode: skip the reset then (it costs about a physics step; under a vmap
-    # over seeds the cond becomes a select and both branches run, as before).
+    # Off by default: inside the trainer's epoch scan this cond made a CPU SAC iteration 12.6x
+    # slower (97.5 vs 7.8 ms, benchmarks/RESULTS.md) though it saves ~15% of a lone env step.
     fresh = jax.lax.cond(done.any(), draw, lambda: nst) if skip_idle_reset else draw()
     sel = lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)) > 0, f, o)
     # Reset states replace finished ones leaf by leaf (the pytrees have identical structure).

@@ -128,7 +128,7 @@ class Trainer:
             ss = ss.replace(env=env_c, explore=explore, replay=rb, key=key)
             return ss, acc, k_upd
 
-        seeds, acc, k_upd = over_seeds(per_seed)(ts.seeds)
+        seeds, acc, k_upd = jax.vmap(per_seed)(ts.seeds)
         env_steps = ts.env_steps + self.num_envs
         learn = env_steps >= cfg.warmup_steps
 
@@ -141,7 +141,7 @@ class Trainer:
                     a: dict = {}
                     ss = self._update(ss, jax.random.fold_in(key, g), g, a)
                     return ss, a
-                seeds, a = over_seeds(per_seed)(seeds, k_upd)
+                seeds, a = jax.vmap(per_seed)(seeds, k_upd)
                 return (seeds, g + 1), a
 
             (seeds, g), a = jax.lax.scan(one, (seeds, g), None, length=cfg.updates_per_step)
@@ -214,19 +214,6 @@ class Trainer:
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, np.asarray(keys))
-
-
-def over_seeds(fn: Callable) -> Callable:
-    """jax.vmap over the leading seed axis, except with one seed: then a plain call on the
-    squeezed arguments. Same function; under a vmap the auto-reset's `lax.cond(any episode
-    ended)` in envs.step has a batched predicate and becomes a select that draws the reset every
-    step, so a one-seed run skips it only this way (benchmarks/overheads.py times the reset)."""
-    def call(*args):
-        if jax.tree_util.tree_leaves(args)[0].shape[0] > 1:
-            return jax.vmap(fn)(*args)
-        out = fn(*jax.tree_util.tree_map(lambda x: x[0], args))
-        return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], out)
-    return call
 
 
 def _placed(ts: TrainState, sharding) -> TrainState:
