@@ -131,8 +131,8 @@ def test_learns_point_mass(preset, steps, threshold):
 
 
 def test_skipping_idle_resets_is_the_same_function():
-    """envs.step draws restart states only on steps where an episode ends; drawing them every
-    step (skip_idle_reset=False) must give the same rollout. Episodes of 3 steps over 7 steps
+    """envs.step(skip_idle_reset=True) draws restart states only on steps where an episode ends;
+    the default (drawn every step) must give the same rollout. Episodes of 3 steps over 7 steps
     include both kinds of step."""
     env = envs.make_env("point_mass")
     _, d = envs.env_dims(env)
