@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call. Usage (after the install line): bash benchmarks/gpu_session.sh MODE $OUT SECONDS
 #   core: throughput table (paper protocol, then 1024 envs), then a 3-seed esac_flow Ant learning run until the time is up
-#   perf: per-part profile (tf32, bf16, fused), then the 1024-env throughput table
+#   perf: env-step / update overheads, per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
 #   collapse: experiments.collapse, shared and independent critics as two concurrent processes
 #             (STEPS env steps each, default 50000; 3 seeds), then the figures
@@ -60,10 +60,11 @@ elif [ "$mode" = core ]; then
     --logdir "$out/ant_esac_flow" 2>&1 | quiet | tail -40
   rm -rf "$out/ant_esac_flow/tb"
 else
+  timeout $(( $(left) / 6 )) python3 -m benchmarks.overheads --env ant --out "$out/overheads.jsonl" 2>&1 | quiet | tail -3
   timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
     --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings parallel \
-    --methods sac,esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
+    --methods sac,sac_pool,esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_parallel.log"
 fi
 echo "total $(( $(date +%s) - t0 ))s"

@@ -3,7 +3,8 @@
 python -m benchmarks.overheads --env ant --out overheads.jsonl
 Rows (ms per call, median of steady-state calls, and the ratio to the row's baseline):
 - env step at num_envs: the raw vectorised step; `envs.step` with `skip_idle_reset` (the reset
-  drawn only on steps that end an episode); `envs.step` as the trainer runs it (drawn every step).
+  drawn only on steps that end an episode); `envs.step` as the trainer runs it (drawn every step);
+  `envs.step` restarting from a pool of 1024 reset states (the trainer's `reset_pool_size`).
 - one SAC update (critic, policy, alpha) at batch 256: a plain call, and under a size-1 vmap (as
   a one-seed run traces it)."""
 from __future__ import annotations
@@ -43,8 +44,10 @@ def env_rows(env, num_envs: int, iters: int) -> dict[str, float]:
         # (carry, transition): the transition is an output, as the trainer's replay insert needs it
         "skip_idle_reset": lambda c, a, k: envs.step(env, c, a, k, 1000, skip_idle_reset=True)[:2],
         "always_reset": lambda c, a, k: envs.step(env, c, a, k, 1000)[:2],
+        "reset_pool": lambda c, a, k: envs.step(env, c, a, k, 1000, pool=pool)[:2],
     }
     c0 = jax.jit(lambda k: envs.reset(env, k, num_envs))(jax.random.PRNGKey(0))
+    pool = jax.jit(lambda k: envs.reset_pool(env, k, 1024))(jax.random.PRNGKey(3))
     fns = {}
     for name, f in variants.items():
         def run(c, key, f=f):
@@ -88,7 +91,7 @@ def main(argv=None) -> int:
     env = envs.make_env(a.env)
     base = {"env": a.env, "device": str(jax.devices()[0].device_kind), "date": time.strftime("%Y-%m-%d")}
     e = env_rows(env, a.num_envs, a.iters)
-    for name in ("skip_idle_reset", "always_reset"):
+    for name in ("skip_idle_reset", "always_reset", "reset_pool"):
         emit_row(a.out, {**base, "part": "env_step", "variant": name, "num_envs": a.num_envs,
                          "ms": e[name], "raw_step_ms": e["raw_step"], "vs_raw_step": e[name] / e["raw_step"]})
     u = update_rows(*envs.env_dims(env), a.batch_size)

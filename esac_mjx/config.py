@@ -58,6 +58,11 @@ class ESACConfig:
     batch_size: int = _f(256, "replay minibatch per gradient step")
     buffer_size: int = _f(1_000_000, "replay capacity in transitions per seed (capped at num_timesteps)")
     updates_per_step: int = _f(1, "gradient steps per vectorised env step")
+    reset_pool_size: int = _f(0, "P: 0 restarts each finished episode from a fresh env.reset state "
+                              "(computed on every env step, kept where an episode ended); P > 0 "
+                              "draws P reset states once per epoch and restarts from those, chosen "
+                              "at random, so no step pays for a reset (restarts within an epoch "
+                              "may repeat a state; Brax reuses one state per env forever)")
     policy_delay: int = _f(2, "critic steps per policy + target update")
     alpha_delay: int = _f(250, "critic steps per temperature update")
     # --- optimisation
@@ -128,6 +133,9 @@ class ESACConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}={v!r} must be an integer >= 1")
+        if not isinstance(self.reset_pool_size, int) or self.reset_pool_size < 0:
+            raise ValueError(f"reset_pool_size={self.reset_pool_size!r} must be an integer >= 0 "
+                             "(0: a fresh reset per restart)")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps={self.warmup_steps!r} must be >= 0")
         for name in ("bootstrap_p", "gamma", "tau"):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import jax
@@ -151,12 +152,13 @@ def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
 
 
 def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int,
-         skip_idle_reset: bool = False):
+         skip_idle_reset: bool = False, pool: Any = None):
     """Step every env; finished episodes restart from a freshly drawn reset state.
     Returns (carry, transition, done, return of each episode that ended here (else 0)).
-    Restart states come from `env.auto_reset(key, E)` where the env has one (Playground envs: a
-    pool of reset states, their resets being costly), else from `env.reset` on E fresh keys;
-    with `skip_idle_reset`, drawn only on steps where some episode ends (same function)."""
+    Restart states come from `pool` when given (a batch of reset states, see `reset_pool`),
+    else from `env.auto_reset(key, E)` where the env has one (Playground envs: a pool of reset
+    states, their resets being costly), else from `env.reset` on E fresh keys; with
+    `skip_idle_reset`, drawn only on steps where some episode ends (same function)."""
     nst = jax.vmap(env.step)(c.state, action)
     steps = c.steps + 1
     terminal = nst.done.astype(jnp.float32)
@@ -166,8 +168,13 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
     tr = Transition(c.state.obs, action, nst.reward, nst.obs, terminal, truncation)
     auto_reset = getattr(env, "auto_reset", None)
     nst = nst.replace(done=jnp.zeros_like(nst.done))
-    draw = lambda: (auto_reset(key, action.shape[0]) if auto_reset is not None
-                    else jax.vmap(env.reset)(jax.random.split(key, action.shape[0])))
+    E = action.shape[0]
+    if pool is not None:
+        draw = lambda: take_from_pool(pool, key, E)
+    elif auto_reset is not None:
+        draw = lambda: auto_reset(key, E)
+    else:
+        draw = lambda: jax.vmap(env.reset)(jax.random.split(key, E))
     # Off by default: inside the trainer's epoch scan this cond made a CPU SAC iteration 12.6x
     # slower (97.5 vs 7.8 ms, benchmarks/RESULTS.md) though it saves ~15% of a lone env step.
     fresh = jax.lax.cond(done.any(), draw, lambda: nst) if skip_idle_reset else draw()
@@ -177,3 +184,23 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
     done_b = done > 0
     carry = EnvCarry(nst, jnp.where(done_b, 0, steps), jnp.where(done_b, 0.0, ep_return))
     return carry, tr, done, jnp.where(done_b, ep_return, 0.0)
+
+
+def reset_pool(env, key: jax.Array, size: int):
+    """`size` reset states in one batch (exact `env.reset` draws) for `step(pool=...)`."""
+    return jax.vmap(env.reset)(jax.random.split(key, size))
+
+
+def take_from_pool(pool: Any, key: jax.Array, num: int):
+    """`num` states drawn uniformly (with replacement) from a batched pool of reset states. A
+    state's own PRNG key (`info['rng']`, Playground's) is replaced by a fresh one, so two envs that
+    restart from the same pool entry do not share a random stream."""
+    k_idx, k_rng = jax.random.split(key)
+    size = jax.tree_util.tree_leaves(pool)[0].shape[0]
+    idx = jax.random.randint(k_idx, (num,), 0, size)
+    st = jax.tree_util.tree_map(lambda x: x[idx], pool)
+    info = getattr(st, "info", None)
+    rng = info.get("rng") if isinstance(info, Mapping) else None
+    if rng is not None and rng.shape == (num,) + k_rng.shape and rng.dtype == k_rng.dtype:
+        st = st.replace(info={**info, "rng": jax.random.split(k_rng, num)})
+    return st

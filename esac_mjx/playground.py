@@ -204,14 +204,8 @@ class PlaygroundEnv:
         """`num` states to restart episodes from (batched like `jax.vmap(reset)`)."""
         if self.pool_size <= 0:
             return jax.vmap(self.reset)(jax.random.split(key, num))
-        pool = self._reset_pool()
-        k_idx, k_rng = jax.random.split(key)
-        idx = jax.random.randint(k_idx, (num,), 0, self.pool_size)
-        st = jax.tree_util.tree_map(lambda x: x[idx], pool)
-        rng = st.info.get("rng") if isinstance(st.info, Mapping) else None
-        if rng is not None and rng.shape == (num,) + k_rng.shape and rng.dtype == k_rng.dtype:
-            st = st.replace(info={**st.info, "rng": jax.random.split(k_rng, num)})  # no shared streams
-        return st
+        from esac_mjx import envs  # envs imports this module lazily; no cycle at import time
+        return envs.take_from_pool(self._reset_pool(), key, num)
 
     def _reset_pool(self):
         # Built once, run eagerly even when first asked for inside a trace (the epoch's), so the

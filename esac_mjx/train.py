@@ -109,17 +109,18 @@ class Trainer:
         st = gated(ag.alpha_step, cfg.alpha_delay, st, k_a)
         return ss.replace(agent=st)
 
-    def _iteration(self, ts: TrainState, _):
+    def _iteration(self, ts: TrainState, pool: Any):
         cfg = self.cfg
         warm = ts.env_steps < cfg.warmup_steps
 
-        def per_seed(ss: SeedState):
+        def per_seed(ss: SeedState, pool: Any):
             acc: dict = {}
             key, k_act, k_env, k_head, k_upd = jax.random.split(ss.key, 5)
             action, explore, info = self._act(ss, warm, k_act)
             for k, v in info.items():
                 _acc_add(acc, k, v, 1.0 - warm.astype(jnp.float32))
-            env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env, self.episode_length)
+            env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env, self.episode_length,
+                                                 pool=pool)
             heads = jax.random.randint(k_head, done.shape, 0, cfg.num_heads)
             explore = explore.replace(head=jnp.where(done > 0, heads, explore.head))
             rb = replay.insert(ss.replay, tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal,
@@ -128,7 +129,7 @@ class Trainer:
             ss = ss.replace(env=env_c, explore=explore, replay=rb, key=key)
             return ss, acc, k_upd
 
-        seeds, acc, k_upd = jax.vmap(per_seed)(ts.seeds)
+        seeds, acc, k_upd = jax.vmap(per_seed)(ts.seeds, pool)
         env_steps = ts.env_steps + self.num_envs
         learn = env_steps >= cfg.warmup_steps
 
@@ -153,8 +154,18 @@ class Trainer:
         acc.update(upd_acc)
         return TrainState(seeds, env_steps, g), acc
 
+    def _reset_pool(self, ts: TrainState) -> tuple[TrainState, Any]:
+        """Each seed's restart pool for this epoch (cfg.reset_pool_size states), or None."""
+        P = self.cfg.reset_pool_size
+        if P == 0:
+            return ts, None
+        keys = jax.vmap(jax.random.split)(ts.seeds.key)
+        pool = jax.vmap(lambda k: envs.reset_pool(self.env, k, P))(keys[:, 1])
+        return ts.replace(seeds=ts.seeds.replace(key=keys[:, 0])), pool
+
     def _epoch_impl(self, ts: TrainState, length: int):
-        ts, acc = jax.lax.scan(self._iteration, ts, None, length=length)
+        ts, pool = self._reset_pool(ts)
+        ts, acc = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None, length=length)
         # NaN guard: the first iteration (any seed) whose logged losses / Q values went non-finite.
         bad = sum(~jnp.isfinite(s).reshape(length, -1).all(1) for s, _ in acc.values())
         first_bad = jnp.min(jnp.where(bad > 0, jnp.arange(length), length))

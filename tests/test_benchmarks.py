@@ -130,5 +130,6 @@ def test_overheads_rows(tmp_path):
                            "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     assert [(r["part"], r["variant"]) for r in rows] == [
-        ("env_step", "skip_idle_reset"), ("env_step", "always_reset"), ("sac_update", "vmap_1")]
+        ("env_step", "skip_idle_reset"), ("env_step", "always_reset"), ("env_step", "reset_pool"),
+        ("sac_update", "vmap_1")]
     assert all(r["ms"] > 0 and r.get("vs_raw_step", r.get("vs_plain")) > 0 for r in rows)

@@ -150,3 +150,51 @@ def test_skipping_idle_resets_is_the_same_function():
     assert 0 < float(a[2].sum()) < 7 * 3 and not (a[2].sum(1) > 0).all()  # some steps end no episode
     for x, y in zip(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_reset_pool_restarts_from_pool_states():
+    """envs.step(pool=...) restarts finished episodes from the pool's states and leaves running
+    ones as the default step does. Episodes of 3 steps: steps 1-2 run on, step 3 restarts all."""
+    env = envs.make_env("point_mass")
+    _, d = envs.env_dims(env)
+    pool = jax.jit(lambda k: envs.reset_pool(env, k, 4))(jax.random.PRNGKey(5))
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (7, 3, d), minval=-1, maxval=1)
+
+    def rollout(pool):
+        def body(c, xs):
+            a, k = xs
+            c, tr, done, _ = envs.step(env, c, a, k, 3, pool=pool)
+            return c, (c.state.obs, c.state.pipeline_state.q, done)
+        c = envs.reset(env, jax.random.PRNGKey(0), 3)
+        return jax.jit(lambda c: jax.lax.scan(body, c, (acts, jax.random.split(jax.random.PRNGKey(2), 7))))(c)[1]
+
+    (obs, q, done), (obs0, _, done0) = rollout(pool), rollout(None)
+    np.testing.assert_array_equal(np.asarray(done), np.asarray(done0))
+    np.testing.assert_array_equal(np.asarray(obs[:2]), np.asarray(obs0[:2]))
+    pool_q = np.asarray(pool.pipeline_state.q)
+    restarted = np.argwhere(np.asarray(done) > 0)
+    assert len(restarted) == 6
+    for t, e in restarted:   # the state right after a restart is one of the pool's, obs and all
+        j = np.flatnonzero((pool_q == np.asarray(q[t, e])).all(1))
+        assert len(j) == 1, (t, e)
+        np.testing.assert_array_equal(np.asarray(obs[t, e]), np.asarray(pool.obs[j[0]]))
+    assert not np.allclose(np.asarray(obs[2]), np.asarray(obs0[2]))  # not the fresh-reset path
+
+
+def test_trainer_reset_pool_is_drawn_per_epoch_from_the_seed_key():
+    """With cfg.reset_pool_size = P, each epoch's restarts come from P reset states drawn from the
+    seed's key at the epoch's start: the first observation of every later episode in the replay
+    is one of them."""
+    env = envs.make_env("point_mass")
+    tr = make_train(presets.get("quick", **{**TINY, "reset_pool_size": 3}), env, num_envs=2,
+                    episode_length=4, num_timesteps=400, num_eval_envs=1)
+    ts = tr.init(seed_keys(0, 1))
+    pool_obs = np.asarray(envs.reset_pool(env, jax.random.split(ts.seeds.key[0])[1], 3).obs)
+    ts, m = tr.epoch(ts, 12)
+    rb = jax.device_get(ts.seeds.replay)
+    obs = rb.obs[0, :24].reshape(12, 2, -1)
+    ended = np.maximum(rb.terminal[0, :24], rb.truncation[0, :24]).reshape(12, 2)
+    firsts = obs[1:][ended[:-1] > 0]
+    assert len(firsts) == 4 and np.isfinite(float(m["critic_loss"][0]))
+    for o in firsts:
+        assert np.isclose(pool_obs, o, atol=1e-6).all(1).any(), (o, pool_obs)
