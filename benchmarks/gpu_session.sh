@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One device call. Usage (after the install line): bash benchmarks/gpu_session.sh MODE $OUT SECONDS
 #   core: throughput table (paper protocol, then 1024 envs), then a 3-seed esac_flow Ant learning run until the time is up
+#   tp / learn: the two halves of core, each with the whole call (two warm calls back to back)
 #   perf: env-step / update overheads, per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
 #   collapse: experiments.collapse, shared and independent critics as two concurrent processes
@@ -47,18 +48,21 @@ elif [ "$mode" = devices ]; then
 elif [ "$mode" = flags ]; then
   timeout $(left) python3 -m benchmarks.xla_flags --env ant --setting paper --methods esac_flow_tide \
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"
-elif [ "$mode" = core ]; then
+elif [ "$mode" = core ] || [ "$mode" = tp ] || [ "$mode" = learn ]; then
   M=sac,sdac,esac_flow_tide,esac_flow_best_of_n  # the core table; precision/fused variants: table, perf
-  timeout $(( $(left) * 62 / 100 )) python3 -m benchmarks.throughput --env ant --settings paper,parallel \
-    --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
-  echo "learning run with $(left)s left"
-  # 20 envs x 4 updates per vectorised step keeps the paper's 1 update per 5 env steps with a
-  # quarter of its sequential acting steps; short epochs (5k env steps) so a run cut by the time
-  # limit still leaves its curve.
-  timeout $(left) python3 -m esac_mjx.cli --env ant --preset esac_flow --num-timesteps 1000000 \
-    --num-seeds 3 --num-envs 20 --updates-per-step 4 --num-evals 200 --num-eval-envs 5 --no-checkpoint \
-    --logdir "$out/ant_esac_flow" 2>&1 | quiet | tail -40
-  rm -rf "$out/ant_esac_flow/tb"
+  share=62; [ "$mode" = tp ] && share=100
+  [ "$mode" = learn ] || timeout $(( $(left) * share / 100 )) python3 -m benchmarks.throughput --env ant \
+    --settings paper,parallel --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
+  if [ "$mode" != tp ]; then
+    echo "learning run with $(left)s left"
+    # 20 envs x 4 updates per vectorised step keeps the paper's 1 update per 5 env steps with a
+    # quarter of its sequential acting steps; short epochs (5k env steps) so a run cut by the time
+    # limit still leaves its curve.
+    timeout $(left) python3 -m esac_mjx.cli --env ant --preset esac_flow --num-timesteps 1000000 \
+      --num-seeds 3 --num-envs 20 --updates-per-step 4 --num-evals 200 --num-eval-envs 5 --no-checkpoint \
+      --logdir "$out/ant_esac_flow" 2>&1 | quiet | tail -40
+    rm -rf "$out/ant_esac_flow/tb"
+  fi
 else
   timeout $(( $(left) / 6 )) python3 -m benchmarks.overheads --env ant --out "$out/overheads.jsonl" 2>&1 | quiet | tail -3
   timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
