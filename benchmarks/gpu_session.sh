@@ -50,7 +50,7 @@ elif [ "$mode" = flags ]; then
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"
 elif [ "$mode" = core ] || [ "$mode" = tp ] || [ "$mode" = learn ]; then
   M=sac,sdac,esac_flow_tide,esac_flow_best_of_n  # the core table; precision/fused variants: table, perf
-  share=62; [ "$mode" = tp ] && share=100
+  share=62; [ "$mode" = tp ] && share=100 && M=$M,sac_pool
   [ "$mode" = learn ] || timeout $(( $(left) * share / 100 )) python3 -m benchmarks.throughput --env ant \
     --settings paper,parallel --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
   if [ "$mode" != tp ]; then
