@@ -175,8 +175,9 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
         draw = lambda: auto_reset(key, E)
     else:
         draw = lambda: jax.vmap(env.reset)(jax.random.split(key, E))
-    # Off by default: inside the trainer's epoch scan this cond made a CPU SAC iteration 12.6x
-    # slower (97.5 vs 7.8 ms, benchmarks/RESULTS.md) though it saves ~15% of a lone env step.
+    # Off by default: inside the trainer's epoch scan (one seed, unbatched) this cond made a CPU
+    # SAC iteration 12.6x slower (97.5 vs 7.8 ms, benchmarks/RESULTS.md) though it saves ~15% of
+    # a lone env step; the trainer's way to skip the reset is a pool (cfg.reset_pool_size).
     fresh = jax.lax.cond(done.any(), draw, lambda: nst) if skip_idle_reset else draw()
     sel = lambda f, o: jnp.where(done.reshape(done.shape + (1,) * (o.ndim - 1)) > 0, f, o)
     # Reset states replace finished ones leaf by leaf (the pytrees have identical structure).
