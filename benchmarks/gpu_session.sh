@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One device call. Usage (after the install line): bash benchmarks/gpu_session.sh MODE $OUT SECONDS
 #   core: throughput table (paper protocol, then 1024 envs), then a 3-seed esac_flow Ant learning run until the time is up
-#   tp / learn: the two halves of core, each with the whole call (two warm calls back to back)
+#   tp / learn: the two halves of core, each with the whole call (two warm calls back to back);
+#        SETTINGS=parallel bash ... tp: only the 1024-env half of the table
 #   perf: env-step / update overheads, per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
 #   collapse: experiments.collapse, shared and independent critics as two concurrent processes
@@ -52,7 +53,7 @@ elif [ "$mode" = core ] || [ "$mode" = tp ] || [ "$mode" = learn ]; then
   M=sac,sdac,esac_flow_tide,esac_flow_best_of_n  # the core table; precision/fused variants: table, perf
   share=62; [ "$mode" = tp ] && share=100 && M=$M,sac_pool
   [ "$mode" = learn ] || timeout $(( $(left) * share / 100 )) python3 -m benchmarks.throughput --env ant \
-    --settings paper,parallel --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
+    --settings ${SETTINGS:-paper,parallel} --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
   if [ "$mode" != tp ]; then
     echo "learning run with $(left)s left"
     # 20 envs x 4 updates per vectorised step keeps the paper's 1 update per 5 env steps with a
