@@ -51,7 +51,7 @@ elif [ "$mode" = flags ]; then
     --timeout $(( $(left) / 6 )) --out "$out/xla_flags.jsonl" 2>&1 | quiet | tee "$out/xla_flags.log"
 elif [ "$mode" = core ] || [ "$mode" = tp ] || [ "$mode" = learn ]; then
   M=sac,sdac,esac_flow_tide,esac_flow_best_of_n  # the core table; precision/fused variants: table, perf
-  share=62; [ "$mode" = tp ] && share=100 && M=$M,sac_pool
+  share=62; [ "$mode" = tp ] && share=100 && M=$M,sac_fresh_reset
   [ "$mode" = learn ] || timeout $(( $(left) * share / 100 )) python3 -m benchmarks.throughput --env ant \
     --settings ${SETTINGS:-paper,parallel} --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
   if [ "$mode" != tp ]; then
@@ -69,7 +69,7 @@ else
   timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
     --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings parallel \
-    --methods sac,sac_pool,esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
+    --methods sac,sac_fresh_reset,esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_parallel.log"
 fi
 echo "total $(( $(date +%s) - t0 ))s"

@@ -58,11 +58,13 @@ class ESACConfig:
     batch_size: int = _f(256, "replay minibatch per gradient step")
     buffer_size: int = _f(1_000_000, "replay capacity in transitions per seed (capped at num_timesteps)")
     updates_per_step: int = _f(1, "gradient steps per vectorised env step")
-    reset_pool_size: int = _f(0, "P: 0 restarts each finished episode from a fresh env.reset state "
-                              "(computed on every env step, kept where an episode ended); P > 0 "
-                              "draws P reset states once per epoch and restarts from those, chosen "
-                              "at random, so no step pays for a reset (restarts within an epoch "
-                              "may repeat a state; Brax reuses one state per env forever)")
+    reset_pool_size: int = _f(1024, "P > 0: restart finished episodes from P exact env.reset states "
+                              "per seed, drawn once from the seed's key and chosen at random, so no "
+                              "env step pays for a reset (each restart is an exact reset draw, but "
+                              "from a fixed sample of P; Brax reuses one state per env); 0: a fresh "
+                              "env.reset on every step, kept where an episode ended (SAC 1.45x "
+                              "slower on an H100 at 5 envs). Envs with their own auto_reset "
+                              "(Playground) use that instead")
     policy_delay: int = _f(2, "critic steps per policy + target update")
     alpha_delay: int = _f(250, "critic steps per temperature update")
     # --- optimisation

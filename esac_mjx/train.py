@@ -25,6 +25,7 @@ class SeedState:
     replay: replay.Replay
     env: envs.EnvCarry
     key: jax.Array
+    reset_key: jax.Array   # fixed for the run: the restart pool's key (cfg.reset_pool_size)
 
 
 @flax.struct.dataclass
@@ -64,7 +65,7 @@ class Trainer:
             explore=self.agent.init_explore(k_ex, self.num_envs),
             replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
             env=envs.reset(self.env, k_env, self.num_envs),
-            key=k_run)
+            key=k_run, reset_key=jax.random.fold_in(k_env, 1))
 
     def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
@@ -154,17 +155,18 @@ class Trainer:
         acc.update(upd_acc)
         return TrainState(seeds, env_steps, g), acc
 
-    def _reset_pool(self, ts: TrainState) -> tuple[TrainState, Any]:
-        """Each seed's restart pool for this epoch (cfg.reset_pool_size states), or None."""
+    def _reset_pool(self, ts: TrainState) -> Any:
+        """Each seed's restart pool (cfg.reset_pool_size states), or None (then envs.step draws a
+        fresh reset, or the env's own auto_reset pool, every step). The same states all run long:
+        they come from the seed's fixed reset_key, recomputed (one batched reset) at each epoch's
+        start rather than stored, so how the run is split into epochs changes nothing."""
         P = self.cfg.reset_pool_size
-        if P == 0:
-            return ts, None
-        keys = jax.vmap(jax.random.split)(ts.seeds.key)
-        pool = jax.vmap(lambda k: envs.reset_pool(self.env, k, P))(keys[:, 1])
-        return ts.replace(seeds=ts.seeds.replace(key=keys[:, 0])), pool
+        if P == 0 or hasattr(self.env, "auto_reset"):
+            return None
+        return jax.vmap(lambda k: envs.reset_pool(self.env, k, P))(ts.seeds.reset_key)
 
     def _epoch_impl(self, ts: TrainState, length: int):
-        ts, pool = self._reset_pool(ts)
+        pool = self._reset_pool(ts)
         ts, acc = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None, length=length)
         # NaN guard: the first iteration (any seed) whose logged losses / Q values went non-finite.
         bad = sum(~jnp.isfinite(s).reshape(length, -1).all(1) for s, _ in acc.values())

@@ -181,16 +181,17 @@ def test_reset_pool_restarts_from_pool_states():
     assert not np.allclose(np.asarray(obs[2]), np.asarray(obs0[2]))  # not the fresh-reset path
 
 
-def test_trainer_reset_pool_is_drawn_per_epoch_from_the_seed_key():
-    """With cfg.reset_pool_size = P, each epoch's restarts come from P reset states drawn from the
-    seed's key at the epoch's start: the first observation of every later episode in the replay
-    is one of them."""
+def test_trainer_restarts_from_the_seeds_fixed_reset_pool():
+    """With cfg.reset_pool_size = P, restarts come from P reset states drawn from the seed's fixed
+    reset_key: the first observation of every later episode in the replay, over two epochs, is
+    one of them (and the fixed pool is why the epoch-split test holds with the pool on)."""
     env = envs.make_env("point_mass")
     tr = make_train(presets.get("quick", **{**TINY, "reset_pool_size": 3}), env, num_envs=2,
                     episode_length=4, num_timesteps=400, num_eval_envs=1)
     ts = tr.init(seed_keys(0, 1))
-    pool_obs = np.asarray(envs.reset_pool(env, jax.random.split(ts.seeds.key[0])[1], 3).obs)
-    ts, m = tr.epoch(ts, 12)
+    pool_obs = np.asarray(envs.reset_pool(env, ts.seeds.reset_key[0], 3).obs)
+    ts, m = tr.epoch(ts, 6)
+    ts, m = tr.epoch(ts, 6)
     rb = jax.device_get(ts.seeds.replay)
     obs = rb.obs[0, :24].reshape(12, 2, -1)
     ended = np.maximum(rb.terminal[0, :24], rb.truncation[0, :24]).reshape(12, 2)
