@@ -16,10 +16,10 @@ import time
 import jax
 import jax.numpy as jnp
 
+from benchmarks.profile import random_batch
 from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
 from esac_mjx.agent import Agent
-from esac_mjx.replay import Batch
 
 
 def interleaved(fns: dict[str, tuple], rounds: int = 15, reps: int = 3) -> dict[str, float]:
@@ -62,11 +62,7 @@ def update_rows(obs_dim: int, d: int, batch_size: int) -> dict[str, float]:
     ag = Agent(presets.get("sac", batch_size=batch_size), obs_dim, d, 10**6)
     key = jax.random.PRNGKey(0)
     st = ag.init(key)
-    ks = jax.random.split(key, 4)
-    b = Batch(jax.random.normal(ks[0], (batch_size, obs_dim)),
-              jax.random.uniform(ks[1], (batch_size, d), minval=-1),
-              jax.random.normal(ks[2], (batch_size,)), jax.random.normal(ks[3], (batch_size, obs_dim)),
-              jnp.zeros(batch_size))
+    b = random_batch(key, batch_size, obs_dim, d)
 
     def update(st, b, k):
         k1, k2, k3 = jax.random.split(k, 3)

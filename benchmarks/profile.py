@@ -87,6 +87,13 @@ def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per
     return act + updates_per_step * (f["critic_step"] + f["policy_step"] / cfg.policy_delay)
 
 
+def random_batch(key: jax.Array, B: int, obs_dim: int, d: int) -> Batch:
+    """A replay minibatch of random values (timings do not depend on them; no episode ends)."""
+    ks = jax.random.split(key, 4)
+    return Batch(jax.random.normal(ks[0], (B, obs_dim)), jax.random.uniform(ks[1], (B, d), minval=-1),
+                 jax.random.normal(ks[2], (B,)), jax.random.normal(ks[3], (B, obs_dim)), jnp.zeros(B))
+
+
 def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tuple, float]]:
     """name -> (jitted fn, args, counted MLP FLOPs of one call)."""
     obs_dim, d = envs.env_dims(env)
@@ -99,9 +106,7 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     ex = ag.init_explore(key, E)
     carry = envs.reset(env, key, E)
     obs = carry.state.obs
-    ks = jax.random.split(key, 4)
-    batch = Batch(jax.random.normal(ks[0], (B, obs_dim)), jax.random.uniform(ks[1], (B, d), minval=-1),
-                  jax.random.normal(ks[2], (B,)), jax.random.normal(ks[3], (B, obs_dim)), jnp.zeros(B))
+    batch = random_batch(key, B, obs_dim, d)
     rb = replay.create(100_000, obs_dim, d)
     a_rand = jax.random.uniform(key, (E, d), minval=-1)
 
