@@ -14,7 +14,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
 from benchmarks.profile import random_batch
 from benchmarks.rows import emit_row
