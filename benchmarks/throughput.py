@@ -33,7 +33,7 @@ METHODS = {
     "esac_flow_tide_fused_bf16": ("esac_flow", {"precision": "bf16", "fused_sampling": True}),
     "esac_flow_tide_fused_tf32": ("esac_flow", {"fused_sampling": True}),
     "esac_flow_tide_unrolled": ("esac_flow", {"chain_unroll": 20}),
-    # The default restarts from a per-epoch pool of reset states; these draw a fresh reset every step.
+    # The default restarts from each seed's fixed pool of reset states; these draw a fresh reset every step.
     "sac_fresh_reset": ("sac", {"reset_pool_size": 0}),
     "esac_flow_tide_fresh_reset": ("esac_flow", {"reset_pool_size": 0}),
     "esac_flow_best_of_n_unrolled": ("esac_flow", {"exploration": "best_of_n", "chain_unroll": 20}),

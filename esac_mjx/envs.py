@@ -153,7 +153,7 @@ def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
 
 def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int,
          skip_idle_reset: bool = False, pool: Any = None):
-    """Step every env; finished episodes restart from a freshly drawn reset state.
+    """Step every env; finished episodes restart from a reset state.
     Returns (carry, transition, done, return of each episode that ended here (else 0)).
     Restart states come from `pool` when given (a batch of reset states, see `reset_pool`),
     else from `env.auto_reset(key, E)` where the env has one (Playground envs: a pool of reset
