@@ -5,6 +5,8 @@
 #        SETTINGS=parallel bash ... tp: only the 1024-env half of the table
 #   perf: env-step / update overheads, per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
+#   profile: per-part profile (tf32, bf16, fused), then the paper-protocol precision / fused /
+#            unrolled variants of esac_flow TIDE beside the default (no Brax SAC: it alone takes ~170 s)
 #   collapse: experiments.collapse, shared and independent critics as two concurrent processes
 #             (STEPS env steps each, default 50000; 3 seeds), then the figures
 #   ablation: experiments.exploration_ablation on Ant, flow backbone: tide, ucb, thompson and SDAC
@@ -22,6 +24,12 @@ python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__,
 if [ "$mode" = table ]; then
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper \
     --methods esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sac,sdac \
+    --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
+elif [ "$mode" = profile ]; then
+  timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
+    --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
+  timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper --no-brax \
+    --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = collapse ]; then
   for m in shared independent; do  # two JAX processes on one GPU: each takes at most 45% of its memory
