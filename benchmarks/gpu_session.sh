@@ -3,9 +3,11 @@
 #   core: throughput table (paper protocol, then 1024 envs), then a 3-seed esac_flow Ant learning run until the time is up
 #   tp / learn: the two halves of core, each with the whole call (two warm calls back to back);
 #        SETTINGS=parallel bash ... tp: only the 1024-env half of the table
+#   parallel: the 1024-env table (core methods, sac_fresh_reset, Brax SAC), then 4096 envs x 64
+#             updates per step (performance target 5) for esac_flow TIDE (tf32, bf16) and sac
 #   perf: env-step / update overheads, per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
-#   profile: per-part profile (tf32, bf16, fused), then the paper-protocol precision / fused /
+#   profile: fused-kernel block-size sweep (benchmarks/kernel_sweep.py), per-part profile (tf32, bf16, fused), then the paper-protocol precision / fused /
 #            unrolled variants of esac_flow TIDE beside the default (no Brax SAC: it alone takes ~170 s)
 #   collapse: experiments.collapse, shared and independent critics as two concurrent processes
 #             (STEPS env steps each, default 50000; 3 seeds), then the figures
@@ -26,11 +28,17 @@ if [ "$mode" = table ]; then
     --methods esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sac,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = profile ]; then
+  timeout 75 python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
   timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
     --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
+elif [ "$mode" = parallel ]; then
+  timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel \
+    --methods sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
+  timeout $(left) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
+    --methods esac_flow_tide,esac_flow_tide_bf16,sac --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
 elif [ "$mode" = collapse ]; then
   for m in shared independent; do  # two JAX processes on one GPU: each takes at most 45% of its memory
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout $(( $(left) - 30 )) python3 -m experiments.collapse --env ant --num-timesteps ${STEPS:-50000} \

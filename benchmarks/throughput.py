@@ -21,6 +21,8 @@ SETTINGS = {
     "paper": {"num_envs": 5, "updates_per_step": 1, "batch_size": 256, "iters": 300},
     # Massively parallel: 1024 envs, one gradient step per 64 env steps.
     "parallel": {"num_envs": 1024, "updates_per_step": 16, "batch_size": 256, "iters": 20},
+    # Performance target 5 (issue 8): 4096 envs, one gradient step per 64 env steps.
+    "massive": {"num_envs": 4096, "updates_per_step": 64, "batch_size": 256, "iters": 5},
 }
 METHODS = {
     "sac": ("sac", {}),

@@ -1,0 +1,69 @@
+"""One sampling-sized MLP call, plain XLA vs the fused Pallas kernel, across kernel block sizes.
+
+python -m benchmarks.kernel_sweep --out kernel_sweep.jsonl
+
+The policy loss's candidate sampling calls the K stacked [256, 256, 256] Mish policy MLPs on
+B x N_mc rows each, T times per update; this times one such call (all heads, vmapped as in
+`backbones.sample_heads`) so the kernel's block size can be chosen from measurements, beside the
+plain XLA path at each precision and the matmul ceilings of the same process."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.profile import matmul_ceilings, mlp_flops, timeit
+from benchmarks.rows import emit_row
+from esac_mjx import kernels, presets
+from esac_mjx.networks import MLP
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--rows", type=int, default=256 * 64, help="rows per head (default B x N_mc)")
+    p.add_argument("--fan-in", type=int, default=27 + 8 + 16, help="obs + action + time embedding (Ant)")
+    p.add_argument("--out-dim", type=int, default=8)
+    p.add_argument("--block-rows", default="32,64,128,256")
+    p.add_argument("--out", default="kernel_sweep.jsonl")
+    a = p.parse_args(argv)
+    cfg = presets.get("esac_flow")
+    K, hidden = cfg.num_heads, cfg.hidden
+    flops = K * a.rows * mlp_flops(a.fan_in, hidden, a.out_dim)
+    gpu = jax.default_backend() != "cpu"
+    ceil = matmul_ceilings(8192 if gpu else 1024)
+    device = str(jax.devices()[0].device_kind)
+
+    def emit(row: dict[str, Any], dt: float | None = None) -> None:
+        if dt is not None:
+            row |= {"ms": 1e3 * dt, "tflops_per_s": flops / dt / 1e12}
+        emit_row(a.out, {"device": device, "date": time.strftime("%Y-%m-%d"), "heads": K,
+                         "rows_per_head": a.rows, "fan_in": a.fan_in, "hidden": list(hidden), **row})
+
+    emit({"part": "matmul_ceiling_tflops", **ceil})
+    x = jax.random.normal(jax.random.PRNGKey(0), (K, a.rows, a.fan_in))
+    for prec in ("tf32", "bf16"):
+        net = MLP(hidden, a.out_dim, cfg.activation, prec)
+        params = jax.vmap(lambda k: net.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(1), K))
+        plain = jax.jit(jax.vmap(net.apply))
+        emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
+        ks, bs = kernels.mlp_layers(params["params"])
+        cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
+        for br in (int(b) for b in a.block_rows.split(",")):
+            fused = jax.jit(jax.vmap(lambda x_, k_, b_: kernels.fused_mlp(
+                x_, k_, b_, block_rows=br, compute_dtype=cd)))
+            try:
+                dt = timeit(fused, x, ks, bs) if gpu else None
+                err = float(jnp.abs(fused(x, ks, bs) - plain(params, x)).max())
+                emit({"path": "pallas", "precision": prec, "block_rows": br, "max_abs_diff": err}, dt)
+            except Exception as e:  # a block size Triton cannot lower: the row says why
+                emit({"path": "pallas", "precision": prec, "block_rows": br,
+                      "error": f"{type(e).__name__}: {e}"[:300]})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
