@@ -5,6 +5,9 @@
 #        SETTINGS=parallel bash ... tp: only the 1024-env half of the table
 #   parallel: the 1024-env table (core methods, sac_fresh_reset, Brax SAC), then 4096 envs x 64
 #             updates per step (performance target 5) for esac_flow TIDE (tf32, bf16) and sac
+#   learnc: a 3-seed esac_flow Ant learning run (STEPS env steps, default 300000) that goes on across
+#           calls on the same warm machine: it lives in runs/gpu_learn (git-ignored, so kept there
+#           between warm calls), resumes from its last checkpoint, and copies its logs to $OUT
 #   perf: env-step / update overheads, per-part profile (tf32, bf16, fused), then the 1024-env throughput table
 #   table: the paper-protocol throughput table alone (for a short call)
 #   profile: fused-kernel block-size sweep (benchmarks/kernel_sweep.py), per-part profile (tf32, bf16, fused), then the paper-protocol precision / fused /
@@ -39,6 +42,15 @@ elif [ "$mode" = parallel ]; then
     --methods sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,sac --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
+elif [ "$mode" = learnc ]; then
+  d=runs/gpu_learn
+  if [ -f $d/config.json ]; then args="--resume $d"; echo "resuming $d"
+  else args="--env ${ENV:-ant} --preset ${PRESET:-esac_flow} --num-timesteps ${STEPS:-300000} --num-seeds 3
+    --num-envs 20 --updates-per-step 4 --num-evals ${EVALS:-$(( ${STEPS:-300000} / 5000 ))} --num-eval-envs 5 --logdir $d"; fi
+  # SIGINT, not SIGTERM: the CLI then writes its summary; the last finished epoch's checkpoint stays.
+  timeout -s INT $(left) python3 -m esac_mjx.cli $args --no-render ${OVERRIDES:-} 2>&1 | quiet | tail -30
+  mkdir -p "$out/gpu_learn" && (cd $d && find . -path ./checkpoints -prune -o -path ./tb -prune -o -type f -print \
+    | xargs -I{} cp --parents {} "$out/gpu_learn/")
 elif [ "$mode" = collapse ]; then
   for m in shared independent; do  # two JAX processes on one GPU: each takes at most 45% of its memory
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout $(( $(left) - 30 )) python3 -m experiments.collapse --env ant --num-timesteps ${STEPS:-50000} \
