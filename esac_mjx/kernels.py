@@ -36,7 +36,7 @@ def _kernel(num_layers: int, compute_dtype, x_ref, *refs):
     w_refs, b_refs, o_ref = refs[:num_layers], refs[num_layers:2 * num_layers], refs[-1]
     h = x_ref[...]
     for i in range(num_layers):
-        h = jnp.dot(h.astype(compute_dtype), w_refs[i][...].astype(compute_dtype),
+        h = jnp.dot(h.astype(compute_dtype), w_refs[i][...],
                     preferred_element_type=jnp.float32) + b_refs[i][...].astype(jnp.float32)
         if i < num_layers - 1:
             h = mish(h)
@@ -60,7 +60,9 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     dims = [fan_in] + [k.shape[1] for k in kernels]
     pdims = [_pow2(d) for d in dims]
     rows = jnp.pad(rows, ((0, Rp - R), (0, pdims[0] - fan_in)))
-    ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1])))
+    # Cast outside the kernel: each program loads every weight matrix whole, and bf16 halves the
+    # on-chip memory that takes (a 256 x 256 f32 matrix alone exceeds an H100 SM's shared memory).
+    ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1]))).astype(compute_dtype)
           for i, k in enumerate(kernels)]
     bs = [jnp.pad(b, (0, pdims[i + 1] - b.shape[0]))[None] for i, b in enumerate(biases)]
     L = len(kernels)
