@@ -7,7 +7,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Any
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -61,8 +62,19 @@ def raw_env_rate(env, num_envs: int, iters: int) -> float:
     return num_envs * iters / (time.perf_counter() - t0)
 
 
-def ours_rate(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any],
-              num_seeds: int = 1) -> dict[str, float]:
+class Prepared(NamedTuple):
+    trainer: Any
+    state: Any
+    iters: int
+    num_seeds: int
+    compile_s: float
+
+
+def prepare(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any],
+            num_seeds: int = 1) -> Prepared:
+    """Build the trainer and its state and compile the epoch (ahead of time: the jit's own cache
+    then holds the executable, so the first timed call does not compile). Thread-safe, so main()
+    compiles the next methods while it times the current one."""
     E, ups, iters = setting["num_envs"], setting["updates_per_step"], setting["iters"]
     cfg = presets.get(preset, batch_size=setting["batch_size"], updates_per_step=ups,
                       warmup_steps=E, buffer_size=max(100_000, 4 * E * iters), **overrides)
@@ -70,17 +82,43 @@ def ours_rate(env, preset: str, overrides: dict[str, Any], setting: dict[str, An
                     num_eval_envs=1)
     ts = tr.init(seed_keys(0, num_seeds))
     t0 = time.perf_counter()
-    ts, m = tr.epoch(ts, iters)  # compile + first epoch (covers the short warm-up)
+    tr._epoch.lower(ts, iters).compile()
+    return Prepared(tr, ts, iters, num_seeds, time.perf_counter() - t0)
+
+
+def measure(p: Prepared) -> dict[str, float]:
+    """Steady-state rates of the second epoch (the first covers the short warm-up)."""
+    tr, ts, iters = p.trainer, p.state, p.iters
+    E = tr.num_envs
+    t0 = time.perf_counter()
+    ts, m = tr.epoch(ts, iters)
     jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t0
+    first = time.perf_counter() - t0
     g0 = int(ts.grad_steps)
     t0 = time.perf_counter()
     ts, m = tr.epoch(ts, iters)
     jax.block_until_ready(m)
     dt = time.perf_counter() - t0
-    return {"env_steps_per_s": num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
-            "iteration_ms": 1e3 * dt / iters, "first_epoch_s": compile_s,
+    return {"env_steps_per_s": p.num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+            "iteration_ms": 1e3 * dt / iters, "compile_s": p.compile_s, "first_epoch_s": first,
             "finite": bool(jnp.isfinite(m["critic_loss"]).all())}
+
+
+def ours_rate(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any],
+              num_seeds: int = 1) -> dict[str, float]:
+    return measure(prepare(env, preset, overrides, setting, num_seeds))
+
+
+def _error(e: Exception) -> dict[str, str]:
+    return {"error": f"{type(e).__name__}: {e}"[:300]}
+
+
+def _outcome(job) -> Any:
+    """A finished prepare() job's Prepared, or its error row."""
+    try:
+        return job.result()
+    except Exception as e:
+        return _error(e)
 
 
 def main(argv=None) -> int:
@@ -90,6 +128,8 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma list of {list(METHODS)}")
     p.add_argument("--brax", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--out", default="throughput.jsonl")
+    p.add_argument("--compile-workers", type=int, default=4,
+                   help="threads compiling the methods' epochs ahead of their timing (1: one at a time)")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     device = str(jax.devices()[0].device_kind)
@@ -98,27 +138,41 @@ def main(argv=None) -> int:
         row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
         emit_row(a.out, row)
 
+    def emit_brax(name: str, s: dict[str, Any]) -> None:
+        try:
+            from benchmarks.brax_sac import run_brax_sac
+            steps = 30_000 if name == "paper" else 300_000
+            r = run_brax_sac(a.env, steps, s["num_envs"], s["batch_size"], s["updates_per_step"],
+                             episode_length=1000, min_replay_size=min(2000, steps // 4),
+                             max_replay_size=max(100_000, steps), num_evals=4)
+        except Exception as e:
+            r = _error(e)
+        emit({"setting": name, "method": "brax_sac", **{k: v for k, v in s.items() if k != "iters"}, **r})
+
+    methods = a.methods.split(",")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        p.error(f"unknown method(s) {unknown}; known: {list(METHODS)}")
     for name in a.settings.split(","):
         s = SETTINGS[name]
+        # All methods compile at once in worker threads (XLA releases the GIL), and only then does
+        # anything get timed: XLA's GPU autotuner runs kernels on the device while it compiles, so
+        # a compile beside a timed run would perturb it.
+        with ThreadPoolExecutor(max_workers=max(1, a.compile_workers)) as pool:
+            jobs = {m: pool.submit(prepare, env, *METHODS[m], s) for m in methods}
+            done = {m: _outcome(j) for m, j in jobs.items()}
         emit({"setting": name, "method": "raw_mjx", "num_envs": s["num_envs"],
               "env_steps_per_s": raw_env_rate(env, s["num_envs"], 200)})
-        for m in a.methods.split(","):
-            preset, over = METHODS[m]
+        for m in methods:
             try:
-                r = ours_rate(env, preset, over, s)
+                r = measure(done[m]) if isinstance(done[m], Prepared) else done[m]
             except Exception as e:  # keep measuring the others; the row says what broke
-                r = {"error": f"{type(e).__name__}: {e}"[:300]}
-            emit({"setting": name, "method": m, **{k: v for k, v in s.items() if k != "iters"}, **r})
+                r = _error(e)
+            emit({"setting": name, "method": m, "compile_workers": a.compile_workers,
+                  **{k: v for k, v in s.items() if k != "iters"}, **r})
+            done[m] = None  # free the method's device state before the next
         if a.brax:
-            try:
-                from benchmarks.brax_sac import run_brax_sac
-                steps = 30_000 if name == "paper" else 300_000
-                r = run_brax_sac(a.env, steps, s["num_envs"], s["batch_size"], s["updates_per_step"],
-                                 episode_length=1000, min_replay_size=min(2000, steps // 4),
-                                 max_replay_size=max(100_000, steps), num_evals=4)
-            except Exception as e:
-                r = {"error": f"{type(e).__name__}: {e}"[:300]}
-            emit({"setting": name, "method": "brax_sac", **{k: v for k, v in s.items() if k != "iters"}, **r})
+            emit_brax(name, s)
     return 0
 
 
