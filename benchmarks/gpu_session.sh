@@ -3,8 +3,9 @@
 #   core: throughput table (paper protocol, then 1024 envs), then a 3-seed esac_flow Ant learning run until the time is up
 #   tp / learn: the two halves of core, each with the whole call (two warm calls back to back);
 #        SETTINGS=parallel bash ... tp: only the 1024-env half of the table
-#   parallel: the 1024-env table (core methods, Brax SAC), then 4096 envs x 64 updates per step
-#             (performance target 5) for esac_flow TIDE (tf32, bf16)
+#   parallel: the 1024-env table (core methods, sac_fresh_reset, bf16, Brax SAC), then 4096 envs x 64
+#             updates per step (performance target 5) for esac_flow TIDE (tf32, bf16, fused bf16),
+#             then the fused-kernel block-size sweep
 #   learnc: a 3-seed esac_flow Ant learning run (STEPS env steps, default 300000) that goes on across
 #           calls on the same warm machine: it lives in runs/gpu_learn (git-ignored, so kept there
 #           between warm calls), resumes from its last checkpoint, and copies its logs to $OUT
@@ -38,10 +39,12 @@ elif [ "$mode" = profile ]; then
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = parallel ]; then
-  timeout $(( $(left) * 72 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel \
-    --methods sac,sdac,esac_flow_tide,esac_flow_best_of_n --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
-  timeout $(left) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
-    --methods esac_flow_tide,esac_flow_tide_bf16 --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
+  timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel \
+    --methods sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16 \
+    --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
+  timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
+    --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
+  timeout $(left) python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
 elif [ "$mode" = learnc ]; then
   d=runs/gpu_learn
   if [ -f $d/config.json ]; then args="--resume $d"; echo "resuming $d"
