@@ -39,10 +39,12 @@ elif [ "$mode" = profile ]; then
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = parallel ]; then
-  timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel \
-    --methods sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16 \
-    --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
-  timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
+  # SHORT=1 (a call of ~400 s): the four core methods and Brax SAC, then the kernel sweep
+  if [ "${SHORT:-0}" = 1 ]; then M=sac,sdac,esac_flow_tide,esac_flow_best_of_n; share=85
+  else M=sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16; share=60; fi
+  timeout $(( $(left) * share / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel \
+    --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
+  [ "${SHORT:-0}" = 1 ] || timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
   timeout $(left) python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
 elif [ "$mode" = learnc ]; then
