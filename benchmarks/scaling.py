@@ -10,7 +10,7 @@ import time
 import jax
 
 from benchmarks.rows import emit_row
-from benchmarks.throughput import SETTINGS, ours_rate
+from benchmarks.throughput import SETTINGS, measure_or_error, prepare_all
 from esac_mjx import envs
 
 
@@ -22,6 +22,7 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", default="5,64,256,1024,4096")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--out", default="scaling.jsonl")
+    p.add_argument("--compile-workers", type=int, default=4, help="threads compiling the sizes ahead of timing")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     device = str(jax.devices()[0].device_kind)
@@ -31,19 +32,20 @@ def main(argv=None) -> int:
         emit_row(a.out, row)
 
     base = {**SETTINGS["paper"], "iters": a.iters}
+    specs, rows = {}, {}
     for n in [int(x) for x in a.seeds.split(",") if x]:
-        try:
-            emit({"axis": "seeds", "num_seeds": n, "num_envs": base["num_envs"],
-                  **ours_rate(env, a.preset, {}, base, num_seeds=n)})
-        except Exception as e:  # e.g. out of memory at the largest sizes: record and go on
-            emit({"axis": "seeds", "num_seeds": n, "error": f"{type(e).__name__}: {e}"[:300]})
+        specs[f"seeds{n}"] = (env, a.preset, {}, base, n)
+        rows[f"seeds{n}"] = {"axis": "seeds", "num_seeds": n, "num_envs": base["num_envs"]}
     for e_ in [int(x) for x in a.num_envs.split(",") if x]:
         s = {**base, "num_envs": e_, "updates_per_step": max(1, e_ // 64), "iters": max(5, a.iters * 5 // max(e_, 5))}
-        try:
-            emit({"axis": "num_envs", "num_seeds": 1, "num_envs": e_, "updates_per_step": s["updates_per_step"],
-                  **ours_rate(env, a.preset, {}, s)})
-        except Exception as e:
-            emit({"axis": "num_envs", "num_envs": e_, "error": f"{type(e).__name__}: {e}"[:300]})
+        specs[f"envs{e_}"] = (env, a.preset, {}, s, 1)
+        rows[f"envs{e_}"] = {"axis": "num_envs", "num_seeds": 1, "num_envs": e_,
+                             "updates_per_step": s["updates_per_step"]}
+    # Every size compiles at once (threads), then each is timed alone; an error (e.g. out of
+    # memory at the largest sizes) is that size's row and the others go on.
+    done = prepare_all(specs, a.compile_workers)
+    for k, row in rows.items():
+        emit({**row, "compile_workers": a.compile_workers, **measure_or_error(done.pop(k))})
     return 0
 
 

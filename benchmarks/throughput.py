@@ -104,20 +104,32 @@ def measure(p: Prepared) -> dict[str, float]:
             "finite": bool(jnp.isfinite(m["critic_loss"]).all())}
 
 
-def ours_rate(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any],
-              num_seeds: int = 1) -> dict[str, float]:
-    return measure(prepare(env, preset, overrides, setting, num_seeds))
-
-
 def _error(e: Exception) -> dict[str, str]:
     return {"error": f"{type(e).__name__}: {e}"[:300]}
 
 
-def _outcome(job) -> Any:
-    """A finished prepare() job's Prepared, or its error row."""
+def prepare_all(specs: dict[str, tuple], workers: int) -> dict[str, Any]:
+    """name -> Prepared (or its error row) for each name -> prepare() arguments, compiled at once
+    in `workers` threads (XLA releases the GIL while it compiles). Time nothing meanwhile: XLA's
+    GPU autotuner runs kernels on the device while it compiles, which would perturb a timed run."""
+    def outcome(job) -> Any:
+        try:
+            return job.result()
+        except Exception as e:
+            return _error(e)
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        jobs = {k: pool.submit(prepare, *args) for k, args in specs.items()}
+        return {k: outcome(j) for k, j in jobs.items()}
+
+
+def measure_or_error(p: Any) -> dict[str, Any]:
+    """measure() of a Prepared, or the error row it already is / that measuring raised."""
+    if not isinstance(p, Prepared):
+        return p
     try:
-        return job.result()
-    except Exception as e:
+        return measure(p)
+    except Exception as e:  # keep measuring the others; the row says what broke
         return _error(e)
 
 
@@ -155,22 +167,12 @@ def main(argv=None) -> int:
         p.error(f"unknown method(s) {unknown}; known: {list(METHODS)}")
     for name in a.settings.split(","):
         s = SETTINGS[name]
-        # All methods compile at once in worker threads (XLA releases the GIL), and only then does
-        # anything get timed: XLA's GPU autotuner runs kernels on the device while it compiles, so
-        # a compile beside a timed run would perturb it.
-        with ThreadPoolExecutor(max_workers=max(1, a.compile_workers)) as pool:
-            jobs = {m: pool.submit(prepare, env, *METHODS[m], s) for m in methods}
-            done = {m: _outcome(j) for m, j in jobs.items()}
+        done = prepare_all({m: (env, *METHODS[m], s) for m in methods}, a.compile_workers)
         emit({"setting": name, "method": "raw_mjx", "num_envs": s["num_envs"],
               "env_steps_per_s": raw_env_rate(env, s["num_envs"], 200)})
         for m in methods:
-            try:
-                r = measure(done[m]) if isinstance(done[m], Prepared) else done[m]
-            except Exception as e:  # keep measuring the others; the row says what broke
-                r = _error(e)
             emit({"setting": name, "method": m, "compile_workers": a.compile_workers,
-                  **{k: v for k, v in s.items() if k != "iters"}, **r})
-            done[m] = None  # free the method's device state before the next
+                  **{k: v for k, v in s.items() if k != "iters"}, **measure_or_error(done.pop(m))})
         if a.brax:
             emit_brax(name, s)
     return 0
