@@ -6,6 +6,7 @@
 #   parallel: the 1024-env table (core methods, sac_fresh_reset, bf16, Brax SAC), then 4096 envs x 64
 #             updates per step (performance target 5) for esac_flow TIDE (tf32, bf16, fused bf16),
 #             then the fused-kernel block-size sweep
+#   kernels: the fused-kernel block-size sweep, then the per-part profile (tf32, bf16, fused) (a short call)
 #   learnc: a 3-seed esac_flow Ant learning run (STEPS env steps, default 300000) that goes on across
 #           calls on the same warm machine: it lives in runs/gpu_learn (git-ignored, so kept there
 #           between warm calls), resumes from its last checkpoint, and copies its logs to $OUT
@@ -47,6 +48,9 @@ elif [ "$mode" = parallel ]; then
   [ "${SHORT:-0}" = 1 ] || timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
   timeout $(left) python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
+elif [ "$mode" = kernels ]; then
+  timeout $(( $(left) * 45 / 100 )) python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
+  timeout $(left) python3 -m benchmarks.profile --env ant --precision tf32,bf16 --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
 elif [ "$mode" = learnc ]; then
   d=runs/gpu_learn
   if [ -f $d/config.json ]; then args="--resume $d"; echo "resuming $d"
