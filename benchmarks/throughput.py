@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
 from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
@@ -101,7 +101,7 @@ def measure(p: Prepared) -> dict[str, float]:
     dt = time.perf_counter() - t0
     return {"env_steps_per_s": p.num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
             "iteration_ms": 1e3 * dt / iters, "compile_s": p.compile_s, "first_epoch_s": first,
-            "finite": bool(jnp.isfinite(m["critic_loss"]).all())}
+            "finite": bool(np.isfinite(np.asarray(m["critic_loss"])).all())}
 
 
 def _error(e: Exception) -> dict[str, str]:

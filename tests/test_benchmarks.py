@@ -150,3 +150,27 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
         ("tf32", 16), ("tf32", 32), ("bf16", 16), ("bf16", 32)]
     assert all(r["max_abs_diff"] < (1e-4 if r["precision"] == "tf32" else 5e-2) for r in fused)
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
+
+
+def test_prepare_all_compiles_ahead_and_keeps_errors_per_method():
+    """The throughput/scaling benchmarks compile every method at once, then time each: the timed
+    calls must not compile again (no compile event while measuring), and a bad method is its
+    own error row."""
+    import jax
+
+    from benchmarks import throughput
+    from esac_mjx import envs
+    env = envs.make_env("point_mass")
+    tiny = {"num_envs": 2, "updates_per_step": 1, "batch_size": 8, "iters": 3}
+    small = {"hidden": (16, 16), "critic_hidden": (16, 16)}
+    done = throughput.prepare_all({"ok": (env, "quick_sac", small, tiny),
+                                   "bad": (env, "quick_sac", {"num_heads": 0}, tiny)}, workers=2)
+    assert isinstance(done["ok"], throughput.Prepared)
+    assert "num_heads" in done["bad"]["error"]
+    assert throughput.measure_or_error(done["bad"]) is done["bad"]
+    events = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda e, d, **k: events.append(e) if e.startswith("/jax/core/compile") else None)
+    row = throughput.measure_or_error(done["ok"])
+    assert events == [], events
+    assert row["finite"] and row["env_steps_per_s"] > 0 and row["iteration_ms"] > 0
