@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
 import jax
@@ -144,6 +145,7 @@ def main(argv=None) -> int:
     p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the sampling parts with fused_sampling (tf32/bf16 only)")
     p.add_argument("--out", default="profile.jsonl")
+    p.add_argument("--compile-workers", type=int, default=4, help="threads compiling the parts ahead of timing")
     p.add_argument("--flops-only", action="store_true",
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run nothing")
     p.add_argument("--updates-per-step", type=int, default=1, help="with --flops-only")
@@ -163,20 +165,30 @@ def main(argv=None) -> int:
     variants = [(p, False) for p in a.precision.split(",")]
     if a.fused:
         variants += [(p, True) for p in a.precision.split(",") if p != "float32"]
+    todo = {}
     for prec, fused in variants:
         cfg = presets.get(a.preset, precision=prec, fused_sampling=fused)
-        for name, (fn, args, flops) in parts(cfg, env, a.num_envs).items():
-            if fused and name in FUSED_SKIP:
-                continue
-            try:
-                dt = timeit(fn, *args)
-                row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
-                ref = ceil["bf16" if prec == "bf16" else prec]
-                row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
-            except Exception as e:  # keep measuring the other parts; the row says what broke
-                row = {"error": f"{type(e).__name__}: {e}"[:300]}
-            emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
-                  "num_envs": a.num_envs, "part": name, **row})
+        for name, part in parts(cfg, env, a.num_envs).items():
+            if not (fused and name in FUSED_SKIP):
+                todo[(prec, fused, name)] = part
+    # Every part compiles at once in threads, and only then is anything timed (XLA's GPU
+    # autotuner runs kernels on the device while compiling).
+    with ThreadPoolExecutor(max_workers=max(1, a.compile_workers)) as pool:
+        jobs = {k: pool.submit(lambda fn, args: fn.lower(*args).compile(), fn, args)
+                for k, (fn, args, _) in todo.items()}
+        compiled = {k: j.exception() for k, j in jobs.items()}
+    for (prec, fused, name), (fn, args, flops) in todo.items():
+        try:
+            if compiled[(prec, fused, name)] is not None:
+                raise compiled[(prec, fused, name)]
+            dt = timeit(fn, *args)
+            row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
+            ref = ceil["bf16" if prec == "bf16" else prec]
+            row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
+        except Exception as e:  # keep measuring the other parts; the row says what broke
+            row = {"error": f"{type(e).__name__}: {e}"[:300]}
+        emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
+              "num_envs": a.num_envs, "part": name, **row})
     return 0
 
 
