@@ -72,9 +72,9 @@ class Prepared(NamedTuple):
 
 def prepare(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any],
             num_seeds: int = 1) -> Prepared:
-    """Build the trainer and its state and compile the epoch (ahead of time: the jit's own cache
-    then holds the executable, so the first timed call does not compile). Thread-safe, so main()
-    compiles the next methods while it times the current one."""
+    """Build the trainer and its state and compile the epoch ahead of time (the jit's own cache
+    then holds the executable, so the first timed call does not compile). Thread-safe: see
+    prepare_all."""
     E, ups, iters = setting["num_envs"], setting["updates_per_step"], setting["iters"]
     cfg = presets.get(preset, batch_size=setting["batch_size"], updates_per_step=ups,
                       warmup_steps=E, buffer_size=max(100_000, 4 * E * iters), **overrides)
@@ -82,7 +82,7 @@ def prepare(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any]
                     num_eval_envs=1)
     ts = tr.init(seed_keys(0, num_seeds))
     t0 = time.perf_counter()
-    tr._epoch.lower(ts, iters).compile()
+    tr.compile_epoch(ts, iters)
     return Prepared(tr, ts, iters, num_seeds, time.perf_counter() - t0)
 
 

@@ -182,6 +182,11 @@ class Trainer:
         metrics["params_finite"] = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(params)]))
         return ts, metrics
 
+    def compile_epoch(self, ts: TrainState, length: int) -> None:
+        """Compile epoch(ts, length)'s program now (it is then cached, so the call itself does not
+        compile): lets benchmarks compile several programs at once, in threads, before timing."""
+        self._epoch.lower(ts, length).compile()
+
     def epoch(self, ts: TrainState, length: int) -> tuple[TrainState, Metrics]:
         sharding = ts.seeds.key.sharding
         ts, m = self._epoch(ts, length)
