@@ -42,7 +42,7 @@ elif [ "$mode" = profile ]; then
 elif [ "$mode" = parallel ]; then
   # SHORT=1 (a call of ~400 s): the four core methods and Brax SAC, then the kernel sweep
   if [ "${SHORT:-0}" = 1 ]; then M=sac,sdac,esac_flow_tide,esac_flow_best_of_n; share=85
-  else M=sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16; share=60; fi
+  else M=sac,sac_fresh_reset,sdac,esac_flow_tide,esac_flow_best_of_n,esac_flow_tide_bf16; share=68; fi
   timeout $(( $(left) * share / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel \
     --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
   [ "${SHORT:-0}" = 1 ] || timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
