@@ -53,9 +53,12 @@ elif [ "$mode" = kernels ]; then
   timeout $(left) python3 -m benchmarks.profile --env ant --precision tf32,bf16 --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
 elif [ "$mode" = learnc ]; then
   d=runs/gpu_learn
-  if [ -f $d/config.json ]; then args="--resume $d"; echo "resuming $d"
-  else args="--env ${ENV:-ant} --preset ${PRESET:-esac_flow} --num-timesteps ${STEPS:-300000} --num-seeds 3
+  if ls $d/checkpoints 2>/dev/null | grep -q -E '^[0-9]+$'; then args="--resume $d"; echo "resuming $d"
+  else rm -rf $d; args="--env ${ENV:-ant} --preset ${PRESET:-esac_flow} --num-timesteps ${STEPS:-300000} --num-seeds 3
     --num-envs 20 --updates-per-step 4 --num-evals ${EVALS:-$(( ${STEPS:-300000} / 5000 ))} --num-eval-envs 5 --logdir $d"; fi
+  # A persistent compile cache beside the run (also kept between warm calls): a resumed call
+  # loads the epoch program instead of compiling it again (~100 s of each call otherwise).
+  export JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1
   # SIGINT, not SIGTERM: the CLI then writes its summary; the last finished epoch's checkpoint stays.
   timeout -s INT $(left) python3 -m esac_mjx.cli $args --no-render ${OVERRIDES:-} 2>&1 | quiet | tail -30
   mkdir -p "$out/gpu_learn" && (cd $d && find . -path ./checkpoints -prune -o -path ./tb -prune -o -type f -print \

@@ -69,6 +69,12 @@ def test_cli_rejects_bad_value(capsys, tmp_path):
     assert "num_heads=0" in capsys.readouterr().err
     assert cli.main(["--resume", str(tmp_path / "missing")]) == 2
     assert "not a run directory" in capsys.readouterr().err
+    started = tmp_path / "started"  # config written, cut before its first checkpoint
+    (started / "checkpoints").mkdir(parents=True)
+    (started / "config.json").write_text("{}")
+    assert cli.main(["--resume", str(started)]) == 2
+    assert "has no checkpoint yet" in capsys.readouterr().err
+    assert (started / "config.json").read_text() == "{}"  # nothing of the run is touched
 
 
 def test_cli_tiny_run_writes_outputs(tiny_run):
