@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.profile import matmul_ceilings, mlp_flops, timeit
-from benchmarks.rows import emit_row
+from benchmarks.rows import emit_row, error_row
 from esac_mjx import kernels, presets
 from esac_mjx.networks import MLP
 
@@ -60,8 +60,7 @@ def main(argv=None) -> int:
                 err = float(jnp.abs(fused(x, ks, bs) - plain(params, x)).max())
                 emit({"path": "pallas", "precision": prec, "block_rows": br, "max_abs_diff": err}, dt)
             except Exception as e:  # a block size Triton cannot lower: the row says why
-                emit({"path": "pallas", "precision": prec, "block_rows": br,
-                      "error": f"{type(e).__name__}: {e}"[:300]})
+                emit({"path": "pallas", "precision": prec, "block_rows": br, **error_row(e)})
     return 0
 
 

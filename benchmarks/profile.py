@@ -14,13 +14,12 @@ import argparse
 import json
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks.rows import emit_row
+from benchmarks.rows import emit_row, error_row, run_concurrently
 from esac_mjx import envs, presets, replay
 from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
@@ -171,22 +170,21 @@ def main(argv=None) -> int:
         for name, part in parts(cfg, env, a.num_envs).items():
             if not (fused and name in FUSED_SKIP):
                 todo[(prec, fused, name)] = part
-    # Every part compiles at once in threads, and only then is anything timed (XLA's GPU
-    # autotuner runs kernels on the device while compiling).
-    with ThreadPoolExecutor(max_workers=max(1, a.compile_workers)) as pool:
-        jobs = {k: pool.submit(lambda fn, args: fn.lower(*args).compile(), fn, args)
-                for k, (fn, args, _) in todo.items()}
-        compiled = {k: j.exception() for k, j in jobs.items()}
+    # Every part compiles at once, and only then is anything timed (rows.run_concurrently).
+    compiled = run_concurrently({k: (lambda fn=fn, args=args: fn.lower(*args).compile())
+                                 for k, (fn, args, _) in todo.items()}, a.compile_workers)
     for (prec, fused, name), (fn, args, flops) in todo.items():
-        try:
-            if compiled[(prec, fused, name)] is not None:
-                raise compiled[(prec, fused, name)]
-            dt = timeit(fn, *args)
-            row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
-            ref = ceil["bf16" if prec == "bf16" else prec]
-            row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
-        except Exception as e:  # keep measuring the other parts; the row says what broke
-            row = {"error": f"{type(e).__name__}: {e}"[:300]}
+        failed = compiled[(prec, fused, name)]
+        if isinstance(failed, Exception):
+            row = error_row(failed)
+        else:
+            try:
+                dt = timeit(fn, *args)
+                row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
+                ref = ceil["bf16" if prec == "bf16" else prec]
+                row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
+            except Exception as e:  # keep measuring the other parts; the row says what broke
+                row = error_row(e)
         emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
               "num_envs": a.num_envs, "part": name, **row})
     return 0

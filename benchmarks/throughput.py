@@ -7,13 +7,13 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+import functools
 from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 
-from benchmarks.rows import emit_row
+from benchmarks.rows import emit_row, error_row, run_concurrently
 from esac_mjx import envs, presets
 from esac_mjx.train import make_train, seed_keys
 
@@ -66,7 +66,6 @@ class Prepared(NamedTuple):
     trainer: Any
     state: Any
     iters: int
-    num_seeds: int
     compile_s: float
 
 
@@ -83,13 +82,13 @@ def prepare(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any]
     ts = tr.init(seed_keys(0, num_seeds))
     t0 = time.perf_counter()
     tr.compile_epoch(ts, iters)
-    return Prepared(tr, ts, iters, num_seeds, time.perf_counter() - t0)
+    return Prepared(tr, ts, iters, time.perf_counter() - t0)
 
 
 def measure(p: Prepared) -> dict[str, float]:
     """Steady-state rates of the second epoch (the first covers the short warm-up)."""
     tr, ts, iters = p.trainer, p.state, p.iters
-    E = tr.num_envs
+    E, num_seeds = tr.num_envs, ts.seeds.key.shape[0]
     t0 = time.perf_counter()
     ts, m = tr.epoch(ts, iters)
     jax.block_until_ready(m)
@@ -99,28 +98,16 @@ def measure(p: Prepared) -> dict[str, float]:
     ts, m = tr.epoch(ts, iters)
     jax.block_until_ready(m)
     dt = time.perf_counter() - t0
-    return {"env_steps_per_s": p.num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+    return {"env_steps_per_s": num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
             "iteration_ms": 1e3 * dt / iters, "compile_s": p.compile_s, "first_epoch_s": first,
             "finite": bool(np.isfinite(np.asarray(m["critic_loss"])).all())}
 
 
-def _error(e: Exception) -> dict[str, str]:
-    return {"error": f"{type(e).__name__}: {e}"[:300]}
-
-
 def prepare_all(specs: dict[str, tuple], workers: int) -> dict[str, Any]:
-    """name -> Prepared (or its error row) for each name -> prepare() arguments, compiled at once
-    in `workers` threads (XLA releases the GIL while it compiles). Time nothing meanwhile: XLA's
-    GPU autotuner runs kernels on the device while it compiles, which would perturb a timed run."""
-    def outcome(job) -> Any:
-        try:
-            return job.result()
-        except Exception as e:
-            return _error(e)
-
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        jobs = {k: pool.submit(prepare, *args) for k, args in specs.items()}
-        return {k: outcome(j) for k, j in jobs.items()}
+    """name -> Prepared (or its error row) for each name -> prepare() arguments, all compiled at
+    once (rows.run_concurrently)."""
+    done = run_concurrently({k: functools.partial(prepare, *args) for k, args in specs.items()}, workers)
+    return {k: error_row(v) if isinstance(v, Exception) else v for k, v in done.items()}
 
 
 def measure_or_error(p: Any) -> dict[str, Any]:
@@ -130,7 +117,7 @@ def measure_or_error(p: Any) -> dict[str, Any]:
     try:
         return measure(p)
     except Exception as e:  # keep measuring the others; the row says what broke
-        return _error(e)
+        return error_row(e)
 
 
 def main(argv=None) -> int:
@@ -158,7 +145,7 @@ def main(argv=None) -> int:
                              episode_length=1000, min_replay_size=min(2000, steps // 4),
                              max_replay_size=max(100_000, steps), num_evals=4)
         except Exception as e:
-            r = _error(e)
+            r = error_row(e)
         emit({"setting": name, "method": "brax_sac", **{k: v for k, v in s.items() if k != "iters"}, **r})
 
     methods = a.methods.split(",")
