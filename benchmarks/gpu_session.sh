@@ -26,6 +26,9 @@ set -u
 mode=$1; out=$2; budget=${3:-560}; t0=$(date +%s)
 left() { echo $((budget - ($(date +%s) - t0) - 10)); }
 quiet() { grep -v -i "warp\|warning\|warn(" ; }
+# the stages several modes share; $1 = their time limit in seconds
+kernel_sweep() { timeout $1 python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"; }
+profile() { timeout $1 python3 -m benchmarks.profile --env ant --precision tf32,bf16 --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" | tee -a "$out/device.txt"
 if [ "$mode" = table ]; then
@@ -33,9 +36,8 @@ if [ "$mode" = table ]; then
     --methods esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sac,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = profile ]; then
-  timeout 75 python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
-  timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
-    --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
+  kernel_sweep 75
+  profile $(( $(left) * 55 / 100 ))
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
@@ -47,10 +49,10 @@ elif [ "$mode" = parallel ]; then
     --methods $M --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
   [ "${SHORT:-0}" = 1 ] || timeout $(( $(left) * 70 / 100 )) python3 -m benchmarks.throughput --env ant --settings massive --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_massive.log"
-  timeout $(left) python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
+  kernel_sweep $(left)
 elif [ "$mode" = kernels ]; then
-  timeout $(( $(left) * 45 / 100 )) python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"
-  timeout $(left) python3 -m benchmarks.profile --env ant --precision tf32,bf16 --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
+  kernel_sweep $(( $(left) * 45 / 100 ))
+  profile $(left)
 elif [ "$mode" = learnc ]; then
   d=runs/gpu_learn
   if ls $d/checkpoints 2>/dev/null | grep -q -E '^[0-9]+$'; then args="--resume $d"; echo "resuming $d"
@@ -106,8 +108,7 @@ elif [ "$mode" = core ] || [ "$mode" = tp ] || [ "$mode" = learn ]; then
   fi
 else
   timeout $(( $(left) / 6 )) python3 -m benchmarks.overheads --env ant --out "$out/overheads.jsonl" 2>&1 | quiet | tail -3
-  timeout $(( $(left) * 55 / 100 )) python3 -m benchmarks.profile --env ant --precision tf32,bf16 \
-    --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"
+  profile $(( $(left) * 55 / 100 ))
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings parallel \
     --methods sac,sac_fresh_reset,esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16 \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_parallel.log"
