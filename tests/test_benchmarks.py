@@ -169,8 +169,15 @@ def test_prepare_all_compiles_ahead_and_keeps_errors_per_method():
     assert "num_heads" in done["bad"]["error"]
     assert throughput.measure_or_error(done["bad"]) is done["bad"]
     events = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda e, d, **k: events.append(e) if e.startswith("/jax/core/compile") else None)
-    row = throughput.measure_or_error(done["ok"])
+
+    def listen(e, d, **k):
+        if e.startswith("/jax/core/compile"):
+            events.append(e)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        row = throughput.measure_or_error(done["ok"])
+    finally:  # listeners are process-wide: leave none behind for the other tests
+        jax.monitoring.unregister_event_duration_listener(listen)
     assert events == [], events
     assert row["finite"] and row["env_steps_per_s"] > 0 and row["iteration_ms"] > 0
