@@ -28,6 +28,7 @@ def main(argv=None) -> int:
     p.add_argument("--fan-in", type=int, default=27 + 8 + 16, help="obs + action + time embedding (Ant)")
     p.add_argument("--out-dim", type=int, default=8)
     p.add_argument("--block-rows", default="32,64,128,256")
+    p.add_argument("--col-tiles", default="64,0", help="kernels.fused_mlp col_tile values (0: whole matrices)")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     cfg = presets.get("esac_flow")
@@ -52,15 +53,17 @@ def main(argv=None) -> int:
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
-        for br in (int(b) for b in a.block_rows.split(",")):
+        for br, tile in ((int(b), int(c)) for c in a.col_tiles.split(",") for b in a.block_rows.split(",")):
             fused = jax.jit(jax.vmap(lambda x_, k_, b_: kernels.fused_mlp(
-                x_, k_, b_, block_rows=br, compute_dtype=cd)))
+                x_, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile)))
             try:
                 dt = timeit(fused, x, ks, bs) if gpu else None
                 err = float(jnp.abs(fused(x, ks, bs) - plain(params, x)).max())
-                emit({"path": "pallas", "precision": prec, "block_rows": br, "max_abs_diff": err}, dt)
+                emit({"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile,
+                      "max_abs_diff": err}, dt)
             except Exception as e:  # a block size Triton cannot lower: the row says why
-                emit({"path": "pallas", "precision": prec, "block_rows": br, **error_row(e)})
+                emit({"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile,
+                      **error_row(e)})
     return 0
 
 

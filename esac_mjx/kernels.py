@@ -32,23 +32,56 @@ def mish(x: jax.Array) -> jax.Array:
     return x * (n / (n + 2.0))
 
 
-def _kernel(num_layers: int, compute_dtype, x_ref, *refs):
-    w_refs, b_refs, o_ref = refs[:num_layers], refs[num_layers:2 * num_layers], refs[-1]
-    h = x_ref[...]
-    for i in range(num_layers):
-        h = jnp.dot(h.astype(compute_dtype), w_refs[i][...],
-                    preferred_element_type=jnp.float32) + b_refs[i][...].astype(jnp.float32)
-        if i < num_layers - 1:
+def _dense(h, w, b, compute_dtype):
+    return jnp.dot(h.astype(compute_dtype), w, preferred_element_type=jnp.float32) + b.astype(jnp.float32)
+
+
+def _kernel(plan: tuple, compute_dtype, x_ref, *refs):
+    """plan[i] = 0: layer i in one dot; plan[i] = c > 0: layers i and i + 1 together, layer i's
+    output made c columns at a time and contracted at once into layer i + 1's pre-activation, so
+    only a (fan_in, c) and a (c, fan_out) slice of the two matrices is live on chip at any time."""
+    L = len(plan)
+    w_refs, b_refs, o_ref = refs[:L], refs[L:2 * L], refs[-1]
+    h, i = x_ref[...], 0
+    while i < L:
+        c = plan[i]
+        if c:
+            acc = jnp.zeros((h.shape[0], w_refs[i + 1].shape[1]), jnp.float32)
+            for j in range(w_refs[i].shape[1] // c):
+                cols = pl.ds(j * c, c)
+                t = mish(_dense(h, w_refs[i][:, cols], b_refs[i][:, cols], compute_dtype))
+                acc += jnp.dot(t.astype(compute_dtype), w_refs[i + 1][cols, :],
+                               preferred_element_type=jnp.float32)
+            h, i = acc + b_refs[i + 1][...].astype(jnp.float32), i + 2
+        else:
+            h, i = _dense(h, w_refs[i][...], b_refs[i][...], compute_dtype), i + 1
+        if i < L:
             h = mish(h)
     o_ref[...] = h.astype(o_ref.dtype)
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "interpret"))
+def tile_plan(pdims: Sequence[int], itemsize: int, col_tile: int, max_bytes: int = 64 << 10) -> tuple:
+    """Which layer pairs the kernel runs column-tiled: layer i (with a layer after it) whose padded
+    matrix exceeds `max_bytes` in the compute dtype, when col_tile divides its width."""
+    plan, i, L = [0] * (len(pdims) - 1), 0, len(pdims) - 1
+    while i < L:
+        big = pdims[i] * pdims[i + 1] * itemsize > max_bytes
+        if col_tile and big and i + 1 < L and pdims[i + 1] % col_tile == 0 and pdims[i + 1] > col_tile:
+            plan[i], i = col_tile, i + 2
+        else:
+            i += 1
+    return tuple(plan)
+
+
+@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "interpret"))
 def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
-              block_rows: int = 64, compute_dtype=jnp.bfloat16, interpret: bool | None = None) -> jax.Array:
+              block_rows: int = 64, compute_dtype=jnp.bfloat16, col_tile: int = 64,
+              interpret: bool | None = None) -> jax.Array:
     """Mish MLP forward: x (..., in) -> (..., out), layers given as kernels[i] (a, b), biases[i] (b,).
     Dimensions are zero-padded to powers of two (zeros stay zero through Mish, so padding never
-    leaks into real outputs); rows are cut into blocks of `block_rows`, one kernel program each."""
+    leaks into real outputs); rows are cut into blocks of `block_rows`, one kernel program each.
+    `col_tile` > 0 runs each pair of large layers in column tiles of that width (`tile_plan`);
+    0 loads every matrix whole."""
     if interpret is None:
         interpret = jax.default_backend() == "cpu"
     lead, fan_in = x.shape[:-1], x.shape[-1]
@@ -60,15 +93,16 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     dims = [fan_in] + [k.shape[1] for k in kernels]
     pdims = [_pow2(d) for d in dims]
     rows = jnp.pad(rows, ((0, Rp - R), (0, pdims[0] - fan_in)))
-    # Cast outside the kernel: each program loads every weight matrix whole, and bf16 halves the
-    # on-chip memory that takes (a 256 x 256 f32 matrix alone exceeds an H100 SM's shared memory).
+    # Cast outside the kernel: bf16 halves the on-chip memory a loaded matrix takes (a whole
+    # 256 x 256 f32 matrix alone exceeds an H100 SM's shared memory; hence also `col_tile`).
     ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1]))).astype(compute_dtype)
           for i, k in enumerate(kernels)]
     bs = [jnp.pad(b, (0, pdims[i + 1] - b.shape[0]))[None] for i, b in enumerate(biases)]
     L = len(kernels)
+    plan = tile_plan(pdims, jnp.dtype(compute_dtype).itemsize, col_tile)
     whole = lambda shape: pl.BlockSpec(shape, lambda r: (0, 0))
     out = pl.pallas_call(
-        functools.partial(_kernel, L, compute_dtype),
+        functools.partial(_kernel, plan, compute_dtype),
         out_shape=jax.ShapeDtypeStruct((Rp, pdims[-1]), jnp.float32),
         grid=(Rp // br,),
         in_specs=[pl.BlockSpec((br, pdims[0]), lambda r: (r, 0))]

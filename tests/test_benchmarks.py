@@ -136,18 +136,18 @@ def test_overheads_rows(tmp_path):
 
 
 def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
-    """On CPU the sweep runs the interpreted kernel: every block size must compute the XLA path's
+    """On CPU the sweep runs the interpreted kernel: every block size and column tile must compute the XLA path's
     function (tf32 here is exact f32 on CPU; bf16 within its rounding)."""
     import json
 
     from benchmarks import kernel_sweep
     out = tmp_path / "k.jsonl"
     assert kernel_sweep.main(["--rows", "40", "--fan-in", "11", "--out-dim", "3", "--block-rows", "16,32",
-                              "--out", str(out)]) == 0
+                              "--col-tiles", "64,0", "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     fused = [r for r in rows if r.get("path") == "pallas"]
-    assert [(r["precision"], r["block_rows"]) for r in fused] == [
-        ("tf32", 16), ("tf32", 32), ("bf16", 16), ("bf16", 32)]
+    assert [(r["precision"], r["col_tile"], r["block_rows"]) for r in fused] == [
+        (p, c, b) for p in ("tf32", "bf16") for c in (64, 0) for b in (16, 32)]
     assert all(r["max_abs_diff"] < (1e-4 if r["precision"] == "tf32" else 5e-2) for r in fused)
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
 

@@ -28,6 +28,33 @@ def test_fused_mlp_matches_flax(rows, fan_in, hidden, out):
     assert np.abs(bf - ref).max() < 3e-2 * np.abs(ref).max()
 
 
+def test_tile_plan_pairs_large_layers():
+    # [64 -> 256 -> 256 -> 256 -> 16] at 2 bytes: the two 256 x 256 matrices (128 KB) are large;
+    # layer 1 is tiled with layer 2 as its partner, layer 3 (256 x 16) stays whole.
+    assert kernels.tile_plan([64, 256, 256, 256, 16], 2, 64) == (0, 64, 0, 0)
+    assert kernels.tile_plan([64, 256, 256, 256, 16], 2, 0) == (0, 0, 0, 0)
+    assert kernels.tile_plan([16, 16], 4, 64) == (0,)  # no partner layer: never tiled
+
+
+def test_column_tiled_kernel_matches_numpy_float64():
+    rng = np.random.default_rng(3)
+    dims = [11, 256, 256, 256, 5]
+    ks = [rng.normal(0, 1 / np.sqrt(a), (a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bs = [rng.normal(0, 0.1, b) for b in dims[1:]]
+    x = rng.normal(size=(70, dims[0]))
+    h = x
+    for i, (k, b) in enumerate(zip(ks, bs)):
+        h = h @ k + b
+        if i < len(ks) - 1:
+            h = h * np.tanh(np.logaddexp(0.0, h))
+    f32 = lambda a: [jnp.asarray(v, jnp.float32) for v in a]
+    assert kernels.tile_plan([16, 256, 256, 256, 16], 4, 64) == (0, 64, 0, 0)
+    for tile in (0, 64):
+        out = kernels.fused_mlp(jnp.asarray(x, jnp.float32), f32(ks), f32(bs), block_rows=32,
+                                compute_dtype=jnp.float32, col_tile=tile)
+        np.testing.assert_allclose(np.asarray(out, np.float64), h, rtol=1e-4, atol=1e-4)
+
+
 def test_policy_forward_fused_equals_apply_under_vmap():
     """Stacked heads through vmap (the way sample_heads calls it), random inputs."""
     cfg = presets.get("quick", hidden=(32, 32))
