@@ -106,19 +106,21 @@ class Agent:
             return a, ex, info
         policy = st.policy_target
         if cfg.exploration in ("thompson", "sample"):
+            E = obs.shape[0]
             head = ex.head if cfg.exploration == "thompson" else jax.random.randint(
-                jax.random.fold_in(k_c, 1), (obs.shape[0],), 0, cfg.num_heads)
-            per_env = losses.take_heads(policy, head)  # one chain per env on its own head's params
+                jax.random.fold_in(k_c, 1), (E,), 0, cfg.num_heads)
+            # Every head's chains on every env, then each env keeps its own head's: K x the acting
+            # FLOPs in large batched matmuls, where gathering one parameter copy per env would
+            # hold E copies of the policy (2.4 GB at 4096 envs) and run E tiny matmuls.
             N = cfg.num_particles if cfg.exploration == "thompson" else 1
-            s = jnp.broadcast_to(obs[:, None], (obs.shape[0], N, self.obs_dim))
-            cands, _ = sample_heads(self.gen, self.policy_net, per_env, s, k_c, (N, self.action_dim),
-                                    stacked_inputs=True)                 # (E, N, d)
+            cands, _ = self._candidates(policy, obs, k_c, N)              # (K, E, N, d)
+            mine = cands[head, jnp.arange(E)]                            # (E, N, d)
             if N == 1:
-                a = cands[:, 0]
+                a = mine[:, 0]
             else:
-                pairs = self.pairs[head]                                 # (E, 2)
-                q = losses.pair_min_q(self.critic_net, st.critic, pairs, s, cands)
-                a = jnp.take_along_axis(cands, jnp.argmax(q, -1)[:, None, None], axis=1)[:, 0]
+                score = xp.own_pair_score(self.critic_net, st.critic, self.pairs, obs, cands)
+                best = jnp.argmax(score[head, jnp.arange(E)], axis=-1)    # (E,)
+                a = mine[jnp.arange(E), best]
             return self._noise(a, st.log_alpha, k_n), ex, info
         cands, traj = self._candidates(policy, obs, k_c, cfg.num_particles)   # (K, E, N, d)
         if cfg.exploration == "best_of_n":

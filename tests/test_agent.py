@@ -78,6 +78,26 @@ def test_act_and_update_run_and_move_params(over):
     assert det.shape == (E, ACT)
 
 
+def test_thompson_acts_with_each_envs_own_head():
+    """noise_scale 0: env e's action is the best, by its head's own pair-min Q, of that head's
+    candidates (reference: each head's chain run alone, scored with numpy)."""
+    cfg, ag, st = make(num_heads=3, exploration="thompson", noise_scale=0.0)
+    ex = ag.init_explore(jax.random.PRNGKey(3), E)
+    ex = ex.replace(head=jnp.asarray([2, 0, 1, 2])[:E])
+    obs = jax.random.normal(jax.random.PRNGKey(4), (E, OBS))
+    key = jax.random.PRNGKey(5)
+    a = np.asarray(ag.act(st, ex, obs, key)[0])
+    s = jnp.broadcast_to(obs[:, None], (E, cfg.num_particles, OBS))
+    cands, _ = sample_heads(ag.gen, ag.policy_net, st.policy_target, s, jax.random.split(key)[0],
+                            (E, cfg.num_particles, ACT))
+    for e, h in enumerate(np.asarray(ex.head)):
+        q = [np.asarray(jax.vmap(ag.critic_net.apply, in_axes=(0, None, None))(
+            jax.tree_util.tree_map(lambda p: p[int(c)][None], st.critic), s[e], cands[h, e]))[0]
+            for c in np.asarray(ag.pairs[h])]
+        want = np.asarray(cands[h, e])[np.argmax(np.minimum(q[0], q[1]))]
+        np.testing.assert_allclose(a[e], want, rtol=1e-5, atol=1e-6)
+
+
 def test_sac_act_and_update():
     cfg = presets.get("quick_sac", batch_size=8)
     ag = Agent(cfg, OBS, ACT, total_updates=10)

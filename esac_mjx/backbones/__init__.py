@@ -46,14 +46,14 @@ def tide_indices(cfg: ESACConfig) -> jax.Array:
 
 
 def sample_heads(gen: Generative, net, params, s: jax.Array, key: jax.Array,
-                 shape: tuple[int, ...], stacked_inputs: bool = False) -> tuple[jax.Array, Trajectory]:
+                 shape: tuple[int, ...]) -> tuple[jax.Array, Trajectory]:
     """Run every head's chain in one vmapped call. `params` has a leading head axis K; `s` is
-    shared by all heads (shape[:-1] + (obs,)) unless `stacked_inputs`, then it is (K, ...).
+    shared by all heads (shape[:-1] + (obs,)).
     Returns actions (K, *shape) and a Trajectory with leading axes (K, P, ...)."""
     K = jax.tree_util.tree_leaves(params)[0].shape[0]
     keys = jax.random.split(key, K)
 
-    def one(p, k, s_k):
-        return gen.sample(lambda x, t, ss: policy_forward(net, p, x, t, ss), s_k, k, shape)
+    def one(p, k):
+        return gen.sample(lambda x, t, ss: policy_forward(net, p, x, t, ss), s, k, shape)
 
-    return jax.vmap(one, in_axes=(0, 0, 0 if stacked_inputs else None))(params, keys, s)
+    return jax.vmap(one)(params, keys)
