@@ -130,15 +130,22 @@ def check_run_dir(run_dir: str, seed_index: int = 0,
             cli = json.load(fh)["cli"]
     except (OSError, KeyError, json.JSONDecodeError) as e:
         raise ValueError(f"{run_dir!r} has no readable config.json ({e})") from None
-    ckpt = os.path.join(run_dir, "checkpoints")
-    steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
+    steps = saved_steps(run_dir)
     if not steps:
-        raise ValueError(f"no checkpoint under {ckpt!r} (was it run with --no-checkpoint?)")
+        raise ValueError(f"no checkpoint under {os.path.join(run_dir, 'checkpoints')!r} "
+                         "(was it run with --no-checkpoint?)")
     if step is not None and step not in steps:
         raise ValueError(f"no checkpoint step {step}; kept: {steps}")
     if not 0 <= seed_index < cli["num_seeds"]:
         raise ValueError(f"--seed-index {seed_index} out of range: the run has {cli['num_seeds']} seed(s)")
     return cli, steps
+
+
+def saved_steps(run_dir: str) -> list[int]:
+    """The finished checkpoint steps of an esac-train run directory, oldest first (orbax writes each
+    step to a directory named by its number, and a step still being written under another name)."""
+    ckpt = os.path.join(run_dir, "checkpoints")
+    return sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
 
 
 def load_policy(path: str, step: int | None = None, seed_index: int = 0):

@@ -102,8 +102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"esac-train: error: --resume {args.resume!r} is not a run directory "
                   "(no config.json in it)", file=sys.stderr)
             return 2
-        ckpt = os.path.join(args.resume, "checkpoints")
-        if not (os.path.isdir(ckpt) and any(n.isdigit() for n in os.listdir(ckpt))):
+        from esac_mjx.checkpoint import saved_steps
+        if not saved_steps(args.resume):
             print(f"esac-train: error: --resume {args.resume!r} has no checkpoint yet (it stopped before "
                   "its first epoch finished, or ran with --no-checkpoint); start it again without "
                   "--resume", file=sys.stderr)
