@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -148,7 +148,8 @@ def saved_steps(run_dir: str) -> list[int]:
     return sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
 
 
-def load_policy(path: str, step: int | None = None, seed_index: int = 0):
+def load_policy(path: str, step: int | None = None, seed_index: int = 0
+                ) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
     from the checkpoint's config and its policy/critic params alone: no training state needed."""
     import orbax.checkpoint as ocp

@@ -11,11 +11,16 @@ import platform
 import shlex
 import sys
 import time
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from esac_mjx import presets
 from esac_mjx.config import ESACConfig, field_docs
 from esac_mjx.envs import default_episode_length, known_envs
+
+if TYPE_CHECKING:  # for annotations only
+    import jax
+
+    from esac_mjx.envs import Env
 
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
             "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
@@ -196,7 +201,8 @@ def _render_rollout(run_dir: str) -> None:
 
 
 # ---------------------------------------------------------------- esac-eval
-def rollout_returns(policy, env, episodes: int, episode_length: int, key):
+def rollout_returns(policy: Callable, env: "Env", episodes: int, episode_length: int,
+                    key: "jax.Array") -> "jax.Array":
     """Returns of `episodes` parallel episodes (jax.vmap over envs, one jitted lax.scan over at most
     `episode_length` steps; reward stops counting once an episode is done)."""
     import jax

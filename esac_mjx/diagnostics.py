@@ -7,13 +7,16 @@ distance / std 0) instead of a NaN from an empty mean over pairs.
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from esac_mjx import exploration as xp
+
+if TYPE_CHECKING:  # agent's side of the import order
+    from esac_mjx.agent import Agent, AgentState
 
 Params = Any
 _EPS = 1e-12  # floor of norms in denominators: an all-zero output makes a ratio 0, never NaN
@@ -101,7 +104,7 @@ def _sample_common_noise(agent, policy: Params, s: jax.Array, key: jax.Array,
     return jax.vmap(one)(policy)                     # (K, *shape), Trajectory (K, P, ...)
 
 
-def probe_diagnostics(agent, agent_state, probe_obs: jax.Array, probe_actions: jax.Array,
+def probe_diagnostics(agent: "Agent", agent_state: "AgentState", probe_obs: jax.Array, probe_actions: jax.Array,
                       key: jax.Array, init_critic_distance: Optional[jax.Array] = None
                       ) -> dict[str, jax.Array]:
     """All diagnostics of one seed on a probe batch: probe_obs (B, obs), probe_actions (B, d).

@@ -15,6 +15,10 @@ BRAX_ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", 
              "inverted_pendulum", "inverted_double_pendulum")
 EMBEDDED_ENVS = ("point_mass",)
 PLAYGROUND_PREFIX = "playground:"   # + a Playground env name, e.g. playground:CheetahRun
+# Duck-typed, not a base class: a `brax.envs.Env` or `playground.PlaygroundEnv` (reset, step,
+# action_size; optionally auto_reset), and its batched `brax.envs.State`.
+Env = Any
+State = Any
 
 _POINT_MASS_XML = """
 <mujoco model="point_mass">
@@ -103,7 +107,7 @@ def _model_on_local_device():
         mjcf.mjx.put_model = orig
 
 
-def make_env(environment: Any, backend: str = "mjx"):
+def make_env(environment: Env | str, backend: str = "mjx") -> Env:
     """A `brax.envs.Env` from an instance (returned as is) or a known name; `playground:<Name>`
     gives a MuJoCo Playground env wrapped for the trainer (`esac_mjx.playground.PlaygroundEnv`)."""
     if not isinstance(environment, str):
@@ -112,7 +116,7 @@ def make_env(environment: Any, backend: str = "mjx"):
         return _make_named(environment, backend)
 
 
-def _make_named(environment: str, backend: str):
+def _make_named(environment: str, backend: str) -> Env:
     if environment in EMBEDDED_ENVS:
         return _point_mass_cls()(backend=backend)
     if environment in BRAX_ENVS:
@@ -124,14 +128,14 @@ def _make_named(environment: str, backend: str):
     raise ValueError(f"unknown environment {environment!r}; known environments: {known_envs()}")
 
 
-def env_dims(env) -> tuple[int, int]:
+def env_dims(env: Env) -> tuple[int, int]:
     """(obs_dim, action_dim) without running an unjitted reset (Ant's takes ~50 s)."""
     s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     return int(s.obs.shape[-1]), int(env.action_size)
 
 
 class EnvCarry(NamedTuple):
-    state: Any              # batched brax State (E envs)
+    state: State            # batched brax State (E envs)
     steps: jax.Array        # (E,) int32 steps in the current episode
     ep_return: jax.Array    # (E,) return of the current episode so far
 
@@ -145,14 +149,15 @@ class Transition(NamedTuple):
     truncation: jax.Array
 
 
-def reset(env, key: jax.Array, num_envs: int) -> EnvCarry:
+def reset(env: Env, key: jax.Array, num_envs: int) -> EnvCarry:
     st = jax.vmap(env.reset)(jax.random.split(key, num_envs))
     z = jnp.zeros((num_envs,))
     return EnvCarry(st, jnp.zeros((num_envs,), jnp.int32), z)
 
 
-def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int,
-         skip_idle_reset: bool = False, pool: Any = None):
+def step(env: Env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: int,
+         skip_idle_reset: bool = False,
+         pool: State | None = None) -> tuple[EnvCarry, Transition, jax.Array, jax.Array]:
     """Step every env; finished episodes restart from a reset state.
     Returns (carry, transition, done, return of each episode that ended here (else 0)).
     Restart states come from `pool` when given (a batch of reset states, see `reset_pool`),
@@ -187,12 +192,12 @@ def step(env, c: EnvCarry, action: jax.Array, key: jax.Array, episode_length: in
     return carry, tr, done, jnp.where(done_b, ep_return, 0.0)
 
 
-def reset_pool(env, key: jax.Array, size: int):
+def reset_pool(env: Env, key: jax.Array, size: int) -> State:
     """`size` reset states in one batch (exact `env.reset` draws) for `step(pool=...)`."""
     return jax.vmap(env.reset)(jax.random.split(key, size))
 
 
-def take_from_pool(pool: Any, key: jax.Array, num: int):
+def take_from_pool(pool: State, key: jax.Array, num: int) -> State:
     """`num` states drawn uniformly (with replacement) from a batched pool of reset states. A
     state's own PRNG key (`info['rng']`, Playground's) is replaced by a fresh one, so two envs that
     restart from the same pool entry do not share a random stream."""

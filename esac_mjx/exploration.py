@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from esac_mjx.backbones import Trajectory
 from esac_mjx.losses import pair_min_q
-from esac_mjx.networks import policy_forward
+from esac_mjx.networks import CriticNet, PolicyNet, policy_forward
 
 Params = Any
 NUM_STATS = 6  # n, sum x, sum y, sum xx, sum yy, sum xy
@@ -75,13 +75,13 @@ def pick(cands: jax.Array, score: jax.Array) -> jax.Array:
     return jnp.take_along_axis(flat, best[:, None, None], axis=1)[:, 0]
 
 
-def all_q(critic_net, critic_params: Params, s: jax.Array, cands: jax.Array) -> jax.Array:
+def all_q(critic_net: CriticNet, critic_params: Params, s: jax.Array, cands: jax.Array) -> jax.Array:
     """Every critic on every candidate: s (E, obs), cands (K, E, N, d) -> (C, K, E, N)."""
     sb = jnp.broadcast_to(s[None, :, None], cands.shape[:-1] + s.shape[-1:])
     return jax.vmap(critic_net.apply, in_axes=(0, None, None))(critic_params, sb, cands)
 
 
-def own_pair_score(critic_net, critic_params: Params, pairs: jax.Array, s: jax.Array,
+def own_pair_score(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,
                    cands: jax.Array) -> jax.Array:
     """Each candidate scored by its own head's pair-min q_k: (K, E, N)."""
     sb = jnp.broadcast_to(s[None, :, None], cands.shape[:-1] + s.shape[-1:])
@@ -92,7 +92,7 @@ def ucb_score(q: jax.Array, beta: float) -> jax.Array:
     return q.mean(0) + beta * q.std(0)
 
 
-def cross_head_predictions(policy_net, policy_params: Params, traj: Trajectory,
+def cross_head_predictions(policy_net: PolicyNet, policy_params: Params, traj: Trajectory,
                            s: jax.Array) -> jax.Array:
     """All K heads' predictions on every candidate's saved chain inputs: (K_eval, K_cand, P, E, N, d).
     The diagonal (a head on its own chain) is re-used from the chain; only the K(K-1) off-diagonal
@@ -110,7 +110,8 @@ def cross_head_predictions(policy_net, policy_params: Params, traj: Trajectory,
     return ext[jnp.arange(K)[:, None], idx]
 
 
-def tide_score(q: jax.Array, preds: jax.Array, ring: TideRing, beta0: float):
+def tide_score(q: jax.Array, preds: jax.Array, ring: TideRing, beta0: float
+               ) -> tuple[jax.Array, TideRing, dict[str, jax.Array]]:
     """Score = Qbar + beta_t Delta_traj with beta_t = beta0 max(0, rho_t); rho_t from the ring before
     this step's decisions are pushed. Returns (score, new ring, info)."""
     delta = trajectory_disagreement(jnp.moveaxis(preds, 2, 1))          # (K_cand, E, N)

@@ -113,7 +113,7 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     return out[:R, :out_dim].reshape(*lead, out_dim)
 
 
-def mlp_layers(mlp_params) -> tuple[list[jax.Array], list[jax.Array]]:
+def mlp_layers(mlp_params: dict) -> tuple[list[jax.Array], list[jax.Array]]:
     """(kernels, biases) of a flax `networks.MLP` parameter dict, in layer order."""
     names = sorted(mlp_params, key=lambda n: int(n.split("_")[-1]))
     return [mlp_params[n]["kernel"] for n in names], [mlp_params[n]["bias"] for n in names]

@@ -12,6 +12,7 @@ import numpy as np
 from esac_mjx.backbones import Generative, sample_heads
 from esac_mjx.backbones import gaussian
 from esac_mjx.config import ESACConfig
+from esac_mjx.networks import CriticNet
 
 Params = Any
 
@@ -37,7 +38,7 @@ def take_heads(params: Params, idx: jax.Array) -> Params:
     return jax.tree_util.tree_map(lambda p: p[idx], params)
 
 
-def pair_min_q(critic_net, critic_params: Params, pairs: jax.Array, s: jax.Array,
+def pair_min_q(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,
                a: jax.Array) -> jax.Array:
     """q_k = min(Q_{pairs[k,0]}, Q_{pairs[k,1]})(s[k], a[k]); s, a carry a leading K axis -> (K, ...)."""
     def one(col):
@@ -81,7 +82,7 @@ def alpha_loss(log_alpha: jax.Array, entropy: jax.Array, target_entropy: float) 
     return -log_alpha * jax.lax.stop_gradient(target_entropy - entropy)
 
 
-def best_of_n(critic_net, critic_params: Params, pair: jax.Array, s: jax.Array,
+def best_of_n(critic_net: CriticNet, critic_params: Params, pair: jax.Array, s: jax.Array,
               cands: jax.Array) -> jax.Array:
     """Per state, the candidate with the highest min(Q_pair0, Q_pair1). s (B, obs), cands (B, N, d)."""
     sb = jnp.broadcast_to(s[:, None, :], cands.shape[:-1] + s.shape[-1:])
@@ -89,7 +90,7 @@ def best_of_n(critic_net, critic_params: Params, pair: jax.Array, s: jax.Array,
     return jnp.take_along_axis(cands, jnp.argmax(q, axis=-1)[:, None, None], axis=1)[:, 0]
 
 
-def critic_loss(critic_params: Params, critic_net, s: jax.Array, a: jax.Array,
+def critic_loss(critic_params: Params, critic_net: CriticNet, s: jax.Array, a: jax.Array,
                 y: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Sum over critics of each critic's MSE to the shared target y; also returns Q (C, B)."""
     q = jax.vmap(critic_net.apply, in_axes=(0, None, None))(critic_params, s, a)

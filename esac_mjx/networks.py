@@ -139,7 +139,7 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module:
                      cfg.fused_sampling)
 
 
-def make_critic_net(cfg: ESACConfig) -> nn.Module:
+def make_critic_net(cfg: ESACConfig) -> CriticNet:
     return CriticNet(cfg.critic_hidden, cfg.activation, cfg.precision)
 
 

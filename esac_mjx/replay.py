@@ -30,7 +30,8 @@ def create(capacity: int, obs_dim: int, action_dim: int) -> Replay:
                   z(capacity), z(capacity), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
 
 
-def insert(r: Replay, obs, action, reward, next_obs, terminal, truncation) -> Replay:
+def insert(r: Replay, obs: jax.Array, action: jax.Array, reward: jax.Array, next_obs: jax.Array,
+           terminal: jax.Array, truncation: jax.Array) -> Replay:
     """Append E transitions (leading axis E) at the ring's write pointer."""
     n = reward.shape[0]
     cap = r.capacity

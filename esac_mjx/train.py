@@ -246,7 +246,7 @@ def _placed(ts: TrainState, sharding) -> TrainState:
                       jax.device_put(ts.grad_steps, rep))
 
 
-def seed_sharding(num_seeds: int, devices: list | None = None):
+def seed_sharding(num_seeds: int, devices: list | None = None) -> jax.sharding.NamedSharding:
     """Shard the leading seed axis over a 1-D mesh. Seeds never communicate, so each device runs
     its own seeds and results do not depend on the device count. Uses the largest device count
     that divides num_seeds (saying so when that leaves devices idle)."""
@@ -260,7 +260,7 @@ def seed_sharding(num_seeds: int, devices: list | None = None):
     return NamedSharding(Mesh(np.asarray(devices[:n]), ("seed",)), PartitionSpec("seed"))
 
 
-def make_train(config: ESACConfig, env, **kwargs: Any) -> Trainer:
+def make_train(config: ESACConfig, env: envs.Env, **kwargs: Any) -> Trainer:
     return Trainer(config.validate(), env, **kwargs)
 
 
@@ -302,7 +302,8 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
           num_evals: int = 10, num_eval_envs: int = 10, eval_env: Any = None,
           progress_fn: Callable[[int, Metrics], None] | None = None,
           checkpoint_logdir: str | None = None, restore_checkpoint_path: str | None = None,
-          checkpoint_keep: int = 3, checkpoint_replay: bool = True):
+          checkpoint_keep: int = 3, checkpoint_replay: bool = True
+          ) -> tuple[Callable, dict[str, Any], Metrics]:
     """Brax-style entry point -> (make_policy, params, metrics). Params keep the seed axis.
 
     Every argument is checked before anything compiles. With `checkpoint_logdir`, the whole train

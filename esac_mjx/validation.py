@@ -1,10 +1,13 @@
 """Argument checks that run before anything is compiled; each error names the value and what is allowed."""
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from esac_mjx import envs
 from esac_mjx.config import ESACConfig
+
+if TYPE_CHECKING:  # train imports this module
+    from esac_mjx.train import Trainer
 
 
 def _int_at_least(name: str, value: Any, low: int) -> None:
@@ -29,7 +32,7 @@ def check_train_args(*, environment: Any, num_timesteps: int, num_envs: int, epi
                          f"(min(buffer_size={config.buffer_size}, num_timesteps={num_timesteps}))")
 
 
-def estimate_bytes(trainer) -> dict[str, int]:
+def estimate_bytes(trainer: "Trainer") -> dict[str, int]:
     """Per-seed device bytes of the replay buffer and of params + targets + Adam moments."""
     import jax
 
@@ -41,7 +44,7 @@ def estimate_bytes(trainer) -> dict[str, int]:
             "agent": int(state)}
 
 
-def check_memory(trainer, num_seeds: int, free_bytes: int | None = None) -> None:
+def check_memory(trainer: "Trainer", num_seeds: int, free_bytes: int | None = None) -> None:
     """Fail before allocating when buffer + params + optimizer states exceed the device's free memory
     (where JAX reports it), suggesting a smaller buffer_size or fewer seeds."""
     import jax

@@ -6,7 +6,7 @@ from typing import Callable, NamedTuple
 import jax
 
 from esac_mjx.config import ESACConfig
-from esac_mjx.networks import policy_forward
+from esac_mjx.networks import PolicyNet, policy_forward
 
 # f(x, time, s) -> prediction, already bound to one head's params.
 PredictFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -45,7 +45,7 @@ def tide_indices(cfg: ESACConfig) -> jax.Array:
     return jnp.asarray([T - 1 - n for n in cfg.tide_points], dtype=jnp.int32)
 
 
-def sample_heads(gen: Generative, net, params, s: jax.Array, key: jax.Array,
+def sample_heads(gen: Generative, net: PolicyNet, params: dict, s: jax.Array, key: jax.Array,
                  shape: tuple[int, ...]) -> tuple[jax.Array, Trajectory]:
     """Run every head's chain in one vmapped call. `params` has a leading head axis K; `s` is
     shared by all heads (shape[:-1] + (obs,)).
