@@ -16,6 +16,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as pltriton
 
 _MIN_DIM = 16  # Triton's dot needs every dimension >= 16 and a power of two
 
@@ -108,6 +109,10 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
         in_specs=[pl.BlockSpec((br, pdims[0]), lambda r: (r, 0))]
                  + [whole(k.shape) for k in ks] + [whole(b.shape) for b in bs],
         out_specs=pl.BlockSpec((br, pdims[-1]), lambda r: (r, 0)),
+        # Triton, named: jax's default GPU Pallas backend is now Mosaic GPU, which copies every
+        # block whole into shared memory (327 KB in bf16 here, over an H100 SM's 227 KB) and so
+        # refuses this kernel; Triton loads the weight slices the program indexes.
+        compiler_params=pltriton.CompilerParams(),
         interpret=interpret,
     )(rows, *ks, *bs)
     return out[:R, :out_dim].reshape(*lead, out_dim)

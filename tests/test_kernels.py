@@ -55,6 +55,20 @@ def test_column_tiled_kernel_matches_numpy_float64():
         np.testing.assert_allclose(np.asarray(out, np.float64), h, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("compute_dtype,col_tile", [(jnp.bfloat16, 64), (jnp.float32, 64), (jnp.bfloat16, 0)])
+def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
+    """Cross-lowering on this CPU machine runs Pallas' whole GPU lowering (not the PTX compile):
+    the policy-sized kernel must become a Triton call. jax's default GPU backend (Mosaic GPU)
+    refuses it: it would stage every block whole in shared memory (327 KB in bf16)."""
+    dims = [51, 256, 256, 256, 8]
+    ks = [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bs = [jnp.ones((b,)) for b in dims[1:]]
+    f = lambda x, k, b: kernels.fused_mlp(x, k, b, compute_dtype=compute_dtype, col_tile=col_tile,
+                                          interpret=False)
+    text = jax.jit(f).trace(jnp.ones((1024, 51)), ks, bs).lower(lowering_platforms=("cuda",)).as_text()
+    assert "xla.gpu.triton" in text
+
+
 def test_policy_forward_fused_equals_apply_under_vmap():
     """Stacked heads through vmap (the way sample_heads calls it), random inputs."""
     cfg = presets.get("quick", hidden=(32, 32))
