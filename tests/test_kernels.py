@@ -69,6 +69,24 @@ def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
     assert "xla.gpu.triton" in text
 
 
+def test_fused_training_epoch_lowers_for_cuda_with_triton_kernels(monkeypatch):
+    """The whole epoch program of a fused_sampling config, lowered for CUDA here as on a GPU
+    (kernels.fused_mlp reads the default backend to choose its interpreter): each of the four
+    no-gradient policy passes (acting chains, TIDE's cross-head passes, the TD target's a', the
+    policy loss's candidates) is one Triton kernel call."""
+    import re
+
+    from esac_mjx import envs
+    from esac_mjx.train import make_train, seed_keys
+    cfg = presets.get("quick", fused_sampling=True, precision="bf16", hidden=(64, 64))
+    tr = make_train(cfg, envs.make_env("point_mass"), num_envs=2, episode_length=10, num_timesteps=200,
+                    num_eval_envs=2)
+    ts = tr.init(seed_keys(0, 1))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    text = tr._epoch.trace(ts, 2).lower(lowering_platforms=("cuda",)).as_text()
+    assert len(re.findall(r"custom_call @__gpu\$xla\.gpu\.triton", text)) == 4
+
+
 def test_policy_forward_fused_equals_apply_under_vmap():
     """Stacked heads through vmap (the way sample_heads calls it), random inputs."""
     cfg = presets.get("quick", hidden=(32, 32))
