@@ -36,7 +36,7 @@ if [ "$mode" = table ]; then
     --methods esac_flow_tide,esac_flow_tide_unrolled,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,sac,sdac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = profile ]; then
-  kernel_sweep 75
+  kernel_sweep 100
   profile $(( $(left) * 55 / 100 ))
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper --no-brax \
     --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \

@@ -46,7 +46,7 @@ def main(argv=None) -> int:
 
     emit({"part": "matmul_ceiling_tflops", **ceil})
     x = jax.random.normal(jax.random.PRNGKey(0), (K, a.rows, a.fan_in))
-    for prec in ("tf32", "bf16"):
+    for prec in ("bf16", "tf32"):  # bf16 first: the rows that matter most if the call is cut
         net = MLP(hidden, a.out_dim, cfg.activation, prec)
         params = jax.vmap(lambda k: net.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(1), K))
         plain = jax.jit(jax.vmap(net.apply))

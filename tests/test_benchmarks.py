@@ -147,7 +147,7 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     fused = [r for r in rows if r.get("path") == "pallas"]
     assert [(r["precision"], r["col_tile"], r["block_rows"]) for r in fused] == [
-        (p, c, b) for p in ("tf32", "bf16") for c in (64, 0) for b in (16, 32)]
+        (p, c, b) for p in ("bf16", "tf32") for c in (64, 0) for b in (16, 32)]
     assert all(r["max_abs_diff"] < (1e-4 if r["precision"] == "tf32" else 5e-2) for r in fused)
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
 
