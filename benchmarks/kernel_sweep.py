@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     p.add_argument("--out-dim", type=int, default=8)
     p.add_argument("--block-rows", default="32,64,128,256")
     p.add_argument("--col-tiles", default="64,0", help="kernels.fused_mlp col_tile values (0: whole matrices)")
+    p.add_argument("--num-warps", default="8,4", help="kernels.fused_mlp num_warps values")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     cfg = presets.get("esac_flow")
@@ -53,17 +54,17 @@ def main(argv=None) -> int:
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
-        for br, tile in ((int(b), int(c)) for c in a.col_tiles.split(",") for b in a.block_rows.split(",")):
+        for br, tile, nw in ((int(b), int(c), int(w)) for w in a.num_warps.split(",")
+                             for c in a.col_tiles.split(",") for b in a.block_rows.split(",")):
             fused = jax.jit(jax.vmap(lambda x_, k_, b_: kernels.fused_mlp(
-                x_, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile)))
+                x_, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile, num_warps=nw)))
+            what = {"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile, "num_warps": nw}
             try:
                 dt = timeit(fused, x, ks, bs) if gpu else None
                 err = float(jnp.abs(fused(x, ks, bs) - plain(params, x)).max())
-                emit({"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile,
-                      "max_abs_diff": err}, dt)
+                emit(what | {"max_abs_diff": err}, dt)
             except Exception as e:  # a block size Triton cannot lower: the row says why
-                emit({"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile,
-                      **error_row(e)})
+                emit(what | error_row(e))
     return 0
 
 

@@ -74,15 +74,18 @@ def tile_plan(pdims: Sequence[int], itemsize: int, col_tile: int, max_bytes: int
     return tuple(plan)
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "num_warps", "interpret"))
 def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
-              block_rows: int = 64, compute_dtype=jnp.bfloat16, col_tile: int = 64,
+              block_rows: int = 128, compute_dtype=jnp.bfloat16, col_tile: int = 64, num_warps: int = 8,
               interpret: bool | None = None) -> jax.Array:
     """Mish MLP forward: x (..., in) -> (..., out), layers given as kernels[i] (a, b), biases[i] (b,).
     Dimensions are zero-padded to powers of two (zeros stay zero through Mish, so padding never
     leaks into real outputs); rows are cut into blocks of `block_rows`, one kernel program each.
     `col_tile` > 0 runs each pair of large layers in column tiles of that width (`tile_plan`);
-    0 loads every matrix whole."""
+    0 loads every matrix whole. `num_warps`: threads per program / 32. The defaults (128 rows,
+    8 warps) were the fastest in benchmarks/kernel_sweep.py on an H100 (benchmarks/RESULTS.md):
+    at 4 warps the kernel spills more registers (its (rows, 256) f32 activations and weight
+    slices pass through registers; benchmarks/triton_report.py counts them without a GPU)."""
     if interpret is None:
         interpret = jax.default_backend() == "cpu"
     lead, fan_in = x.shape[:-1], x.shape[-1]
@@ -112,7 +115,7 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
         # Triton, named: jax's default GPU Pallas backend is now Mosaic GPU, which copies every
         # block whole into shared memory (327 KB in bf16 here, over an H100 SM's 227 KB) and so
         # refuses this kernel; Triton loads the weight slices the program indexes.
-        compiler_params=pltriton.CompilerParams(),
+        compiler_params=pltriton.CompilerParams(num_warps=num_warps),
         interpret=interpret,
     )(rows, *ks, *bs)
     return out[:R, :out_dim].reshape(*lead, out_dim)

@@ -69,6 +69,26 @@ def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
     assert "xla.gpu.triton" in text
 
 
+def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
+    """What benchmarks.triton_report compiles: the Triton IR of the policy-sized kernel. Tiled
+    (col_tile 64), the 256 -> 256 -> 256 pair is 4 tiles of 2 dots, so 1 + 8 + 1 dots; whole, one
+    dot per layer. num_warps must reach the Triton call's backend config."""
+    import re
+
+    from benchmarks.triton_report import triton_ir
+    dims = [51, 256, 256, 256, 8]
+    ks = [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bs = [jnp.ones((b,)) for b in dims[1:]]
+    x = jnp.ones((512, 51))
+    for tile, dots in ((64, 10), (0, 4)):
+        (ir,) = triton_ir(lambda x_: kernels.fused_mlp(x_, ks, bs, col_tile=tile, interpret=False), x)
+        assert ir.count("tt.dot") == dots and "tt.func" in ir
+    for nw in (4, 8):
+        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, num_warps=nw, interpret=False)).trace(x).lower(
+            lowering_platforms=("cuda",)).as_text()
+        assert re.findall(r"num_warps = (\d+) : i32", text) == [str(nw)]
+
+
 def test_fused_training_epoch_lowers_for_cuda_with_triton_kernels(monkeypatch):
     """The whole epoch program of a fused_sampling config, lowered for CUDA here as on a GPU
     (kernels.fused_mlp reads the default backend to choose its interpreter): each of the four

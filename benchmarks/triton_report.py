@@ -1,0 +1,128 @@
+"""The fused Pallas kernel compiled for an H100 (sm_90) on any machine, GPU or not: shared memory,
+registers and register spills of every kernel variant.
+
+pip install triton==3.5.1 && python -m benchmarks.triton_report --out triton_report.jsonl
+
+Why: a program that needs more shared memory than an SM offers (232448 bytes on an H100) fails
+at launch, and spilled registers cost local-memory traffic on every layer; both are fixed at
+compile time, so they can be found without GPU time. The Triton IR is what jax's Pallas Triton
+lowering emits when it cross-lowers for CUDA (`lowering_platforms=("cuda",)`); it is compiled
+here by the pip `triton` package and its bundled ptxas, not by the Triton inside XLA / jaxlib
+that compiles it on a GPU machine, so figures can differ by that version gap."""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any, Callable, Iterator
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.rows import emit_row, error_row
+from esac_mjx import kernels, presets
+
+H100_SMEM_BYTES = 232448  # the most dynamic shared memory one program may use on sm_90
+
+
+@contextlib.contextmanager
+def _captured_modules() -> Iterator[list[str]]:
+    from jax._src.pallas.triton import lowering  # private: the one place the Triton module exists as text
+
+    original, texts = lowering.lower_jaxpr_to_triton_module, []
+
+    def grab(*args, **kwargs):
+        result = original(*args, **kwargs)
+        texts.append(result.module.operation.get_asm())
+        return result
+
+    lowering.lower_jaxpr_to_triton_module = grab
+    try:
+        yield texts
+    finally:
+        lowering.lower_jaxpr_to_triton_module = original
+
+
+def triton_ir(fn: Callable[..., Any], *args: Any) -> list[str]:
+    """The Triton IR (MLIR text) of every Pallas Triton kernel in `fn(*args)`, lowered for CUDA."""
+    with _captured_modules() as texts:
+        jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
+    if not texts:
+        raise RuntimeError("no Triton kernel was lowered (a cached lowering, or no pallas_call in fn)")
+    return texts
+
+
+def _ptxas() -> str:
+    import triton
+    path = os.environ.get("TRITON_PTXAS_PATH") or os.path.join(
+        os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"ptxas not found at {path}; set TRITON_PTXAS_PATH")
+    return path
+
+
+def compile_stats(ir_text: str, num_warps: int, arch: int = 90) -> dict[str, int]:
+    """Compile one Triton IR module for sm_`arch`: shared memory, registers and spill bytes."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    with tempfile.TemporaryDirectory() as d:
+        src = os.path.join(d, "kernel.ttir")
+        with open(src, "w") as fh:
+            fh.write(ir_text)
+        compiled = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps})
+        ptx = os.path.join(d, "kernel.ptx")
+        with open(ptx, "w") as fh:
+            fh.write(compiled.asm["ptx"])
+        info = subprocess.run([_ptxas(), "-v", f"--gpu-name=sm_{arch}a", ptx, "-o", os.path.join(d, "k.cubin")],
+                              capture_output=True, text=True, check=True).stderr
+    grab = lambda pattern: int(m.group(1)) if (m := re.search(pattern, info)) else -1
+    return {"smem_bytes": int(compiled.metadata.shared), "registers": grab(r"Used (\d+) registers"),
+            "spill_store_bytes": grab(r"(\d+) bytes spill stores"), "spill_load_bytes": grab(r"(\d+) bytes spill loads")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--rows", type=int, default=4096, help="rows of the call (only the grid depends on it)")
+    p.add_argument("--fan-in", type=int, default=27 + 8 + 16, help="obs + action + time embedding (Ant)")
+    p.add_argument("--out-dim", type=int, default=8)
+    p.add_argument("--block-rows", default="16,32,64,128,256")
+    p.add_argument("--col-tiles", default="64,0")
+    p.add_argument("--num-warps", default="4,8")
+    p.add_argument("--out", default="triton_report.jsonl")
+    a = p.parse_args(argv)
+    import triton
+    hidden = presets.get("esac_flow").hidden
+    dims = [a.fan_in, *hidden, a.out_dim]
+    ks = [jnp.zeros((i, o)) for i, o in zip(dims[:-1], dims[1:])]
+    bs = [jnp.zeros((o,)) for o in dims[1:]]
+    x = jnp.zeros((a.rows, a.fan_in))
+    base = {"device": f"CPU, compiled for sm_90 by triton {triton.__version__}", "date": time.strftime("%Y-%m-%d"),
+            "dims": dims, "smem_limit_bytes": H100_SMEM_BYTES}
+    for prec, cd in (("bf16", jnp.bfloat16), ("tf32", jnp.float32)):
+        for tile in map(int, a.col_tiles.split(",")):
+            for br in map(int, a.block_rows.split(",")):
+                row = base | {"precision": prec, "col_tile": tile, "block_rows": br}
+                try:
+                    (ir,) = triton_ir(lambda x_: kernels.fused_mlp(
+                        x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, interpret=False), x)
+                except Exception as e:
+                    emit_row(a.out, row | error_row(e))
+                    continue
+                for nw in map(int, a.num_warps.split(",")):
+                    try:
+                        stats = compile_stats(ir, nw)
+                        emit_row(a.out, row | {"num_warps": nw, "dots": ir.count("tt.dot"), **stats,
+                                               "fits_smem": stats["smem_bytes"] <= H100_SMEM_BYTES})
+                    except Exception as e:
+                        emit_row(a.out, row | {"num_warps": nw, **error_row(e)})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
