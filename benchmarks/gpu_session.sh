@@ -19,6 +19,7 @@
 #   ablation: experiments.exploration_ablation on Ant, flow backbone: tide, ucb, thompson and SDAC
 #             as four concurrent processes (STEPS env steps each, default 50000; 3 seeds), then the table
 #   scaling: benchmarks.scaling (throughput vs seeds in one program, then vs num_envs)
+#   target1: 5 seeds in one program at the paper protocol, tf32 and bf16 (performance target 1)
 #   devices: benchmarks.devices, an 8-seed esac_flow Ant sweep on one GPU and on all GPUs (multi-GPU kinds)
 #   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
@@ -84,6 +85,9 @@ elif [ "$mode" = ablation ]; then
   python3 -m experiments.report "$out/ablation.jsonl" --out-dir "$out/ablation" 2>&1 | quiet | tail -30
 elif [ "$mode" = scaling ]; then
   timeout $(left) python3 -m benchmarks.scaling --env ant --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/scaling.log"
+elif [ "$mode" = target1 ]; then
+  timeout $(left) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
+    --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"
 elif [ "$mode" = devices ]; then
   nvidia-smi -L | tee -a "$out/device.txt"
   timeout $(left) python3 -m benchmarks.devices --env ant --preset esac_flow --num-seeds ${SEEDS:-8} \

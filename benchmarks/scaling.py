@@ -1,6 +1,10 @@
 """Throughput vs number of seeds (one program, one GPU) and vs num_envs.
 
-python -m benchmarks.scaling --env ant --out scaling.jsonl"""
+python -m benchmarks.scaling --env ant --out scaling.jsonl
+python -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16   # performance target 1
+
+The seed axis runs at the paper protocol (5 envs, 1 update per step), so its 5-seed rows give
+performance target 1's time: 200k iterations x the measured ms per iteration."""
 from __future__ import annotations
 
 import argparse
@@ -20,6 +24,8 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="esac_flow")
     p.add_argument("--seeds", default="1,2,4,8,16,32")
     p.add_argument("--num-envs", default="5,64,256,1024,4096")
+    p.add_argument("--precision", default="", help="comma list of config precisions for the seed axis "
+                   "(default: the preset's own); each is its own row per seed count")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--out", default="scaling.jsonl")
     p.add_argument("--compile-workers", type=int, default=4, help="threads compiling the sizes ahead of timing")
@@ -33,9 +39,13 @@ def main(argv=None) -> int:
 
     base = {**SETTINGS["paper"], "iters": a.iters}
     specs, rows = {}, {}
-    for n in [int(x) for x in a.seeds.split(",") if x]:
-        specs[f"seeds{n}"] = (env, a.preset, {}, base, n)
-        rows[f"seeds{n}"] = {"axis": "seeds", "num_seeds": n, "num_envs": base["num_envs"]}
+    precisions = [x for x in a.precision.split(",") if x] or [None]
+    for prec in precisions:
+        over = {} if prec is None else {"precision": prec}
+        for n in [int(x) for x in a.seeds.split(",") if x]:
+            key = f"seeds{n}" + (f"_{prec}" if prec else "")
+            specs[key] = (env, a.preset, over, base, n)
+            rows[key] = {"axis": "seeds", "num_seeds": n, "num_envs": base["num_envs"], **over}
     for e_ in [int(x) for x in a.num_envs.split(",") if x]:
         s = {**base, "num_envs": e_, "updates_per_step": max(1, e_ // 64), "iters": max(5, a.iters * 5 // max(e_, 5))}
         specs[f"envs{e_}"] = (env, a.preset, {}, s, 1)
