@@ -66,8 +66,9 @@ def _ptxas() -> str:
     return path
 
 
-def compile_stats(ir_text: str, num_warps: int, arch: int = 90) -> dict[str, int]:
-    """Compile one Triton IR module for sm_`arch`: shared memory, registers and spill bytes."""
+def compile_stats(ir_text: str, num_warps: int, num_stages: int = 3, arch: int = 90) -> dict[str, int]:
+    """Compile one Triton IR module for sm_`arch` (num_stages 3: Pallas' default on CUDA): shared
+    memory, registers and spill bytes."""
     import triton
     from triton.backends.compiler import GPUTarget
 
@@ -75,7 +76,7 @@ def compile_stats(ir_text: str, num_warps: int, arch: int = 90) -> dict[str, int
         src = os.path.join(d, "kernel.ttir")
         with open(src, "w") as fh:
             fh.write(ir_text)
-        compiled = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps})
+        compiled = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps, "num_stages": num_stages})
         ptx = os.path.join(d, "kernel.ptx")
         with open(ptx, "w") as fh:
             fh.write(compiled.asm["ptx"])
@@ -94,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--block-rows", default="16,32,64,128,256")
     p.add_argument("--col-tiles", default="64,0")
     p.add_argument("--num-warps", default="4,8")
+    p.add_argument("--tile-loops", default="0,1", help="kernels.fused_mlp tile_loop values")
     p.add_argument("--out", default="triton_report.jsonl")
     a = p.parse_args(argv)
     import triton
@@ -105,18 +107,22 @@ def main(argv: list[str] | None = None) -> int:
     base = {"device": f"CPU, compiled for sm_90 by triton {triton.__version__}", "date": time.strftime("%Y-%m-%d"),
             "dims": dims, "smem_limit_bytes": H100_SMEM_BYTES}
     for prec, cd in (("bf16", jnp.bfloat16), ("tf32", jnp.float32)):
-        for tile in map(int, a.col_tiles.split(",")):
+        for tile, loop in ((c, bool(lp)) for c in map(int, a.col_tiles.split(","))
+                           for lp in map(int, a.tile_loops.split(",")) if c or not lp):
+            stages = kernels.pipeline_stages(cd, loop)
             for br in map(int, a.block_rows.split(",")):
-                row = base | {"precision": prec, "col_tile": tile, "block_rows": br}
+                row = base | {"precision": prec, "col_tile": tile, "tile_loop": loop, "num_stages": stages,
+                              "block_rows": br}
                 try:
                     (ir,) = triton_ir(lambda x_: kernels.fused_mlp(
-                        x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, interpret=False), x)
+                        x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop,
+                        interpret=False), x)
                 except Exception as e:
                     emit_row(a.out, row | error_row(e))
                     continue
                 for nw in map(int, a.num_warps.split(",")):
                     try:
-                        stats = compile_stats(ir, nw)
+                        stats = compile_stats(ir, nw, stages)
                         emit_row(a.out, row | {"num_warps": nw, "dots": ir.count("tt.dot"), **stats,
                                                "fits_smem": stats["smem_bytes"] <= H100_SMEM_BYTES})
                     except Exception as e:

@@ -37,28 +37,47 @@ def _dense(h, w, b, compute_dtype):
     return jnp.dot(h.astype(compute_dtype), w, preferred_element_type=jnp.float32) + b.astype(jnp.float32)
 
 
-def _kernel(plan: tuple, compute_dtype, x_ref, *refs):
+def _kernel(plan: tuple, compute_dtype, tile_loop: bool, x_ref, *refs):
     """plan[i] = 0: layer i in one dot; plan[i] = c > 0: layers i and i + 1 together, layer i's
     output made c columns at a time and contracted at once into layer i + 1's pre-activation, so
-    only a (fan_in, c) and a (c, fan_out) slice of the two matrices is live on chip at any time."""
+    only a (fan_in, c) and a (c, fan_out) slice of the two matrices is live on chip at any time.
+    `tile_loop`: the column tiles as a loop (Triton may then stream the weight slices into shared
+    memory ahead of use) instead of unrolled code."""
     L = len(plan)
     w_refs, b_refs, o_ref = refs[:L], refs[L:2 * L], refs[-1]
-    h, i = x_ref[...], 0
+    # Activations are held in the compute dtype between layers: each dot casts its operand to it
+    # anyway, so this is the same function with half the registers in bf16.
+    h, i = x_ref[...].astype(compute_dtype), 0
     while i < L:
         c = plan[i]
         if c:
-            acc = jnp.zeros((h.shape[0], w_refs[i + 1].shape[1]), jnp.float32)
-            for j in range(w_refs[i].shape[1] // c):
-                cols = pl.ds(j * c, c)
-                t = mish(_dense(h, w_refs[i][:, cols], b_refs[i][:, cols], compute_dtype))
-                acc += jnp.dot(t.astype(compute_dtype), w_refs[i + 1][cols, :],
-                               preferred_element_type=jnp.float32)
+            w1, b1, w2 = w_refs[i], b_refs[i], w_refs[i + 1]
+
+            def tile(j, acc, w1=w1, b1=b1, w2=w2, h=h):
+                cols = pl.ds(pl.multiple_of(j * c, c), c) if tile_loop else pl.ds(j * c, c)
+                t = mish(_dense(h, w1[:, cols], b1[:, cols], compute_dtype))
+                return acc + jnp.dot(t.astype(compute_dtype), w2[cols, :], preferred_element_type=jnp.float32)
+
+            acc = jnp.zeros((h.shape[0], w2.shape[1]), jnp.float32)
+            n = w1.shape[1] // c
+            if tile_loop:
+                acc = jax.lax.fori_loop(0, n, tile, acc)
+            else:
+                for j in range(n):
+                    acc = tile(j, acc)
             h, i = acc + b_refs[i + 1][...].astype(jnp.float32), i + 2
         else:
             h, i = _dense(h, w_refs[i][...], b_refs[i][...], compute_dtype), i + 1
         if i < L:
-            h = mish(h)
+            h = mish(h).astype(compute_dtype)
     o_ref[...] = h.astype(o_ref.dtype)
+
+
+def pipeline_stages(compute_dtype, tile_loop: bool) -> int:
+    """Triton's software-pipelining depth for the kernel: Pallas' default 3, but 1 for the
+    looped tiles in f32, whose 3 (or 2) stages of weight slices need 394 (262) KB of shared memory
+    per program, over an H100 SM's 227 KB (benchmarks/triton_report.py; bf16 at 3: 197 KB)."""
+    return 1 if tile_loop and jnp.dtype(compute_dtype).itemsize > 2 else 3
 
 
 def tile_plan(pdims: Sequence[int], itemsize: int, col_tile: int, max_bytes: int = 64 << 10) -> tuple:
@@ -74,9 +93,11 @@ def tile_plan(pdims: Sequence[int], itemsize: int, col_tile: int, max_bytes: int
     return tuple(plan)
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "num_warps", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "num_warps", "tile_loop",
+                                             "num_stages", "interpret"))
 def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
               block_rows: int = 128, compute_dtype=jnp.bfloat16, col_tile: int = 64, num_warps: int = 8,
+              tile_loop: bool = False, num_stages: int | None = None,
               interpret: bool | None = None) -> jax.Array:
     """Mish MLP forward: x (..., in) -> (..., out), layers given as kernels[i] (a, b), biases[i] (b,).
     Dimensions are zero-padded to powers of two (zeros stay zero through Mish, so padding never
@@ -85,7 +106,9 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     0 loads every matrix whole. `num_warps`: threads per program / 32. The defaults (128 rows,
     8 warps) were the fastest in benchmarks/kernel_sweep.py on an H100 (benchmarks/RESULTS.md):
     at 4 warps the kernel spills more registers (its (rows, 256) f32 activations and weight
-    slices pass through registers; benchmarks/triton_report.py counts them without a GPU)."""
+    slices pass through registers; benchmarks/triton_report.py counts them without a GPU).
+    `tile_loop` runs the column tiles as a loop, which Triton software-pipelines over `num_stages`
+    buffers in shared memory (None: `pipeline_stages`)."""
     if interpret is None:
         interpret = jax.default_backend() == "cpu"
     lead, fan_in = x.shape[:-1], x.shape[-1]
@@ -106,7 +129,7 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     plan = tile_plan(pdims, jnp.dtype(compute_dtype).itemsize, col_tile)
     whole = lambda shape: pl.BlockSpec(shape, lambda r: (0, 0))
     out = pl.pallas_call(
-        functools.partial(_kernel, plan, compute_dtype),
+        functools.partial(_kernel, plan, compute_dtype, tile_loop),
         out_shape=jax.ShapeDtypeStruct((Rp, pdims[-1]), jnp.float32),
         grid=(Rp // br,),
         in_specs=[pl.BlockSpec((br, pdims[0]), lambda r: (r, 0))]
@@ -115,7 +138,8 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
         # Triton, named: jax's default GPU Pallas backend is now Mosaic GPU, which copies every
         # block whole into shared memory (327 KB in bf16 here, over an H100 SM's 227 KB) and so
         # refuses this kernel; Triton loads the weight slices the program indexes.
-        compiler_params=pltriton.CompilerParams(num_warps=num_warps),
+        compiler_params=pltriton.CompilerParams(
+            num_warps=num_warps, num_stages=num_stages or pipeline_stages(compute_dtype, tile_loop)),
         interpret=interpret,
     )(rows, *ks, *bs)
     return out[:R, :out_dim].reshape(*lead, out_dim)

@@ -49,9 +49,9 @@ def test_column_tiled_kernel_matches_numpy_float64():
             h = h * np.tanh(np.logaddexp(0.0, h))
     f32 = lambda a: [jnp.asarray(v, jnp.float32) for v in a]
     assert kernels.tile_plan([16, 256, 256, 256, 16], 4, 64) == (0, 64, 0, 0)
-    for tile in (0, 64):
+    for tile, loop in ((0, False), (64, False), (64, True)):
         out = kernels.fused_mlp(jnp.asarray(x, jnp.float32), f32(ks), f32(bs), block_rows=32,
-                                compute_dtype=jnp.float32, col_tile=tile)
+                                compute_dtype=jnp.float32, col_tile=tile, tile_loop=loop)
         np.testing.assert_allclose(np.asarray(out, np.float64), h, rtol=1e-4, atol=1e-4)
 
 
@@ -80,13 +80,20 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
     ks = [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])]
     bs = [jnp.ones((b,)) for b in dims[1:]]
     x = jnp.ones((512, 51))
-    for tile, dots in ((64, 10), (0, 4)):
-        (ir,) = triton_ir(lambda x_: kernels.fused_mlp(x_, ks, bs, col_tile=tile, interpret=False), x)
+    for tile, loop, dots in ((64, False, 10), (0, False, 4), (64, True, 4)):
+        (ir,) = triton_ir(lambda x_: kernels.fused_mlp(x_, ks, bs, col_tile=tile, tile_loop=loop,
+                                                       interpret=False), x)
         assert ir.count("tt.dot") == dots and "tt.func" in ir
+        assert ("scf.for" in ir) == loop  # looped tiles: 2 dots in one loop body, not 4 x 2 unrolled
     for nw in (4, 8):
         text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, num_warps=nw, interpret=False)).trace(x).lower(
             lowering_platforms=("cuda",)).as_text()
         assert re.findall(r"num_warps = (\d+) : i32", text) == [str(nw)]
+    # looped f32 tiles pipeline over 1 stage (3 would need 394 KB of shared memory), bf16 over 3
+    for cd, stages in ((jnp.float32, 1), (jnp.bfloat16, 3)):
+        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, compute_dtype=cd, tile_loop=True, interpret=False)
+                       ).trace(x).lower(lowering_platforms=("cuda",)).as_text()
+        assert re.findall(r"num_stages = (\d+) : i32", text) == [str(stages)]
 
 
 def test_fused_training_epoch_lowers_for_cuda_with_triton_kernels(monkeypatch):
