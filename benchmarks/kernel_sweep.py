@@ -1,11 +1,13 @@
-"""One sampling-sized MLP call, plain XLA vs the fused Pallas kernel, across kernel block sizes.
+"""A sampling-sized MLP chain, plain XLA vs the fused Pallas kernel, across kernel variants.
 
 python -m benchmarks.kernel_sweep --out kernel_sweep.jsonl
 
 The policy loss's candidate sampling calls the K stacked [256, 256, 256] Mish policy MLPs on
-B x N_mc rows each, T times per update; this times one such call (all heads, vmapped as in
-`backbones.sample_heads`) so the kernel's block size can be chosen from measurements, beside the
-plain XLA path at each precision and the matmul ceilings of the same process."""
+B x N_mc rows each, T times per update; this times a T-step chain of such calls (all heads,
+vmapped as in `backbones.sample_heads`, each step's action fed back), beside the plain XLA path at
+each precision and the matmul ceilings of the same process. A chain, not one lone call: XLA
+compiled a lone call 2.5x slower per step than the same work inside training (H100, session 8),
+which made the kernel look faster than it is there."""
 from __future__ import annotations
 
 import argparse
@@ -22,6 +24,16 @@ from esac_mjx import kernels, presets
 from esac_mjx.networks import MLP
 
 
+def chain(mlp, x: jax.Array, steps: int, d: int) -> jax.Array:
+    """`steps` Euler steps a <- a + mlp([fixed part of x, a]) / steps from x's last d columns, the
+    shape of a sampling chain; steps = 1: mlp(x) alone."""
+    if steps == 1:
+        return mlp(x)
+    fixed = x[..., :-d]
+    step = lambda act, _: (act + mlp(jnp.concatenate([fixed, act], axis=-1)) / steps, None)
+    return jax.lax.scan(step, x[..., -d:], None, length=steps)[0]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--rows", type=int, default=256 * 64, help="rows per head (default B x N_mc)")
@@ -32,11 +44,14 @@ def main(argv=None) -> int:
     p.add_argument("--col-tiles", default="64,0", help="kernels.fused_mlp col_tile values (0: whole matrices)")
     p.add_argument("--num-warps", default="8", help="kernels.fused_mlp num_warps values")
     p.add_argument("--tile-loops", default="1,0", help="kernels.fused_mlp tile_loop values (1: looped column tiles)")
+    p.add_argument("--chain-steps", type=int, default=20,
+                   help="T: time a T-step chain of calls (each step's action fed back, as in sampling), "
+                        "which XLA compiles as it does inside training; 1: one lone call (the first sweeps)")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     cfg = presets.get("esac_flow")
     K, hidden = cfg.num_heads, cfg.hidden
-    flops = K * a.rows * mlp_flops(a.fan_in, hidden, a.out_dim)
+    flops = a.chain_steps * K * a.rows * mlp_flops(a.fan_in, hidden, a.out_dim)
     gpu = jax.default_backend() != "cpu"
     ceil = matmul_ceilings(8192 if gpu else 1024)
     device = str(jax.devices()[0].device_kind)
@@ -45,14 +60,15 @@ def main(argv=None) -> int:
         if dt is not None:
             row |= {"ms": 1e3 * dt, "tflops_per_s": flops / dt / 1e12}
         emit_row(a.out, {"device": device, "date": time.strftime("%Y-%m-%d"), "heads": K,
-                         "rows_per_head": a.rows, "fan_in": a.fan_in, "hidden": list(hidden), **row})
+                         "rows_per_head": a.rows, "fan_in": a.fan_in, "hidden": list(hidden),
+                         "chain_steps": a.chain_steps, **row})
 
     emit({"part": "matmul_ceiling_tflops", **ceil})
     x = jax.random.normal(jax.random.PRNGKey(0), (K, a.rows, a.fan_in))
     for prec in ("bf16", "tf32"):  # bf16 first: the rows that matter most if the call is cut
         net = MLP(hidden, a.out_dim, cfg.activation, prec)
         params = jax.vmap(lambda k: net.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(1), K))
-        plain = jax.jit(jax.vmap(net.apply))
+        plain = jax.jit(jax.vmap(lambda p_, x_: chain(lambda z: net.apply(p_, z), x_, a.chain_steps, a.out_dim)))
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
@@ -60,8 +76,9 @@ def main(argv=None) -> int:
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
                     for b in a.block_rows.split(",") if int(c) or not int(lp)]  # no tiles: nothing to loop
         for br, tile, nw, loop in variants:
-            fused = jax.jit(jax.vmap(lambda x_, k_, b_: kernels.fused_mlp(
-                x_, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile, num_warps=nw, tile_loop=loop)))
+            fused = jax.jit(jax.vmap(lambda x_, k_, b_: chain(lambda z: kernels.fused_mlp(
+                z, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile, num_warps=nw, tile_loop=loop),
+                x_, a.chain_steps, a.out_dim)))
             what = {"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile, "num_warps": nw,
                     "tile_loop": loop}
             try:
