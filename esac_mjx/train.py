@@ -98,6 +98,11 @@ class Trainer:
             _acc_add(acc, k, v, 1.0)
 
         def gated(fn, every, st, k):
+            if every == 1:  # no lax.cond: on a GPU each one reads its predicate back to the host
+                st, m = fn(st, batch, k)
+                for name, v in m.items():
+                    _acc_add(acc, name, v, 1.0)
+                return st
             _, shape = jax.eval_shape(fn, st, batch, k)
             zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
             on = (g % every) == 0
