@@ -21,7 +21,8 @@
 #   scaling: benchmarks.scaling (throughput vs seeds in one program, then vs num_envs)
 #   target1: 5 seeds in one program at the paper protocol, tf32 and bf16 (performance target 1)
 #   followup: what session 8's changes need measured, in one call: target1, then `sac` at 1024 envs
-#             beside Brax SAC (updates without lax.cond), then the kernel sweep as T = 20 chains
+#             beside Brax SAC (updates without lax.cond), SAC's per-part profile at 1024 envs, then the
+#             kernel sweep as T = 20 chains
 #   devices: benchmarks.devices, an 8-seed esac_flow Ant sweep on one GPU and on all GPUs (multi-GPU kinds)
 #   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
@@ -95,6 +96,8 @@ elif [ "$mode" = followup ]; then
     --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"
   timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel --methods sac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
+  timeout $(( $(left) * 30 / 100 )) python3 -m benchmarks.profile --env ant --preset sac --num-envs 1024 \
+    --out "$out/profile_sac.jsonl" 2>&1 | quiet | tee "$out/profile_sac.log"
   kernel_sweep $(left)
 elif [ "$mode" = devices ]; then
   nvidia-smi -L | tee -a "$out/device.txt"

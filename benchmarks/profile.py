@@ -3,6 +3,8 @@ matmul ceilings measured in the same process.
 
 python -m benchmarks.profile --env ant --precision tf32,bf16 --out profile.jsonl
 
+`--preset sac`: env step, act, critic / policy / alpha steps, buffer (the Gaussian actor's parts).
+
 Parts (one seed, the paper protocol unless overridden): env step, acting chains alone, the whole
 act step for best_of_n and for TIDE (their difference is TIDE's extra passes), the critic step
 (with its a' chains), the policy loss's candidate sampling alone, the whole policy step (sampling,
@@ -59,8 +61,21 @@ def matmul_ceilings(n: int = 8192) -> dict[str, float]:
     return {k: 2 * n**3 / timeit(f, a, b, reps=10) / 1e12 for k, f in runs.items()}
 
 
+def sac_flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
+    """The Gaussian (SAC) parts: the actor outputs mean and log-std (2d); gradients are taken
+    w.r.t. the actor's and critics' parameters (2x forward) or, in the actor loss, through the
+    critics to the action only (1x forward)."""
+    C, E, B = cfg.num_critics, num_envs, cfg.batch_size
+    f_a = mlp_flops(obs_dim, cfg.hidden, 2 * d)
+    f_q = mlp_flops(obs_dim + d, cfg.critic_hidden, 1)
+    return {"env_step": 0.0, "act": E * f_a, "critic_step": B * f_a + 4 * C * B * f_q,
+            "policy_step": 3 * B * f_a + 2 * C * B * f_q, "alpha_step": B * f_a, "buffer_insert_sample": 0.0}
+
+
 def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
     """Counted MLP FLOPs of one call of each part (the time-embedding MLP left out: 2 x 16 wide)."""
+    if cfg.backbone == "gaussian":
+        return sac_flop_counts(cfg, obs_dim, d, num_envs)
     K, C, E, N, T, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
                            cfg.denoise_steps, cfg.batch_size, cfg.num_mc)
     P = len(cfg.tide_points)
@@ -83,6 +98,9 @@ def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per
     """Counted FLOPs of one vectorised env step of training: acting plus its share of updates
     (a policy step every policy_delay critic steps)."""
     f = flop_counts(cfg, obs_dim, d, num_envs)
+    if cfg.backbone == "gaussian":
+        return f["act"] + updates_per_step * (f["critic_step"] + f["policy_step"] / cfg.policy_delay
+                                              + f["alpha_step"] / cfg.alpha_delay)
     act = f["act_tide"] if cfg.exploration == "tide" else f["act_best_of_n"]
     return act + updates_per_step * (f["critic_step"] + f["policy_step"] / cfg.policy_delay)
 
@@ -94,8 +112,41 @@ def random_batch(key: jax.Array, B: int, obs_dim: int, d: int) -> Batch:
                  jax.random.normal(ks[2], (B,)), jax.random.normal(ks[3], (B, obs_dim)), jnp.zeros(B))
 
 
+def _common_parts(env, ag: Agent, st, obs_dim: int, d: int, E: int, B: int, key: jax.Array) -> dict:
+    carry = envs.reset(env, key, E)
+    obs = carry.state.obs
+    rb = replay.create(100_000, obs_dim, d)
+    a_rand = jax.random.uniform(key, (E, d), minval=-1)
+
+    def buffer(rb, k):
+        rb = replay.insert(rb, obs, a_rand, jnp.zeros(E), obs, jnp.zeros(E), jnp.zeros(E))
+        return rb, replay.sample(rb, k, B)
+
+    batch = random_batch(key, B, obs_dim, d)
+    return {
+        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]), (carry, a_rand, key)),
+        "critic_step": (jax.jit(ag.critic_step), (st, batch, key)),
+        "policy_step": (jax.jit(ag.policy_step), (st, batch, key)),
+        "buffer_insert_sample": (jax.jit(buffer), (rb, key)),
+    }, obs, batch
+
+
+def sac_parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tuple, float]]:
+    """The Gaussian (SAC) preset's parts: env step, act, critic / policy / alpha steps, buffer."""
+    obs_dim, d = envs.env_dims(env)
+    key = jax.random.PRNGKey(0)
+    ag = Agent(cfg, obs_dim, d, 10**6)
+    st, ex = ag.init(key), ag.init_explore(key, num_envs)
+    fns, obs, batch = _common_parts(env, ag, st, obs_dim, d, num_envs, cfg.batch_size, key)
+    fns |= {"act": (jax.jit(ag.act), (st, ex, obs, key)), "alpha_step": (jax.jit(ag.alpha_step), (st, batch, key))}
+    flops = sac_flop_counts(cfg, obs_dim, d, num_envs)
+    return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
+
+
 def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tuple, float]]:
     """name -> (jitted fn, args, counted MLP FLOPs of one call)."""
+    if cfg.backbone == "gaussian":
+        return sac_parts(cfg, env, num_envs)
     obs_dim, d = envs.env_dims(env)
     K, E, N, B, M = cfg.num_heads, num_envs, cfg.num_particles, cfg.batch_size, cfg.num_mc
     flops = flop_counts(cfg, obs_dim, d, num_envs)
@@ -104,11 +155,7 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     ag = agents["tide"]
     st = ag.init(key)
     ex = ag.init_explore(key, E)
-    carry = envs.reset(env, key, E)
-    obs = carry.state.obs
-    batch = random_batch(key, B, obs_dim, d)
-    rb = replay.create(100_000, obs_dim, d)
-    a_rand = jax.random.uniform(key, (E, d), minval=-1)
+    common, obs, batch = _common_parts(env, ag, st, obs_dim, d, E, B, key)
 
     def chains(st, obs, k):
         s = jnp.broadcast_to(obs[:, None], (E, N, obs_dim))
@@ -118,19 +165,15 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
         sb = jnp.broadcast_to(s[:, None], (B, M, obs_dim))
         return sample_heads(ag.gen, ag.policy_net, st.policy, sb, k, (B, M, d))[0]
 
-    def buffer(rb, k):
-        rb = replay.insert(rb, obs, a_rand, jnp.zeros(E), obs, jnp.zeros(E), jnp.zeros(E))
-        return rb, replay.sample(rb, k, B)
-
     fns = {
-        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]), (carry, a_rand, key)),
+        "env_step": common["env_step"],
         "act_chains": (jax.jit(chains), (st, obs, key)),
         "act_best_of_n": (jax.jit(agents["best_of_n"].act), (st, ex, obs, key)),
         "act_tide": (jax.jit(ag.act), (st, ex, obs, key)),
-        "critic_step": (jax.jit(ag.critic_step), (st, batch, key)),
+        "critic_step": common["critic_step"],
         "candidate_sampling": (jax.jit(cand_sampling), (st, batch.obs, key)),
-        "policy_step": (jax.jit(ag.policy_step), (st, batch, key)),
-        "buffer_insert_sample": (jax.jit(buffer), (rb, key)),
+        "policy_step": common["policy_step"],
+        "buffer_insert_sample": common["buffer_insert_sample"],
     }
     return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
@@ -162,7 +205,7 @@ def main(argv=None) -> int:
 
     emit({"part": "matmul_ceiling_tflops", **ceil})
     variants = [(p, False) for p in a.precision.split(",")]
-    if a.fused:
+    if a.fused and presets.get(a.preset).backbone != "gaussian":  # no sampling chains to fuse
         variants += [(p, True) for p in a.precision.split(",") if p != "float32"]
     todo = {}
     for prec, fused in variants:

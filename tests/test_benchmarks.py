@@ -77,6 +77,16 @@ def test_counted_flops_match_xla_cost_analysis(part, profile_parts):
     assert 1.0 <= ca["flops"] / counted <= 1.35, (part, ca["flops"], counted)
 
 
+@pytest.mark.parametrize("part", ["act", "critic_step", "policy_step", "alpha_step"])
+def test_sac_counted_flops_match_xla_cost_analysis(part):
+    from benchmarks import profile
+    from esac_mjx import envs, presets
+    fn, args, counted = profile.parts(presets.get("quick_sac"), envs.make_env("point_mass"), 3)[part]
+    ca = fn.lower(*args).compile().cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    assert 1.0 <= ca["flops"] / counted <= 1.1, (part, ca["flops"], counted)
+
+
 @pytest.fixture(scope="module")
 def profile_parts():
     from benchmarks import profile
