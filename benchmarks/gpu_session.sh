@@ -20,7 +20,8 @@
 #             as four concurrent processes (STEPS env steps each, default 50000; 3 seeds), then the table
 #   scaling: benchmarks.scaling (throughput vs seeds in one program, then vs num_envs)
 #   target1: 5 seeds in one program at the paper protocol, tf32 and bf16 (performance target 1)
-#   followup: what session 8's changes need measured, in one call: target1, then `sac` at 1024 envs
+#   followup: what session 8's changes need measured, in one call: the kernel compiled by jaxlib's
+#             own Triton (checks benchmarks/triton_report.py's CPU figures), target1, then `sac` at 1024 envs
 #             beside Brax SAC (updates without lax.cond), SAC's per-part profile at 1024 envs, then the
 #             kernel sweep as T = 20 chains
 #   devices: benchmarks.devices, an 8-seed esac_flow Ant sweep on one GPU and on all GPUs (multi-GPU kinds)
@@ -92,6 +93,9 @@ elif [ "$mode" = target1 ]; then
   timeout $(left) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
     --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"
 elif [ "$mode" = followup ]; then
+  # jaxlib's own Triton compiles the kernel variants (shared memory, spills): checks the CPU report's figures
+  timeout 60 python3 -m benchmarks.triton_report --jaxlib --block-rows 128,64 --num-warps 8 \
+    --out "$out/triton_jaxlib.jsonl" 2>&1 | quiet | tail -12
   timeout $(( $(left) * 35 / 100 )) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
     --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"
   timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel --methods sac \

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import os
+import shutil
 import re
 import subprocess
 import sys
@@ -58,12 +60,62 @@ def triton_ir(fn: Callable[..., Any], *args: Any) -> list[str]:
 
 
 def _ptxas() -> str:
-    import triton
-    path = os.environ.get("TRITON_PTXAS_PATH") or os.path.join(
-        os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"ptxas not found at {path}; set TRITON_PTXAS_PATH")
-    return path
+    """TRITON_PTXAS_PATH, pip triton's bundled ptxas, pip's nvidia-cuda-nvcc one, or PATH's."""
+    candidates = [os.environ.get("TRITON_PTXAS_PATH", "")]
+    for pkg, sub in (("triton", ("backends", "nvidia", "bin")), ("nvidia.cuda_nvcc", ("bin",))):
+        try:
+            mod = importlib.import_module(pkg)
+            candidates.append(os.path.join(os.path.dirname(mod.__file__ or list(mod.__path__)[0]), *sub, "ptxas"))
+        except ImportError:
+            pass
+    candidates.append(shutil.which("ptxas") or "")
+    for path in candidates:
+        if path and os.path.exists(path):
+            return path
+    raise FileNotFoundError(f"no ptxas among {[c for c in candidates if c]}; set TRITON_PTXAS_PATH")
+
+
+def _ptx_stats(ptx: str, arch: int) -> dict[str, int]:
+    with tempfile.TemporaryDirectory() as d:
+        src = os.path.join(d, "kernel.ptx")
+        with open(src, "w") as fh:
+            fh.write(ptx)
+        info = subprocess.run([_ptxas(), "-v", f"--gpu-name=sm_{arch}a", src, "-o", os.path.join(d, "k.cubin")],
+                              capture_output=True, text=True, check=True).stderr
+    grab = lambda pattern: int(m.group(1)) if (m := re.search(pattern, info)) else -1
+    return {"registers": grab(r"Used (\d+) registers"), "spill_store_bytes": grab(r"(\d+) bytes spill stores"),
+            "spill_load_bytes": grab(r"(\d+) bytes spill loads")}
+
+
+def jaxlib_compile_stats(fn: Callable[..., Any], *args: Any) -> list[dict[str, int]]:
+    """On a GPU machine whose jaxlib compiles Pallas' Triton kernels while lowering (jax >= 0.11):
+    the shared memory jaxlib's own Triton gives each kernel in `fn(*args)`, and the PTX's
+    registers / spills where a ptxas is found. The check of this report's pip-Triton figures."""
+    from jax._src.lib import triton as lib_triton
+    original, got = lib_triton.compile, []
+
+    def record(platform, module, arch_name, **kw):
+        result = original(platform, module, arch_name, **kw)
+        got.append((result, int(arch_name.replace(".", ""))))
+        return result
+
+    lib_triton.compile = record
+    try:
+        jax.jit(fn).trace(*args).lower()
+    finally:
+        lib_triton.compile = original
+    if not got:
+        raise RuntimeError("jaxlib compiled no Triton kernel while lowering (it does from jaxlib 0.10.3 "
+                           "on a GPU machine; elsewhere use the pip-Triton report)")
+    out = []
+    for result, arch in got:
+        row = {"smem_bytes": int(result.smem_bytes)}
+        try:
+            row |= _ptx_stats(result.asm, arch)
+        except (FileNotFoundError, subprocess.CalledProcessError) as e:
+            row["ptxas"] = str(e)[:200]
+        out.append(row)
+    return out
 
 
 def compile_stats(ir_text: str, num_warps: int, num_stages: int = 3, arch: int = 90) -> dict[str, int]:
@@ -77,14 +129,7 @@ def compile_stats(ir_text: str, num_warps: int, num_stages: int = 3, arch: int =
         with open(src, "w") as fh:
             fh.write(ir_text)
         compiled = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps, "num_stages": num_stages})
-        ptx = os.path.join(d, "kernel.ptx")
-        with open(ptx, "w") as fh:
-            fh.write(compiled.asm["ptx"])
-        info = subprocess.run([_ptxas(), "-v", f"--gpu-name=sm_{arch}a", ptx, "-o", os.path.join(d, "k.cubin")],
-                              capture_output=True, text=True, check=True).stderr
-    grab = lambda pattern: int(m.group(1)) if (m := re.search(pattern, info)) else -1
-    return {"smem_bytes": int(compiled.metadata.shared), "registers": grab(r"Used (\d+) registers"),
-            "spill_store_bytes": grab(r"(\d+) bytes spill stores"), "spill_load_bytes": grab(r"(\d+) bytes spill loads")}
+    return {"smem_bytes": int(compiled.metadata.shared), **_ptx_stats(compiled.asm["ptx"], arch)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,16 +141,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--col-tiles", default="64,0")
     p.add_argument("--num-warps", default="4,8")
     p.add_argument("--tile-loops", default="0,1", help="kernels.fused_mlp tile_loop values")
+    p.add_argument("--jaxlib", action="store_true",
+                   help="on a GPU machine: jaxlib's own Triton compiles each variant (no pip triton needed)")
     p.add_argument("--out", default="triton_report.jsonl")
     a = p.parse_args(argv)
-    import triton
     hidden = presets.get("esac_flow").hidden
     dims = [a.fan_in, *hidden, a.out_dim]
     ks = [jnp.zeros((i, o)) for i, o in zip(dims[:-1], dims[1:])]
     bs = [jnp.zeros((o,)) for o in dims[1:]]
     x = jnp.zeros((a.rows, a.fan_in))
-    base = {"device": f"CPU, compiled for sm_90 by triton {triton.__version__}", "date": time.strftime("%Y-%m-%d"),
-            "dims": dims, "smem_limit_bytes": H100_SMEM_BYTES}
+    if a.jaxlib:
+        compiler = f"{jax.devices()[0].device_kind}, compiled by jaxlib {jax.__version__}'s Triton"
+    else:
+        import triton
+        compiler = f"{jax.devices()[0].platform.upper()}, compiled for sm_90 by triton {triton.__version__}"
+    base = {"device": compiler, "date": time.strftime("%Y-%m-%d"), "dims": dims, "smem_limit_bytes": H100_SMEM_BYTES}
     for prec, cd in (("bf16", jnp.bfloat16), ("tf32", jnp.float32)):
         for tile, loop in ((c, bool(lp)) for c in map(int, a.col_tiles.split(","))
                            for lp in map(int, a.tile_loops.split(",")) if c or not lp):
@@ -113,6 +163,17 @@ def main(argv: list[str] | None = None) -> int:
             for br in map(int, a.block_rows.split(",")):
                 row = base | {"precision": prec, "col_tile": tile, "tile_loop": loop, "num_stages": stages,
                               "block_rows": br}
+                if a.jaxlib:
+                    for nw in map(int, a.num_warps.split(",")):
+                        try:
+                            (stats,) = jaxlib_compile_stats(lambda x_: kernels.fused_mlp(
+                                x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop,
+                                num_warps=nw, interpret=False), x)
+                            emit_row(a.out, row | {"num_warps": nw, **stats,
+                                                   "fits_smem": stats["smem_bytes"] <= H100_SMEM_BYTES})
+                        except Exception as e:
+                            emit_row(a.out, row | {"num_warps": nw, **error_row(e)})
+                    continue
                 try:
                     (ir,) = triton_ir(lambda x_: kernels.fused_mlp(
                         x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop,
