@@ -46,7 +46,7 @@ def _kernel(plan: tuple, compute_dtype, tile_loop: bool, x_ref, *refs):
     L = len(plan)
     w_refs, b_refs, o_ref = refs[:L], refs[L:2 * L], refs[-1]
     # Activations are held in the compute dtype between layers: each dot casts its operand to it
-    # anyway, so this is the same function with half the registers in bf16.
+    # anyway, so this is the same function (ptxas' register and spill counts did not change).
     h, i = x_ref[...].astype(compute_dtype), 0
     while i < L:
         c = plan[i]
