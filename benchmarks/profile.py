@@ -13,6 +13,7 @@ MLP matmuls (2 * fan_in * fan_out per row per layer; backward counted as 2x forw
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -35,6 +36,21 @@ FUSED_SKIP = ("env_step", "buffer_insert_sample")
 def mlp_flops(fan_in: int, hidden: tuple[int, ...], out: int) -> int:
     dims = (fan_in, *hidden, out)
     return 2 * sum(a * b for a, b in zip(dims[:-1], dims[1:]))
+
+
+def mlp_bytes(fan_in: int, hidden: tuple[int, ...], out: int, op_bytes: int = 4) -> int:
+    """HBM bytes of one row through the MLP with nothing fused: each layer reads its operand
+    (op_bytes a value: 2 in bf16) and writes its f32 result; each activation reads that result
+    and writes the next operand. Weights are left out (read once per call, not per row)."""
+    dims = (fan_in, *hidden, out)
+    layers = sum(a * op_bytes + b * 4 for a, b in zip(dims[:-1], dims[1:]))
+    return layers + sum(h * (4 + op_bytes) for h in hidden)
+
+
+def bandwidth_ceiling(n_bytes: int = 1 << 30) -> float:
+    """GB/s of one elementwise pass (read + write) over an f32 array of n_bytes."""
+    x = jnp.ones((n_bytes // 4,), jnp.float32)
+    return 2 * n_bytes / timeit(jax.jit(lambda v: v * 2.0), x, reps=10) / 1e9
 
 
 def timeit(fn: Callable, *args: Any, reps: int = 20) -> float:
@@ -61,26 +77,30 @@ def matmul_ceilings(n: int = 8192) -> dict[str, float]:
     return {k: 2 * n**3 / timeit(f, a, b, reps=10) / 1e12 for k, f in runs.items()}
 
 
-def sac_flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
+def sac_flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
+                    cost: Callable[..., int] = mlp_flops) -> dict[str, float]:
     """The Gaussian (SAC) parts: the actor outputs mean and log-std (2d); gradients are taken
     w.r.t. the actor's and critics' parameters (2x forward) or, in the actor loss, through the
-    critics to the action only (1x forward)."""
+    critics to the action only (1x forward). `cost`: per-row work of one MLP (mlp_flops, or
+    mlp_bytes for the traffic count)."""
     C, E, B = cfg.num_critics, num_envs, cfg.batch_size
-    f_a = mlp_flops(obs_dim, cfg.hidden, 2 * d)
-    f_q = mlp_flops(obs_dim + d, cfg.critic_hidden, 1)
+    f_a = cost(obs_dim, cfg.hidden, 2 * d)
+    f_q = cost(obs_dim + d, cfg.critic_hidden, 1)
     return {"env_step": 0.0, "act": E * f_a, "critic_step": B * f_a + 4 * C * B * f_q,
             "policy_step": 3 * B * f_a + 2 * C * B * f_q, "alpha_step": B * f_a, "buffer_insert_sample": 0.0}
 
 
-def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
-    """Counted MLP FLOPs of one call of each part (the time-embedding MLP left out: 2 x 16 wide)."""
+def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
+                cost: Callable[..., int] = mlp_flops) -> dict[str, float]:
+    """Counted MLP FLOPs of one call of each part (the time-embedding MLP left out: 2 x 16 wide);
+    with cost=mlp_bytes, the same rows' unfused HBM traffic (backward again 2x forward)."""
     if cfg.backbone == "gaussian":
-        return sac_flop_counts(cfg, obs_dim, d, num_envs)
+        return sac_flop_counts(cfg, obs_dim, d, num_envs, cost)
     K, C, E, N, T, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
                            cfg.denoise_steps, cfg.batch_size, cfg.num_mc)
     P = len(cfg.tide_points)
-    f_pol = mlp_flops(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
-    f_q = mlp_flops(obs_dim + d, cfg.critic_hidden, 1)
+    f_pol = cost(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
+    f_q = cost(obs_dim + d, cfg.critic_hidden, 1)
     chain_f = K * E * N * T * f_pol
     return {
         "env_step": 0.0,
@@ -92,6 +112,12 @@ def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[st
         "policy_step": K * B * M * T * f_pol + 2 * K * B * M * f_q + 3 * K * B * M * f_pol,
         "buffer_insert_sample": 0.0,
     }
+
+
+def byte_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
+    """Counted unfused HBM bytes of one call of each part (flop_counts' rows, mlp_bytes a row)."""
+    op = 2 if cfg.precision == "bf16" else 4
+    return flop_counts(cfg, obs_dim, d, num_envs, functools.partial(mlp_bytes, op_bytes=op))
 
 
 def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per_step: int) -> float:
@@ -203,13 +229,18 @@ def main(argv=None) -> int:
         row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}
         emit_row(a.out, row)
 
+    bw = bandwidth_ceiling(1 << 30 if jax.default_backend() != "cpu" else 1 << 26)
     emit({"part": "matmul_ceiling_tflops", **ceil})
+    emit({"part": "bandwidth_ceiling_gb_per_s", "gb_per_s": bw})
     variants = [(p, False) for p in a.precision.split(",")]
     if a.fused and presets.get(a.preset).backbone != "gaussian":  # no sampling chains to fuse
         variants += [(p, True) for p in a.precision.split(",") if p != "float32"]
     todo = {}
+    obs_dim, d = envs.env_dims(env)
+    nbytes = {}
     for prec, fused in variants:
         cfg = presets.get(a.preset, precision=prec, fused_sampling=fused)
+        nbytes[(prec, fused)] = byte_counts(cfg, obs_dim, d, a.num_envs)
         for name, part in parts(cfg, env, a.num_envs).items():
             if not (fused and name in FUSED_SKIP):
                 todo[(prec, fused, name)] = part
@@ -226,6 +257,8 @@ def main(argv=None) -> int:
                 row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
                 ref = ceil["bf16" if prec == "bf16" else prec]
                 row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
+                if (b := nbytes[(prec, fused)][name]) and not fused:  # the kernel keeps activations on chip
+                    row |= {"gbyte_unfused": b / 1e9, "util_of_bandwidth": b / dt / 1e9 / bw}
             except Exception as e:  # keep measuring the other parts; the row says what broke
                 row = error_row(e)
         emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
