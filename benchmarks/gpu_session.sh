@@ -33,7 +33,7 @@ left() { echo $((budget - ($(date +%s) - t0) - 10)); }
 quiet() { grep -v -i "warp\|warning\|warn(" ; }
 # the stages several modes share; $1 = their time limit in seconds
 kernel_sweep() { timeout $1 python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"; }
-profile() { timeout $1 python3 -m benchmarks.profile --env ant --precision tf32,bf16 --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"; }
+profile() { timeout $1 python3 -m benchmarks.profile --env ant --precision tf32,bf16,bf16_act --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" | tee -a "$out/device.txt"
 if [ "$mode" = table ]; then
@@ -44,7 +44,7 @@ elif [ "$mode" = profile ]; then
   kernel_sweep 100
   profile $(( $(left) * 55 / 100 ))
   timeout $(left) python3 -m benchmarks.throughput --env ant --settings paper --no-brax \
-    --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled,esac_flow_tide_fused_tf32 \
+    --methods esac_flow_tide,esac_flow_tide_bf16,esac_flow_tide_bf16_act,esac_flow_tide_fused_bf16,esac_flow_tide_unrolled \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput_paper.log"
 elif [ "$mode" = parallel ]; then
   # SHORT=1 (a call of ~400 s): the four core methods and Brax SAC, then the kernel sweep

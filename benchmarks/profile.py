@@ -38,13 +38,14 @@ def mlp_flops(fan_in: int, hidden: tuple[int, ...], out: int) -> int:
     return 2 * sum(a * b for a, b in zip(dims[:-1], dims[1:]))
 
 
-def mlp_bytes(fan_in: int, hidden: tuple[int, ...], out: int, op_bytes: int = 4) -> int:
+def mlp_bytes(fan_in: int, hidden: tuple[int, ...], out: int, op_bytes: int = 4, act_bytes: int = 4) -> int:
     """HBM bytes of one row through the MLP with nothing fused: each layer reads its operand
-    (op_bytes a value: 2 in bf16) and writes its f32 result; each activation reads that result
-    and writes the next operand. Weights are left out (read once per call, not per row)."""
+    (op_bytes a value: 2 in bf16) and writes its result (act_bytes: 4, or 2 for bf16_act's hidden
+    layers; the last layer's is f32); each activation reads that result and writes the next
+    operand. Weights are left out (read once per call, not per row)."""
     dims = (fan_in, *hidden, out)
-    layers = sum(a * op_bytes + b * 4 for a, b in zip(dims[:-1], dims[1:]))
-    return layers + sum(h * (4 + op_bytes) for h in hidden)
+    layers = sum(a * op_bytes for a in dims[:-1]) + sum(h * act_bytes for h in hidden) + out * 4
+    return layers + sum(h * (act_bytes + op_bytes) for h in hidden)
 
 
 def bandwidth_ceiling(n_bytes: int = 1 << 30) -> float:
@@ -116,8 +117,9 @@ def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
 
 def byte_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
     """Counted unfused HBM bytes of one call of each part (flop_counts' rows, mlp_bytes a row)."""
-    op = 2 if cfg.precision == "bf16" else 4
-    return flop_counts(cfg, obs_dim, d, num_envs, functools.partial(mlp_bytes, op_bytes=op))
+    op = 2 if cfg.precision.startswith("bf16") else 4
+    act = 2 if cfg.precision == "bf16_act" else 4
+    return flop_counts(cfg, obs_dim, d, num_envs, functools.partial(mlp_bytes, op_bytes=op, act_bytes=act))
 
 
 def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per_step: int) -> float:
@@ -234,7 +236,7 @@ def main(argv=None) -> int:
     emit({"part": "bandwidth_ceiling_gb_per_s", "gb_per_s": bw})
     variants = [(p, False) for p in a.precision.split(",")]
     if a.fused and presets.get(a.preset).backbone != "gaussian":  # no sampling chains to fuse
-        variants += [(p, True) for p in a.precision.split(",") if p != "float32"]
+        variants += [(p, True) for p in a.precision.split(",") if p in ("tf32", "bf16")]
     todo = {}
     obs_dim, d = envs.env_dims(env)
     nbytes = {}
@@ -255,7 +257,7 @@ def main(argv=None) -> int:
             try:
                 dt = timeit(fn, *args)
                 row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
-                ref = ceil["bf16" if prec == "bf16" else prec]
+                ref = ceil["bf16" if prec.startswith("bf16") else prec]
                 row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
                 if (b := nbytes[(prec, fused)][name]) and not fused:  # the kernel keeps activations on chip
                     row |= {"gbyte_unfused": b / 1e9, "util_of_bandwidth": b / dt / 1e9 / bw}

@@ -31,6 +31,7 @@ METHODS = {
     "esac_flow_tide": ("esac_flow", {}),
     "esac_flow_best_of_n": ("esac_flow", {"exploration": "best_of_n"}),
     "esac_flow_tide_bf16": ("esac_flow", {"precision": "bf16"}),
+    "esac_flow_tide_bf16_act": ("esac_flow", {"precision": "bf16_act"}),
     "esac_flow_tide_float32": ("esac_flow", {"precision": "float32"}),
     "sac_bf16": ("sac", {"precision": "bf16"}),
     "esac_flow_tide_fused_bf16": ("esac_flow", {"precision": "bf16", "fused_sampling": True}),

@@ -11,7 +11,7 @@ CRITIC_MODES = ("independent", "shared")
 POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
-PRECISIONS = ("float32", "tf32", "bf16")
+PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling")
@@ -80,8 +80,10 @@ class ESACConfig:
     time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> Dense(x))")
     flow_time_scale: float = _f(20.0, "flow's t is multiplied by this before the sinusoidal embedding")
     precision: str = _f("tf32", f"MLP matmul operands, one of {PRECISIONS}: float32 = exact f32 "
-                        "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; all accumulate "
-                        "in f32 and keep f32 params/activations (identical on CPU for f32/tf32)")
+                        "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; these accumulate "
+                        "in f32 and keep f32 params/activations (identical on CPU for f32/tf32); "
+                        "bf16_act = bf16 operands and bf16 hidden activations too (half the "
+                        "activation traffic of the memory-bound chains; final outputs stay f32)")
     chain_unroll: int = _f(1, "lax.scan unroll factor of every T-step sampling chain: 1 keeps a "
                            "loop; T makes it straight-line code (no per-step loop trip on the GPU, "
                            "fusion across steps) at a longer compile; same function either way")
@@ -151,7 +153,7 @@ class ESACConfig:
             v = getattr(self, name)
             if len(v) < 1 or any((not isinstance(h, int)) or h < 1 for h in v):
                 raise ValueError(f"{name}={v!r} must be a non-empty tuple of integers >= 1")
-        if self.fused_sampling and (self.activation != "mish" or self.precision == "float32"
+        if self.fused_sampling and (self.activation != "mish" or self.precision not in ("tf32", "bf16")
                                     or self.backbone == "gaussian"):
             raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' and "
                              f"precision 'tf32' or 'bf16' (got backbone={self.backbone!r}, "

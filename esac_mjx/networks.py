@@ -26,9 +26,11 @@ def activation(name: str) -> Callable[[jax.Array], jax.Array]:
 
 
 def dense(features: int, precision: str = "tf32") -> nn.Dense:
-    """A Dense layer whose matmul runs at `precision` (config.PRECISIONS); params stay f32 and the
-    output is f32 in every mode (bf16 casts only the operands, accumulating in f32), so switching
-    precision changes no parameter tree and no checkpoint."""
+    """A Dense layer whose matmul runs at `precision` (config.PRECISIONS); params stay f32 (so
+    switching precision changes no parameter tree and no checkpoint) and the output is f32 (bf16
+    casts only the operands, accumulating in f32), except bf16_act's bf16 output."""
+    if precision == "bf16_act":  # bf16 result too: the MLP keeps its hidden activations in bf16
+        return nn.Dense(features, dtype=jnp.bfloat16)
     if precision == "bf16":
         return nn.Dense(features, dtype=jnp.bfloat16,
                         dot_general=functools.partial(jax.lax.dot_general,
@@ -37,7 +39,7 @@ def dense(features: int, precision: str = "tf32") -> nn.Dense:
         return nn.Dense(features, precision=jax.lax.Precision.HIGHEST)
     if precision == "tf32":
         return nn.Dense(features)
-    raise ValueError(f"precision={precision!r} is not allowed; choose float32, tf32 or bf16")
+    raise ValueError(f"precision={precision!r} is not allowed; choose float32, tf32, bf16 or bf16_act")
 
 
 class MLP(nn.Module):
@@ -49,9 +51,11 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         f = activation(self.act)
+        keep = jnp.bfloat16 if self.precision == "bf16_act" else jnp.float32
         for h in self.hidden:
-            x = f(dense(h, self.precision)(x).astype(jnp.float32))
-        return dense(self.out, self.precision)(x).astype(jnp.float32)
+            x = f(dense(h, self.precision)(x).astype(keep))
+        last = "bf16" if self.precision == "bf16_act" else self.precision  # an f32 output either way
+        return dense(self.out, last)(x).astype(jnp.float32)
 
 
 def sinusoidal(t: jax.Array, dim: int) -> jax.Array:

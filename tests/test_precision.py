@@ -29,7 +29,7 @@ def mlp_case():
     return x, params, _numpy_mlp(params, x)
 
 
-@pytest.mark.parametrize("precision,rtol", [("float32", 1e-5), ("tf32", 1e-5), ("bf16", 3e-2)])
+@pytest.mark.parametrize("precision,rtol", [("float32", 1e-5), ("tf32", 1e-5), ("bf16", 3e-2), ("bf16_act", 5e-2)])
 def test_mlp_precision_matches_float64(mlp_case, precision, rtol):
     x, params, ref = mlp_case
     out = MLP(HIDDEN, 6, "mish", precision).apply(params, x)
@@ -46,16 +46,30 @@ def test_bf16_really_rounds_operands(mlp_case):
     assert np.abs(bf - ref).max() > 100 * np.abs(f32 - ref).max()
 
 
+def test_bf16_act_keeps_hidden_activations_in_bf16(mlp_case):
+    """bf16_act rounds the hidden activations too (bf16 only the operands), yet outputs f32."""
+    x, params, ref = mlp_case
+    bf = np.asarray(MLP(HIDDEN, 6, "mish", "bf16").apply(params, x), np.float64)
+    act = MLP(HIDDEN, 6, "mish", "bf16_act").apply(params, x)
+    assert act.dtype == jnp.float32
+    assert not np.array_equal(np.asarray(act, np.float64), bf)
+    def layer_dtypes(prec):
+        _, inter = MLP(HIDDEN, 6, "mish", prec).apply(params, x, capture_intermediates=True)
+        return [inter["intermediates"][f"Dense_{i}"]["__call__"][0].dtype for i in range(len(HIDDEN) + 1)]
+    assert layer_dtypes("bf16_act") == [jnp.bfloat16, jnp.bfloat16, jnp.float32]
+    assert layer_dtypes("bf16") == [jnp.float32] * 3
+
+
 def test_precision_keeps_parameter_tree():
     cfg = presets.get("quick")
     s, a = jnp.ones((3, 4)), jnp.ones((3, 2))
     trees = []
-    for prec in ("float32", "tf32", "bf16"):
+    for prec in ("float32", "tf32", "bf16", "bf16_act"):
         c = cfg.replace(precision=prec)
         pol = make_policy_net(c, 2).init(jax.random.PRNGKey(0), a, jnp.zeros((3,)), s)
         cri = CriticNet(c.critic_hidden, c.activation, prec).init(jax.random.PRNGKey(0), s, a)
         trees.append(jax.tree_util.tree_map(lambda p: (p.shape, p.dtype), (pol, cri)))
-    assert trees[0] == trees[1] == trees[2]
+    assert trees[0] == trees[1] == trees[2] == trees[3]
 
 
 def test_unknown_precision_is_rejected():
