@@ -33,7 +33,8 @@ left() { echo $((budget - ($(date +%s) - t0) - 10)); }
 quiet() { grep -v -i "warp\|warning\|warn(" ; }
 # the stages several modes share; $1 = their time limit in seconds
 kernel_sweep() { timeout $1 python3 -m benchmarks.kernel_sweep --out "$out/kernel_sweep.jsonl" 2>&1 | quiet | tee "$out/kernel_sweep.log"; }
-profile() { timeout $1 python3 -m benchmarks.profile --env ant --precision tf32,bf16,bf16_act --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"; }
+# (tf32 and the fused rows were measured in session 8; bf16 is the same-run baseline of bf16_act)
+profile() { timeout $1 python3 -m benchmarks.profile --env ant --precision bf16,bf16_act --no-fused --out "$out/profile.jsonl" 2>&1 | quiet | tee "$out/profile.log"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/device.txt"
 python3 -c "import jax, mujoco, brax; print(jax.__version__, mujoco.__version__, brax.__version__, jax.devices())" | tee -a "$out/device.txt"
 if [ "$mode" = table ]; then
