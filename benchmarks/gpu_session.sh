@@ -22,8 +22,7 @@
 #   target1: 5 seeds in one program at the paper protocol, tf32 and bf16 (performance target 1)
 #   followup: what session 8's changes need measured, in one call: the kernel compiled by jaxlib's
 #             own Triton (checks benchmarks/triton_report.py's CPU figures), target1, then `sac` at 1024 envs
-#             beside Brax SAC (updates without lax.cond), SAC's per-part profile at 1024 envs, then the
-#             kernel sweep as T = 20 chains
+#             beside Brax SAC (updates without lax.cond), then SAC's per-part profile at 1024 envs
 #   devices: benchmarks.devices, an 8-seed esac_flow Ant sweep on one GPU and on all GPUs (multi-GPU kinds)
 #   flags: XLA GPU flag sets vs the default flags (benchmarks/xla_flags.py), esac_flow TIDE at the paper protocol
 # Every stage has its own time limit, so a slow or broken stage leaves the later ones their time.
@@ -97,13 +96,14 @@ elif [ "$mode" = followup ]; then
   # jaxlib's own Triton compiles the kernel variants (shared memory, spills): checks the CPU report's figures
   timeout 60 python3 -m benchmarks.triton_report --jaxlib --block-rows 128,64 --num-warps 8 \
     --out "$out/triton_jaxlib.jsonl" 2>&1 | quiet | tail -12
-  timeout $(( $(left) * 35 / 100 )) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
+  # shares of a 560 s call: ~190 s for the two 5-seed compiles and timings, ~230 s for sac and Brax
+  # SAC (whose warm-up alone took 130 s in session 8), the rest for SAC's profile
+  timeout $(( $(left) * 40 / 100 )) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
     --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"
-  timeout $(( $(left) * 60 / 100 )) python3 -m benchmarks.throughput --env ant --settings parallel --methods sac \
+  timeout $(( $(left) - 60 )) python3 -m benchmarks.throughput --env ant --settings parallel --methods sac \
     --out "$out/throughput.jsonl" 2>&1 | quiet | tee "$out/throughput.log"
-  timeout $(( $(left) * 30 / 100 )) python3 -m benchmarks.profile --env ant --preset sac --num-envs 1024 \
+  timeout $(left) python3 -m benchmarks.profile --env ant --preset sac --num-envs 1024 \
     --out "$out/profile_sac.jsonl" 2>&1 | quiet | tee "$out/profile_sac.log"
-  kernel_sweep $(left)
 elif [ "$mode" = devices ]; then
   nvidia-smi -L | tee -a "$out/device.txt"
   timeout $(left) python3 -m benchmarks.devices --env ant --preset esac_flow --num-seeds ${SEEDS:-8} \
