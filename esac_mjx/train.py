@@ -99,16 +99,15 @@ class Trainer:
 
         def gated(fn, every, st, k):
             if every == 1:  # no lax.cond: on a GPU each one reads its predicate back to the host
-                st, m = fn(st, batch, k)
-                for name, v in m.items():
-                    _acc_add(acc, name, v, 1.0)
-                return st
-            _, shape = jax.eval_shape(fn, st, batch, k)
-            zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
-            on = (g % every) == 0
-            st, m = jax.lax.cond(on, lambda s: fn(s, batch, k), lambda s: (s, zeros), st)
+                (st, m), weight = fn(st, batch, k), 1.0
+            else:
+                _, shape = jax.eval_shape(fn, st, batch, k)
+                zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+                on = (g % every) == 0
+                st, m = jax.lax.cond(on, lambda s: fn(s, batch, k), lambda s: (s, zeros), st)
+                weight = on.astype(jnp.float32)
             for name, v in m.items():
-                _acc_add(acc, name, v, on.astype(jnp.float32))
+                _acc_add(acc, name, v, weight)
             return st
 
         st = gated(ag.policy_step, cfg.policy_delay, st, k_p)
