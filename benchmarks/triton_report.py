@@ -163,28 +163,23 @@ def main(argv: list[str] | None = None) -> int:
             for br in map(int, a.block_rows.split(",")):
                 row = base | {"precision": prec, "col_tile": tile, "tile_loop": loop, "num_stages": stages,
                               "block_rows": br}
+                kernel = lambda nw, br=br, cd=cd, tile=tile, loop=loop: lambda x_: kernels.fused_mlp(
+                    x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop, num_warps=nw,
+                    interpret=False)
                 if a.jaxlib:
-                    for nw in map(int, a.num_warps.split(",")):
-                        try:
-                            (stats,) = jaxlib_compile_stats(lambda x_: kernels.fused_mlp(
-                                x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop,
-                                num_warps=nw, interpret=False), x)
-                            emit_row(a.out, row | {"num_warps": nw, **stats,
-                                                   "fits_smem": stats["smem_bytes"] <= H100_SMEM_BYTES})
-                        except Exception as e:
-                            emit_row(a.out, row | {"num_warps": nw, **error_row(e)})
-                    continue
-                try:
-                    (ir,) = triton_ir(lambda x_: kernels.fused_mlp(
-                        x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop,
-                        interpret=False), x)
-                except Exception as e:
-                    emit_row(a.out, row | error_row(e))
-                    continue
+                    stats_of = lambda nw, kernel=kernel: jaxlib_compile_stats(kernel(nw), x)[0]
+                else:
+                    try:
+                        (ir,) = triton_ir(kernel(8), x)  # the IR does not depend on num_warps
+                    except Exception as e:
+                        emit_row(a.out, row | error_row(e))
+                        continue
+                    stats_of = lambda nw, ir=ir, stages=stages: {"dots": ir.count("tt.dot"),
+                                                                 **compile_stats(ir, nw, stages)}
                 for nw in map(int, a.num_warps.split(",")):
                     try:
-                        stats = compile_stats(ir, nw, stages)
-                        emit_row(a.out, row | {"num_warps": nw, "dots": ir.count("tt.dot"), **stats,
+                        stats = stats_of(nw)
+                        emit_row(a.out, row | {"num_warps": nw, **stats,
                                                "fits_smem": stats["smem_bytes"] <= H100_SMEM_BYTES})
                     except Exception as e:
                         emit_row(a.out, row | {"num_warps": nw, **error_row(e)})
