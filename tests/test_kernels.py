@@ -55,14 +55,19 @@ def test_column_tiled_kernel_matches_numpy_float64():
         np.testing.assert_allclose(np.asarray(out, np.float64), h, rtol=1e-4, atol=1e-4)
 
 
+def policy_sized_layers():
+    """Kernels and biases of the Ant policy MLP, 51 -> 256 -> 256 -> 256 -> 8 (values irrelevant
+    to lowering)."""
+    dims = [51, 256, 256, 256, 8]
+    return [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])], [jnp.ones((b,)) for b in dims[1:]]
+
+
 @pytest.mark.parametrize("compute_dtype,col_tile", [(jnp.bfloat16, 64), (jnp.float32, 64), (jnp.bfloat16, 0)])
 def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
     """Cross-lowering on this CPU machine runs Pallas' whole GPU lowering (not the PTX compile):
     the policy-sized kernel must become a Triton call. jax's default GPU backend (Mosaic GPU)
     refuses it: it would stage every block whole in shared memory (327 KB in bf16)."""
-    dims = [51, 256, 256, 256, 8]
-    ks = [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])]
-    bs = [jnp.ones((b,)) for b in dims[1:]]
+    ks, bs = policy_sized_layers()
     f = lambda x, k, b: kernels.fused_mlp(x, k, b, compute_dtype=compute_dtype, col_tile=col_tile,
                                           interpret=False)
     text = jax.jit(f).trace(jnp.ones((1024, 51)), ks, bs).lower(lowering_platforms=("cuda",)).as_text()
@@ -76,9 +81,7 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
     import re
 
     from benchmarks.triton_report import triton_ir
-    dims = [51, 256, 256, 256, 8]
-    ks = [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])]
-    bs = [jnp.ones((b,)) for b in dims[1:]]
+    ks, bs = policy_sized_layers()
     x = jnp.ones((512, 51))
     for tile, loop, dots in ((64, False, 10), (0, False, 4), (64, True, 4)):
         (ir,) = triton_ir(lambda x_: kernels.fused_mlp(x_, ks, bs, col_tile=tile, tile_loop=loop,
