@@ -26,7 +26,7 @@ from benchmarks.rows import emit_row, error_row, run_concurrently
 from esac_mjx import envs, presets, replay
 from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
-from esac_mjx.config import ESACConfig
+from esac_mjx.config import FUSED_PRECISIONS, ESACConfig
 
 
 # Parts the fused kernel does not touch: not re-timed in the fused variant.
@@ -236,7 +236,7 @@ def main(argv=None) -> int:
     emit({"part": "bandwidth_ceiling_gb_per_s", "gb_per_s": bw})
     variants = [(p, False) for p in a.precision.split(",")]
     if a.fused and presets.get(a.preset).backbone != "gaussian":  # no sampling chains to fuse
-        variants += [(p, True) for p in a.precision.split(",") if p in ("tf32", "bf16")]
+        variants += [(p, True) for p in a.precision.split(",") if p in FUSED_PRECISIONS]
     todo = {}
     obs_dim, d = envs.env_dims(env)
     nbytes = {}

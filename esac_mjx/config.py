@@ -12,6 +12,7 @@ POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
 PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
+FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling")
@@ -153,10 +154,10 @@ class ESACConfig:
             v = getattr(self, name)
             if len(v) < 1 or any((not isinstance(h, int)) or h < 1 for h in v):
                 raise ValueError(f"{name}={v!r} must be a non-empty tuple of integers >= 1")
-        if self.fused_sampling and (self.activation != "mish" or self.precision not in ("tf32", "bf16")
+        if self.fused_sampling and (self.activation != "mish" or self.precision not in FUSED_PRECISIONS
                                     or self.backbone == "gaussian"):
             raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' and "
-                             f"precision 'tf32' or 'bf16' (got backbone={self.backbone!r}, "
+                             f"precision in {FUSED_PRECISIONS} (got backbone={self.backbone!r}, "
                              f"activation={self.activation!r}, precision={self.precision!r})")
         if self.redq_subset > self.num_critics:
             raise ValueError(f"redq_subset={self.redq_subset} exceeds the number of critics "
