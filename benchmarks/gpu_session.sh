@@ -18,7 +18,7 @@
 #             (STEPS env steps each, default 50000; 3 seeds), then the figures
 #   ablation: experiments.exploration_ablation on Ant, flow backbone: tide, ucb, thompson and SDAC
 #             as four concurrent processes (STEPS env steps each, default 50000; 3 seeds), then the table
-#   scaling: benchmarks.scaling (throughput vs seeds in one program, then vs num_envs)
+#   scaling: benchmarks.scaling (throughput vs seeds in one program, incl. 5 seeds in bf16 = target 1, then vs num_envs)
 #   target1: 5 seeds in one program at the paper protocol, tf32 and bf16 (performance target 1)
 #   followup: what session 8's changes need measured, in one call: the kernel compiled by jaxlib's
 #             own Triton (checks benchmarks/triton_report.py's CPU figures), target1, then `sac` at 1024 envs
@@ -88,7 +88,10 @@ elif [ "$mode" = ablation ]; then
   wait
   python3 -m experiments.report "$out/ablation.jsonl" --out-dir "$out/ablation" 2>&1 | quiet | tail -30
 elif [ "$mode" = scaling ]; then
-  timeout $(left) python3 -m benchmarks.scaling --env ant --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/scaling.log"
+  # 5 seeds is performance target 1 (tf32, the default, and bf16); 5 envs on the num_envs axis
+  # would repeat the 1-seed row, so that axis starts at 64
+  timeout $(left) python3 -m benchmarks.scaling --env ant --seeds 1,2,4,5,8,16,32 --num-envs 64,256,1024,4096 \
+    --precision default,bf16@5 --compile-workers 6 --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/scaling.log"
 elif [ "$mode" = target1 ]; then
   timeout $(left) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
     --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"

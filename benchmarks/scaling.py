@@ -25,7 +25,8 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="1,2,4,8,16,32")
     p.add_argument("--num-envs", default="5,64,256,1024,4096")
     p.add_argument("--precision", default="", help="comma list of config precisions for the seed axis "
-                   "(default: the preset's own); each is its own row per seed count")
+                   "(default: the preset's own); each is its own row per seed count. 'bf16@5' is bf16 at "
+                   "5 seeds only, 'default' the preset's own precision")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--out", default="scaling.jsonl")
     p.add_argument("--compile-workers", type=int, default=4, help="threads compiling the sizes ahead of timing")
@@ -39,10 +40,12 @@ def main(argv=None) -> int:
 
     base = {**SETTINGS["paper"], "iters": a.iters}
     specs, rows = {}, {}
-    precisions = [x for x in a.precision.split(",") if x] or [None]
-    for prec in precisions:
+    seed_counts = [int(x) for x in a.seeds.split(",") if x]
+    for item in [x for x in a.precision.split(",") if x] or ["default"]:
+        prec, _, only = item.partition("@")
+        prec = None if prec == "default" else prec
         over = {} if prec is None else {"precision": prec}
-        for n in [int(x) for x in a.seeds.split(",") if x]:
+        for n in [int(only)] if only else seed_counts:
             key = f"seeds{n}" + (f"_{prec}" if prec else "")
             specs[key] = (env, a.preset, over, base, n)
             rows[key] = {"axis": "seeds", "num_seeds": n, "num_envs": base["num_envs"], **over}
