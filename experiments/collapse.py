@@ -6,7 +6,8 @@ Writes diag.jsonl (per epoch, per seed), curves.png (cosine, function and parame
 and pca.png (K x N candidate actions at the end, per-head centroids) for each mode.
 `--modes shared` and `--modes independent` may run as two processes at once into one out-dir
 (on one GPU at 5 envs each is latency-bound, so the two overlap); `--plot-only` then draws the
-figures from what both wrote (diag.jsonl, cands_<mode>.npy)."""
+figures from what both wrote (diag.jsonl, cands_<mode>.npy). With --checkpoint-dir a mode cut
+short (a device call's time limit) continues from its last finished epoch when run again."""
 from __future__ import annotations
 
 import argparse
@@ -22,7 +23,8 @@ import numpy as np
 import esac_mjx
 from esac_mjx import envs, presets
 from esac_mjx.backbones import sample_heads
-from experiments.sweep import parse_override
+from esac_mjx.checkpoint import saved_steps
+from experiments.sweep import parse_override, resume_point
 
 MODES = ("shared", "independent")
 CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
@@ -93,6 +95,8 @@ def main(argv=None) -> int:
     p.add_argument("--out-dir", default="collapse")
     p.add_argument("--modes", default=",".join(MODES), help="comma list of critic modes to run")
     p.add_argument("--plot-only", action="store_true", help="only draw the figures from --out-dir")
+    p.add_argument("--checkpoint-dir", default=None, help="save each mode's run after every epoch in "
+                   "CHECKPOINT_DIR/<mode>; the same command again continues a run cut short")
     a = p.parse_args(argv)
     modes = a.modes.split(",")
     if any(m not in MODES for m in modes):
@@ -115,10 +119,19 @@ def main(argv=None) -> int:
             print(mode, step, {k: round(float(np.mean(v)), 3) for k, v in m.items()
                                if k in CURVES + ("eval_return_mean",)}, flush=True)
 
+        ckpt = {}
+        if a.checkpoint_dir:
+            mdir = os.path.join(a.checkpoint_dir, mode)
+            if os.path.exists(os.path.join(a.out_dir, f"cands_{mode}.npy")) and saved_steps(mdir):
+                print(f"{mode}: finished in {a.out_dir}, skipped")
+                continue
+            restore, _ = resume_point(mdir)
+            ckpt = {"checkpoint_logdir": os.path.join(mdir, "checkpoints"), "restore_checkpoint_path": restore}
+            print(f"{mode}: " + (f"resuming {restore}" if restore else f"checkpoints in {mdir}"), flush=True)
         env = envs.make_env(a.env)
         mp, params, _ = esac_mjx.train(env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
                                        episode_length=a.episode_length, num_seeds=a.num_seeds,
-                                       num_evals=a.num_evals, progress_fn=progress)
+                                       num_evals=a.num_evals, progress_fn=progress, **ckpt)
         from esac_mjx.agent import Agent
         obs_dim, act_dim = envs.env_dims(env)
         agent = Agent(cfg, obs_dim, act_dim, 1)

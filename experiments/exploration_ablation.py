@@ -9,7 +9,7 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_run_args, run_kwargs, run_sweep
+from experiments.sweep import _csv, add_run_args, parse_override, run_kwargs, run_sweep
 
 RULES = ("thompson", "ucb", "tide")
 # Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).
@@ -30,13 +30,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-sdac", action="store_true", help="leave out SDAC (best_of_n, K = 1)")
     p.add_argument("--out", default="ablation.jsonl")
     p.add_argument("--report-dir", default=None)
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="config fields set in every run, SDAC's too (repeatable; e.g. updates_per_step=4)")
     add_run_args(p)
     a = p.parse_args(argv)
+    try:
+        common = parse_override(" ".join(a.override))
+    except ValueError as e:
+        p.error(str(e))
     grid = {"presets": a.backbones, "envs": a.envs, "num_seeds": a.num_seeds,
-            "overrides": [{"exploration": r} for r in a.rules]}
+            "overrides": [{**common, "exploration": r} for r in a.rules]}
     run_sweep(grid, a.out, **run_kwargs(a))
     if not a.no_sdac:
-        run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds}, a.out, **run_kwargs(a))
+        run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds, "overrides": [common]},
+                  a.out, **run_kwargs(a))
     print(report.render(a.out, a.report_dir), end="")
     return 0
 

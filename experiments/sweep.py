@@ -11,14 +11,18 @@ is the preset unchanged. Values are parsed by the config field's type (tuples: c
 
 Row fields: preset, env, overrides, label, seed, epoch, env_steps, eval_return_mean (this seed's
 mean over eval episodes), eval_return_std, wall_time_s, num_timesteps, num_envs, episode_length,
-num_evals, num_eval_envs, device, date, run_id, final. A group that raised writes one row with
-"error" (and seed None) and the sweep goes on.
+num_evals, num_eval_envs, device, date, run_id, final, and on epoch rows the run's diag_*
+diagnostics (esac_mjx.diagnostics) once the replay holds the probe batch. A group that raised
+writes one row with "error" (and seed None) and the sweep goes on. With --checkpoint-dir a group
+cut short continues from its last finished epoch when the command runs again (the final row's
+wall_time_s then counts only the last call).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import datetime
+import hashlib
 import json
 import os
 import re
@@ -164,14 +168,41 @@ def _now() -> str:
 
 
 # ----------------------------------------------------------------------------- the sweep
+def group_dir(checkpoint_dir: str, base: dict) -> str:
+    """A group's checkpoint directory: readable label and env, plus a hash of its whole key (two
+    groups differing only in num_timesteps must not share one)."""
+    key = json.dumps(group_key(base)).encode()
+    slug = re.sub(r"[^\w.=,-]+", "_", f"{base['label']}_{base['env']}").strip("_")[:80]
+    return os.path.join(checkpoint_dir, f"{slug}_{hashlib.sha1(key).hexdigest()[:10]}")
+
+
+def resume_point(gdir: str) -> tuple[str | None, str]:
+    """(checkpoint path to restore or None, run_id): a resumed group keeps its first run_id, so the
+    report's curve joins the epochs logged before and after the interruption."""
+    from esac_mjx.checkpoint import saved_steps
+
+    id_file = os.path.join(gdir, "run_id")
+    if saved_steps(gdir) and os.path.exists(id_file):
+        with open(id_file) as f:
+            return os.path.join(gdir, "checkpoints"), f.read().strip()
+    os.makedirs(gdir, exist_ok=True)
+    run_id = uuid.uuid4().hex[:12]
+    with open(id_file, "w") as f:
+        f.write(run_id)
+    return None, run_id
+
+
 def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_envs: int = 5,
               episode_length: int = 1000, num_evals: int = 10, num_eval_envs: int = 10,
-              seed: int = 0) -> list[dict]:
+              seed: int = 0, checkpoint_dir: str | None = None) -> list[dict]:
     """Train every (preset, env, overrides) group of `grid` = {"presets": [...], "envs": [...],
     "num_seeds": n, "overrides": [dict, ...] (default [{}])}, seeds seed..seed+n-1 vmapped in one
     program per group, appending rows to `out_jsonl` as epochs finish. Groups whose final rows
     for all n seeds are already in `out_jsonl` (same preset, env, overrides, num_timesteps,
     num_envs, episode_length) are skipped. Every config is validated before anything trains.
+    With `checkpoint_dir`, each group saves its train state after every epoch in its own
+    subdirectory (`group_dir`), and a group cut short (killed, time limit) continues from its last
+    finished epoch when the same sweep runs again. Rows carry the run's `diag_*` diagnostics.
     Returns the rows appended by this call (error rows included)."""
     import jax
 
@@ -210,8 +241,10 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
         if set(seeds) <= done.get(group_key(base), set()):
             print(f"[sweep] {i}/{len(groups)} {label} on {env}: complete in {out_jsonl}, skipped")
             continue
-        run_id = uuid.uuid4().hex[:12]
-        print(f"[sweep] {i}/{len(groups)} {label} on {env}: {num_seeds} seeds x {num_timesteps} steps")
+        gdir = group_dir(checkpoint_dir, base) if checkpoint_dir else None
+        restore, run_id = resume_point(gdir) if gdir else (None, uuid.uuid4().hex[:12])
+        print(f"[sweep] {i}/{len(groups)} {label} on {env}: {num_seeds} seeds x {num_timesteps} steps"
+              + (f" (resuming {restore})" if restore else ""))
 
         def progress(step: int, m: dict, base=base, run_id=run_id, label=label, env=env) -> None:
             rows = []
@@ -220,7 +253,8 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                              "eval_return_mean": float(m["eval_return_mean"][j]),
                              "eval_return_std": float(m["eval_return_std"][j]),
                              "wall_time_s": float(m["wall_time_s"]), "date": _now(),
-                             "run_id": run_id, "final": False})
+                             "run_id": run_id, "final": False,
+                             **{k: float(v[j]) for k, v in m.items() if k.startswith("diag_")}})
             writer.write(rows)
             appended.extend(rows)
             r = [row["eval_return_mean"] for row in rows]
@@ -234,7 +268,9 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
             _, _, metrics = train(env, num_timesteps, config=cfg, num_envs=num_envs,
                                   episode_length=episode_length, num_seeds=num_seeds, seed=seed,
                                   num_evals=num_evals, num_eval_envs=num_eval_envs,
-                                  progress_fn=progress)
+                                  progress_fn=progress,
+                                  checkpoint_logdir=os.path.join(gdir, "checkpoints") if gdir else None,
+                                  restore_checkpoint_path=restore)
         except Exception as e:  # one diverged / failed group must not end a long sweep
             traceback.print_exc()
             row = {**base, "seed": None, "error": f"{type(e).__name__}: {e}", "date": _now(),
@@ -271,12 +307,14 @@ def add_run_args(p: argparse.ArgumentParser, *, num_timesteps: int | None = 1_00
     p.add_argument("--num-evals", type=int, default=10, help="epochs (one eval after each)")
     p.add_argument("--num-eval-envs", type=int, default=10, help="eval episodes per seed")
     p.add_argument("--seed", type=int, default=0, help="first seed (seeds are seed..seed+n-1)")
+    p.add_argument("--checkpoint-dir", default=None, help="save each group after every epoch here; "
+                   "rerunning the same command continues a group cut short from its last epoch")
 
 
 def run_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {"num_timesteps": args.num_timesteps, "num_envs": args.num_envs,
             "episode_length": args.episode_length, "num_evals": args.num_evals,
-            "num_eval_envs": args.num_eval_envs, "seed": args.seed}
+            "num_eval_envs": args.num_eval_envs, "seed": args.seed, "checkpoint_dir": args.checkpoint_dir}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

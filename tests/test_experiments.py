@@ -67,6 +67,32 @@ def test_sweep_resume_skips_finished_group(swept):
     assert lines(out) == before
 
 
+def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
+    # buffer 128 >= the 64-state probe: epoch rows carry the diagnostics too.
+    grid = {**GRID, "overrides": [{**TINY, "buffer_size": 128}]}
+    run = {**RUN, "num_timesteps": 128, "checkpoint_dir": str(tmp_path / "ck")}
+    out = tmp_path / "r.jsonl"
+    full = sweep.run_sweep(grid, str(out), **run)
+    assert not [r for r in full if "error" in r], full
+    epochs = [r for r in full if not r["final"]]
+    assert all(math.isfinite(r["diag_head_cosine"]) and math.isfinite(r["diag_critic_distance_ratio"])
+               for r in epochs), epochs[0]
+    (gdir,) = os.listdir(tmp_path / "ck")
+    ckpts = tmp_path / "ck" / gdir / "checkpoints"
+    assert sorted(os.listdir(ckpts)) == ["1", "2"]
+    # Cut after epoch 1: its checkpoint and rows are all that a killed run would have left.
+    import shutil
+    shutil.rmtree(ckpts / "2")
+    out.write_text("".join(json.dumps(r) + "\n" for r in epochs if r["env_steps"] == 64))
+    again = sweep.run_sweep(grid, str(out), **run)
+    later = [r for r in full if r["env_steps"] == 128]
+    assert [(r["seed"], r["final"]) for r in again] == [(r["seed"], r["final"]) for r in later]
+    assert {r["run_id"] for r in again} == {full[0]["run_id"]}  # one curve across the cut
+    np.testing.assert_allclose([r["eval_return_mean"] for r in again],
+                               [r["eval_return_mean"] for r in later], rtol=1e-5)
+    assert sweep.run_sweep(grid, str(out), **run) == []  # finished: skipped, not resumed
+
+
 def test_report_table_and_curves(swept, tmp_path):
     out, _ = swept
     table = report.tables(out)
@@ -175,8 +201,24 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
         collapse.main(base + ["--plot-only"])          # nothing run yet: a clear refusal
     with pytest.raises(SystemExit, match="both"):
         collapse.main(base + ["--modes", "shared,both"])
-    collapse.main(base + ["--modes", "shared"])
+    ck = ["--checkpoint-dir", str(tmp_path / "ck")]
+    collapse.main(base + ck + ["--modes", "shared"])
     assert (tmp_path / "curves.png").exists() and (tmp_path / "pca.png").exists()
+    first = lines(tmp_path / "diag.jsonl")
+    collapse.main(base + ck + ["--modes", "shared"])  # finished: skipped
+    assert lines(tmp_path / "diag.jsonl") == first
+    # Cut after epoch 1 (its checkpoint and rows left): the same command finishes epoch 2 alone,
+    # the same rows as the uncut run.
+    import shutil
+    shutil.rmtree(tmp_path / "ck" / "shared" / "checkpoints" / "2")
+    os.remove(tmp_path / "cands_shared.npy")
+    (tmp_path / "diag.jsonl").write_text("".join(json.dumps(r) + "\n" for r in first if r["env_steps"] == 64))
+    collapse.main(base + ck + ["--modes", "shared"])
+    again = lines(tmp_path / "diag.jsonl")
+    assert [(r["seed"], r["env_steps"]) for r in again] == [(r["seed"], r["env_steps"]) for r in first]
+    np.testing.assert_allclose([r["diag_head_cosine"] for r in again], [r["diag_head_cosine"] for r in first],
+                               rtol=1e-4)
+    assert (tmp_path / "cands_shared.npy").exists()
     collapse.main(base + ["--modes", "independent"])
     rows = lines(tmp_path / "diag.jsonl")
     assert {(r["mode"], r["seed"]) for r in rows} == {(m, s) for m in collapse.MODES for s in (0, 1)}

@@ -23,6 +23,15 @@ def commands(text: str) -> list[tuple[str, list[str]]]:
     """(module, argv) of each python3 -m call, shell values filled in with stand-ins."""
     text = text.replace("\\\n", " ")
     method_lists = re.findall(r"\bM=([\w,]+)", text)
+    # Plain shell variables (d=runs/exp, common="--num-seeds 3 ..."): their first value, twice
+    # over for one nested in another; loop variables and the script's own are filled in below.
+    assigned: dict[str, str] = {}
+    for name, quoted, bare in re.findall(r"\b([A-Za-z]\w*)=(?:\"([^\"]*)\"|([^\s;\"]+))", text):
+        if name not in ("M", "m", "r", "out", "mode", "budget", "t0", "args", "share"):
+            assigned.setdefault(name, quoted or bare)
+    for _ in range(2):
+        for name, value in assigned.items():
+            text = re.sub(rf"\${name}\b", lambda _m, v=value: v, text)
     out = []
     for line in text.splitlines():
         for m in re.finditer(r"python3 -m ([\w.]+)(.*)", line):
