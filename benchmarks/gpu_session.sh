@@ -14,10 +14,6 @@
 #   table: the paper-protocol throughput table alone (for a short call)
 #   profile: fused-kernel block-size sweep (benchmarks/kernel_sweep.py), per-part profile (tf32, bf16, fused), then the paper-protocol precision / fused /
 #            unrolled variants of esac_flow TIDE beside the default (no Brax SAC: it alone takes ~170 s)
-#   collapse: experiments.collapse, shared and independent critics as two concurrent processes
-#             (STEPS env steps each, default 50000; 3 seeds), then the figures
-#   ablation: experiments.exploration_ablation on Ant, flow backbone: tide, ucb, thompson and SDAC
-#             as four concurrent processes (STEPS env steps each, default 50000; 3 seeds), then the table
 #   experiments: collapse (both modes), the exploration ablation (Ant, flow: tide, ucb, thompson, SDAC) and
 #             the main table's Ant SAC row as seven concurrent processes (STEPS env steps, default 60000;
 #             3 seeds; 20 envs x 4 updates), resumed across warm calls from runs/exp
@@ -73,23 +69,6 @@ elif [ "$mode" = learnc ]; then
   timeout -s INT $(left) python3 -m esac_mjx.cli $args --no-render ${OVERRIDES:-} 2>&1 | quiet | tail -30
   mkdir -p "$out/gpu_learn" && (cd $d && find . -path ./checkpoints -prune -o -path ./tb -prune -o -type f -print \
     | xargs -I{} cp --parents {} "$out/gpu_learn/")
-elif [ "$mode" = collapse ]; then
-  for m in shared independent; do  # two JAX processes on one GPU: each takes at most 45% of its memory
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout $(( $(left) - 30 )) python3 -m experiments.collapse --env ant --num-timesteps ${STEPS:-50000} \
-      --num-seeds 3 --num-evals 10 --modes $m --out-dir "$out/collapse" > "$out/collapse_$m.log" 2>&1 &
-  done
-  wait
-  python3 -m experiments.collapse --plot-only --out-dir "$out/collapse" 2>&1 | quiet | tail -5
-  tail -n 15 "$out"/collapse_*.log | quiet
-elif [ "$mode" = ablation ]; then
-  for r in tide ucb thompson sdac; do  # four JAX processes on one GPU: 22% of its memory each
-    if [ $r = sdac ]; then sel="--backbones="; else sel="--backbones esac_flow --rules $r --no-sdac"; fi
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.22 timeout $(( $(left) - 30 )) python3 -m experiments.exploration_ablation \
-      --envs ant $sel --num-timesteps ${STEPS:-50000} --num-seeds 3 --num-evals 10 \
-      --out "$out/ablation.jsonl" > "$out/ablation_$r.log" 2>&1 &
-  done
-  wait
-  python3 -m experiments.report "$out/ablation.jsonl" --out-dir "$out/ablation" 2>&1 | quiet | tail -30
 elif [ "$mode" = experiments ]; then
   # Issue 3's two experiments and the main table's Ant SAC row, all at once (seven JAX processes
   # on one GPU, 13% of its memory each), 20 envs x 4 updates per vectorised step (the paper's one
