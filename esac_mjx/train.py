@@ -360,6 +360,13 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     finally:
         if manager is not None:
             manager.close()
+    if not metrics and restore_checkpoint_path:
+        # Restored at the end (a run stopped after its last checkpoint, before its caller had the
+        # metrics): the last epoch's evaluation again, on that epoch's own key stream.
+        ep = num_epochs - 1
+        returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
+        metrics = {"epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
+                   "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1)}
     return policy_factory(trainer), hosts.to_host(params_of(trainer, ts)), metrics
 
 

@@ -91,6 +91,12 @@ def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
     np.testing.assert_allclose([r["eval_return_mean"] for r in again],
                                [r["eval_return_mean"] for r in later], rtol=1e-5)
     assert sweep.run_sweep(grid, str(out), **run) == []  # finished: skipped, not resumed
+    # Killed after its last checkpoint but before its final rows: the final rows come back alone.
+    out.write_text("".join(json.dumps(r) + "\n" for r in epochs))
+    finals = sweep.run_sweep(grid, str(out), **run)
+    assert [r["final"] for r in finals] == [True, True]
+    np.testing.assert_allclose([r["eval_return_mean"] for r in finals],
+                               [r["eval_return_mean"] for r in full if r["final"]], rtol=1e-5)
 
 
 def test_report_table_and_curves(swept, tmp_path):
