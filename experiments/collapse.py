@@ -143,14 +143,39 @@ def main(argv=None) -> int:
     return 0
 
 
+SUMMARY = ("eval_return",) + CURVES + ("diag_action_std", "diag_critic_distance_ratio", "diag_delta_ratio")
+
+
+def summary_table(rows: list[dict]) -> str:
+    """Markdown: per mode, each quantity's mean ± std over seeds at the first env step where it
+    was measured and at the last one (so a table shows the direction of travel)."""
+    lines = ["| mode | env steps | " + " | ".join(k.replace("diag_", "") for k in SUMMARY) + " |",
+             "|---" * (len(SUMMARY) + 2) + "|"]
+    for mode in MODES:
+        rs = [r for r in rows if r["mode"] == mode and "diag_head_cosine" in r]
+        steps = sorted({r["env_steps"] for r in rs})
+        for step in dict.fromkeys([steps[0], steps[-1]] if steps else []):
+            cells = []
+            for k in SUMMARY:
+                v = np.array([r[k] for r in rs if r["env_steps"] == step and k in r], np.float64)
+                cells.append(f"{v.mean():.3g} ± {v.std():.2g}" if len(v) else "–")
+            n = len({r["seed"] for r in rs if r["env_steps"] == step})
+            lines.append(f"| {mode} (n={n}) | {step} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_dir(out_dir: str) -> int:
-    """curves.png and pca.png from whatever modes out_dir holds."""
+    """curves.png, pca.png and summary.md from whatever modes out_dir holds."""
     path = os.path.join(out_dir, "diag.jsonl")
     if not os.path.exists(path):
         raise SystemExit(f"{path} does not exist: run the experiment into {out_dir} first")
     with open(path) as fh:
         rows = [json.loads(x) for x in fh if x.strip()]
     curves_plot(rows, os.path.join(out_dir, "curves.png"))
+    table = summary_table(rows)
+    with open(os.path.join(out_dir, "summary.md"), "w") as fh:
+        fh.write(table)
+    print(table, end="")
     cands = {m: np.load(os.path.join(out_dir, f"cands_{m}.npy")) for m in MODES
              if os.path.exists(os.path.join(out_dir, f"cands_{m}.npy"))}
     if cands:

@@ -237,5 +237,10 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
     final = {m: [r["diag_function_distance"] for r in rows if r["mode"] == m and r["env_steps"] == 128]
              for m in collapse.MODES}
     assert final["shared"] != final["independent"]  # the mode reached the trainer
+    table = (tmp_path / "summary.md").read_text().splitlines()
+    assert [ln.split(" | ")[:2] for ln in table[2:]] == [
+        ["| shared (n=2)", "64"], ["| shared (n=2)", "128"], ["| independent (n=2)", "64"], ["| independent (n=2)", "128"]]
+    cos = np.mean([r["diag_head_cosine"] for r in rows if r["mode"] == "independent" and r["env_steps"] == 128])
+    assert table[-1].split(" | ")[3].startswith(f"{cos:.3g} ± ")
     os.remove(tmp_path / "pca.png")
     assert collapse.main(base + ["--plot-only"]) == 0 and (tmp_path / "pca.png").exists()
