@@ -50,6 +50,24 @@ def test_flag_set_names_are_checked():
         xla_flags.check_sets(["graph_loops"])
 
 
+def test_scaling_table_per_seed_speedup_and_paper_time():
+    from benchmarks import table
+    d = {"device": "H", "date": "D"}
+    rows = [{"axis": "seeds", "num_seeds": 1, "num_envs": 5, "env_steps_per_s": 400.0, "iteration_ms": 12.5, **d},
+            {"axis": "seeds", "num_seeds": 5, "num_envs": 5, "env_steps_per_s": 1000.0, "iteration_ms": 25.0, **d},
+            {"axis": "seeds", "num_seeds": 5, "num_envs": 5, "precision": "bf16", "env_steps_per_s": 1250.0,
+             "iteration_ms": 20.0, **d},
+            {"axis": "num_envs", "num_seeds": 1, "num_envs": 64, "env_steps_per_s": 3000.0, "iteration_ms": 21.3, **d},
+            {"axis": "num_envs", "num_seeds": 1, "num_envs": 4096, "error": "OOM", **d}]
+    md = table.scaling_markdown(rows).splitlines()
+    cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in md[2:]]
+    # per seed 1000/5 = 200; 2.5x the 1-seed row; 200k iterations x 25 ms = 83.3 min
+    assert cells[1][5:10] == ["1,000", "200", "2.5", "25", "83.3"], cells[1]
+    assert cells[2][4] == "bf16" and cells[2][7] == "1", cells[2]   # its own baseline: the first bf16 row
+    assert cells[3][7] == "1" and cells[3][9] == ""                  # num_envs axis: no paper time
+    assert cells[4][-1] == "OOM"
+
+
 def test_table_ratios_stay_within_one_run():
     from benchmarks import table
     rows = [{"setting": "paper", "method": "raw_mjx", "env_steps_per_s": 3000.0, "device": "H100", "date": "d"},
