@@ -97,8 +97,8 @@ elif [ "$mode" = experiments ]; then
 elif [ "$mode" = scaling ]; then
   # 5 seeds is performance target 1 (tf32, the default, and bf16); 5 envs on the num_envs axis
   # would repeat the 1-seed row, so that axis starts at 64
-  timeout $(left) python3 -m benchmarks.scaling --env ant --seeds 1,2,4,5,8,16,32 --num-envs 64,256,1024,4096 \
-    --precision default,bf16@5 --compile-workers 6 --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/scaling.log"
+  timeout $(left) python3 -m benchmarks.scaling --env ant --seeds ${SEEDS:-1,2,4,5,8,16,32} --num-envs ${ENVS:-64,256,1024,4096} \
+    --precision default,bf16@5 --compile-workers ${WORKERS:-6} --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/scaling.log"
 elif [ "$mode" = target1 ]; then
   timeout $(left) python3 -m benchmarks.scaling --env ant --seeds 5 --num-envs "" --precision tf32,bf16 \
     --out "$out/scaling.jsonl" 2>&1 | quiet | tee "$out/target1.log"
