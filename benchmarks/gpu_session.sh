@@ -14,9 +14,10 @@
 #   table: the paper-protocol throughput table alone (for a short call)
 #   profile: fused-kernel block-size sweep (benchmarks/kernel_sweep.py), per-part profile (tf32, bf16, fused), then the paper-protocol precision / fused /
 #            unrolled variants of esac_flow TIDE beside the default (no Brax SAC: it alone takes ~170 s)
-#   experiments: collapse (both modes), the exploration ablation (Ant, flow: tide, ucb, thompson, SDAC) and
-#             the main table's Ant SAC row as seven concurrent processes (STEPS env steps, default 60000;
-#             3 seeds; 20 envs x 4 updates), resumed across warm calls from runs/exp
+#   experiments: the exploration ablation (Ant, flow: tide, ucb, thompson, SDAC), collapse's shared arm (its
+#             independent arm is the ablation's tide group) and the main table's Ant SAC row as six
+#             concurrent processes (STEPS env steps, default 60000; 3 seeds; 20 envs x 4 updates),
+#             resumed across warm calls from runs/exp
 #   scaling: benchmarks.scaling (throughput vs seeds in one program, incl. 5 seeds in bf16 = target 1, then vs num_envs)
 #   target1: 5 seeds in one program at the paper protocol, tf32 and bf16 (performance target 1)
 #   followup: what session 8's changes need measured, in one call: the kernel compiled by jaxlib's
@@ -70,27 +71,30 @@ elif [ "$mode" = learnc ]; then
   mkdir -p "$out/gpu_learn" && (cd $d && find . -path ./checkpoints -prune -o -path ./tb -prune -o -type f -print \
     | xargs -I{} cp --parents {} "$out/gpu_learn/")
 elif [ "$mode" = experiments ]; then
-  # Issue 3's two experiments and the main table's Ant SAC row, all at once (seven JAX processes
-  # on one GPU, 13% of its memory each), 20 envs x 4 updates per vectorised step (the paper's one
-  # update per 5 env steps). Everything lives in the git-ignored runs/exp, which the device keeps
-  # between warm calls: each call continues every run from its last finished epoch (checkpoints)
-  # with the compile cache beside it, then copies the logs and figures to $out.
+  # Issue 3's two experiments and the main table's Ant SAC row, all at once (six JAX processes
+  # on one GPU, 15% of its memory each), 20 envs x 4 updates per vectorised step (the paper's one
+  # update per 5 env steps). The collapse experiment trains only its shared-critic arm: its
+  # independent arm is the ablation's TIDE group (the same configuration), imported afterwards.
+  # Everything lives in the git-ignored runs/exp, which the device keeps between warm calls:
+  # each call continues every run from its last finished epoch (checkpoints) with the compile
+  # cache beside it, then copies the logs and figures to $out.
   d=runs/exp; mkdir -p $d; S=${STEPS:-60000}; E=${EVALS:-24}
-  export JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.13
-  common="--num-timesteps $S --num-seeds 3 --num-envs 20 --num-evals $E"
-  for m in shared independent; do
-    timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.collapse --env ant $common --override updates_per_step=4 \
-      --modes $m --out-dir $d/collapse --checkpoint-dir $d/ck_collapse > "$out/collapse_$m.log" 2>&1 &
-  done
+  export JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax_cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.15
+  # XENV / XOVER (config fields for every ESAC run): a CPU smoke test of this mode at toy size
+  common="--num-timesteps $S --num-seeds 3 --num-envs 20 --num-evals $E"; x=${XENV:-ant}; xo=${XOVER:-}
+  timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.collapse --env $x $common --override updates_per_step=4 --override "$xo" \
+    --modes shared --out-dir $d/collapse --checkpoint-dir $d/ck_collapse > "$out/collapse_shared.log" 2>&1 &
   for r in tide ucb thompson sdac; do
     if [ $r = sdac ]; then sel="--backbones="; else sel="--backbones esac_flow --rules $r --no-sdac"; fi
-    timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.exploration_ablation --envs ant $sel $common \
-      --override updates_per_step=4 --checkpoint-dir $d/ck_ablation --out $d/ablation.jsonl > "$out/ablation_$r.log" 2>&1 &
+    timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.exploration_ablation --envs $x $sel $common \
+      --override updates_per_step=4 --override "$xo" --checkpoint-dir $d/ck_ablation --out $d/ablation.jsonl > "$out/ablation_$r.log" 2>&1 &
   done
-  timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.main_table --envs ant --presets sac $common \
+  timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.main_table --envs $x --presets sac $common \
     --checkpoint-dir $d/ck_main --out $d/main.jsonl > "$out/main_sac.log" 2>&1 &
   wait
-  python3 -m experiments.collapse --plot-only --out-dir $d/collapse 2>&1 | quiet | tail -3
+  g=$(grep -l '"exploration": "tide"' $d/ck_ablation/*/group.json 2>/dev/null | head -1)
+  if [ -n "$g" ]; then imp="--independent-from $d/ablation.jsonl $(dirname $g)"; else imp=""; fi
+  python3 -m experiments.collapse --plot-only --out-dir $d/collapse $imp 2>&1 | quiet | tail -8
   python3 -m experiments.report $d/ablation.jsonl --out-dir $d/ablation 2>&1 | quiet | tail -12
   tail -n 4 "$out"/*.log | quiet
   cp -r $d/collapse $d/ablation $d/*.jsonl "$out/" 2>/dev/null

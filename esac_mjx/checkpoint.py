@@ -148,13 +148,11 @@ def saved_steps(run_dir: str) -> list[int]:
     return sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
 
 
-def load_policy(path: str, step: int | None = None, seed_index: int = 0
-                ) -> Callable[[jax.Array, jax.Array], jax.Array]:
-    """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
-    from the checkpoint's config and its policy/critic params alone: no training state needed."""
+def load_params(path: str, step: int | None = None, seed_index: int = 0
+                ) -> tuple[ESACConfig, dict[str, Any], dict[str, Any]]:
+    """(config, run meta, {"policy", "critic"} params of seed `seed_index`) of a checkpoint
+    directory, newest step unless `step`: no training state needed."""
     import orbax.checkpoint as ocp
-
-    from esac_mjx.agent import Agent
 
     mgr = manager(path).mgr
     step = step if step is not None else mgr.latest_step()
@@ -166,7 +164,16 @@ def load_policy(path: str, step: int | None = None, seed_index: int = 0
                         for k, v in meta["config"].items() if k in fields})
     params = mgr.restore(step, args=ocp.args.Composite(policy=ocp.args.StandardRestore()))["policy"]
     mgr.close()
-    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
+    return cfg, meta, jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
+
+
+def load_policy(path: str, step: int | None = None, seed_index: int = 0
+                ) -> Callable[[jax.Array, jax.Array], jax.Array]:
+    """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
+    from the checkpoint's config and its policy/critic params alone: no training state needed."""
+    from esac_mjx.agent import Agent
+
+    cfg, meta, params = load_params(path, step, seed_index)
     agent = Agent(cfg, meta["obs_dim"], meta["action_dim"], total_updates=1)
 
     @jax.jit

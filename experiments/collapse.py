@@ -7,7 +7,9 @@ and pca.png (K x N candidate actions at the end, per-head centroids) for each mo
 `--modes shared` and `--modes independent` may run as two processes at once into one out-dir
 (on one GPU at 5 envs each is latency-bound, so the two overlap); `--plot-only` then draws the
 figures from what both wrote (diag.jsonl, cands_<mode>.npy). With --checkpoint-dir a mode cut
-short (a device call's time limit) continues from its last finished epoch when run again."""
+short (a device call's time limit) continues from its last finished epoch when run again.
+`--independent-from SWEEP_JSONL GROUP_DIR` takes the independent arm from a checkpointed sweep
+group of the same configuration (the exploration ablation's TIDE run) instead of training it."""
 from __future__ import annotations
 
 import argparse
@@ -95,6 +97,9 @@ def main(argv=None) -> int:
     p.add_argument("--out-dir", default="collapse")
     p.add_argument("--modes", default=",".join(MODES), help="comma list of critic modes to run")
     p.add_argument("--plot-only", action="store_true", help="only draw the figures from --out-dir")
+    p.add_argument("--independent-from", nargs=2, metavar=("SWEEP_JSONL", "GROUP_DIR"), default=None,
+                   help="take the independent arm from an experiments.sweep group (its rows and final "
+                   "checkpoint) instead of training it here; with --plot-only, only that")
     p.add_argument("--checkpoint-dir", default=None, help="save each mode's run after every epoch in "
                    "CHECKPOINT_DIR/<mode>; the same command again continues a run cut short")
     a = p.parse_args(argv)
@@ -102,6 +107,8 @@ def main(argv=None) -> int:
     if any(m not in MODES for m in modes):
         raise SystemExit(f"--modes {a.modes!r}: each must be one of {MODES}")
     os.makedirs(a.out_dir, exist_ok=True)
+    if a.independent_from:
+        print(f"imported {import_sweep_run(a.out_dir, *a.independent_from)} rows of the independent arm")
     if a.plot_only:
         return plot_dir(a.out_dir)
     over = parse_override(" ".join(a.override))
@@ -132,15 +139,53 @@ def main(argv=None) -> int:
         mp, params, _ = esac_mjx.train(env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
                                        episode_length=a.episode_length, num_seeds=a.num_seeds,
                                        num_evals=a.num_evals, progress_fn=progress, **ckpt)
-        from esac_mjx.agent import Agent
-        obs_dim, act_dim = envs.env_dims(env)
-        agent = Agent(cfg, obs_dim, act_dim, 1)
-        obs = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(123)).obs)
-        p0 = jax.tree_util.tree_map(lambda x: x[0], params)
-        np.save(os.path.join(a.out_dir, f"cands_{mode}.npy"),
-                final_candidates(agent, p0, obs, jax.random.PRNGKey(7), cfg.num_particles))
+        save_candidates(a.out_dir, mode, env, cfg, jax.tree_util.tree_map(lambda x: x[0], params))
         plot_dir(a.out_dir)  # after each mode, so a run cut short still leaves its figures
     return 0
+
+
+def save_candidates(out_dir: str, mode: str, env, cfg, params: dict) -> None:
+    """cands_<mode>.npy: seed 0's K x N candidates in one fixed probe state (same state and key
+    for every mode, so the PCA panels compare like with like)."""
+    from esac_mjx.agent import Agent
+    obs_dim, act_dim = envs.env_dims(env)
+    agent = Agent(cfg, obs_dim, act_dim, 1)
+    obs = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(123)).obs)
+    np.save(os.path.join(out_dir, f"cands_{mode}.npy"),
+            final_candidates(agent, params, obs, jax.random.PRNGKey(7), cfg.num_particles))
+
+
+def import_sweep_run(out_dir: str, sweep_jsonl: str, group: str) -> int:
+    """The independent-critic arm from an experiments.sweep group instead of a run of its own:
+    the exploration ablation's TIDE group is the same configuration (critic_mode="independent" is
+    the preset default), so one GPU run serves both experiments. Its epoch rows (chosen by the
+    group's run_id, and carrying diag_*) become this experiment's "independent" rows and its
+    final checkpoint gives cands_independent.npy. `group` is the sweep's group directory
+    (experiments.sweep.group_dir). Returns the number of rows imported."""
+    from esac_mjx.checkpoint import load_params
+    with open(os.path.join(group, "run_id")) as fh:
+        run_id = fh.read().strip()
+    with open(sweep_jsonl) as fh:
+        rows = [json.loads(x) for x in fh if x.strip()]
+    rows = [r for r in rows if r.get("run_id") == run_id and not r.get("final") and "error" not in r]
+    if not rows or not saved_steps(group):
+        raise SystemExit(f"{sweep_jsonl} has no epoch rows of run {run_id} ({group}), or {group} no checkpoint")
+    cfg, _, params = load_params(os.path.join(group, "checkpoints"))
+    if cfg.critic_mode != "independent":
+        raise SystemExit(f"{group} ran critic_mode={cfg.critic_mode!r}, not 'independent'")
+    path = os.path.join(out_dir, "diag.jsonl")
+    kept = []
+    if os.path.exists(path):
+        with open(path) as fh:
+            kept = [x for x in fh if x.strip() and json.loads(x)["mode"] != "independent"]
+    with open(path, "w") as fh:
+        fh.writelines(kept)
+        for r in rows:
+            d = {"mode": "independent", "seed": r["seed"], "env_steps": r["env_steps"], "device": r["device"],
+                 "date": r["date"][:10], "eval_return": r["eval_return_mean"], "from_sweep": r["label"]}
+            fh.write(json.dumps({**d, **{k: v for k, v in r.items() if k.startswith("diag_")}}) + "\n")
+    save_candidates(out_dir, "independent", envs.make_env(rows[0]["env"]), cfg, params)
+    return len(rows)
 
 
 SUMMARY = ("eval_return",) + CURVES + ("diag_action_std", "diag_critic_distance_ratio", "diag_delta_ratio")

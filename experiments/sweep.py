@@ -176,9 +176,11 @@ def group_dir(checkpoint_dir: str, base: dict) -> str:
     return os.path.join(checkpoint_dir, f"{slug}_{hashlib.sha1(key).hexdigest()[:10]}")
 
 
-def resume_point(gdir: str) -> tuple[str | None, str]:
+def resume_point(gdir: str, base: dict | None = None) -> tuple[str | None, str]:
     """(checkpoint path to restore or None, run_id): a resumed group keeps its first run_id, so the
-    report's curve joins the epochs logged before and after the interruption."""
+    report's curve joins the epochs logged before and after the interruption. A new group's
+    `base` row fields go to gdir/group.json, so scripts can find a group by its overrides
+    (the directory name is cut at 80 characters)."""
     from esac_mjx.checkpoint import saved_steps
 
     id_file = os.path.join(gdir, "run_id")
@@ -186,6 +188,9 @@ def resume_point(gdir: str) -> tuple[str | None, str]:
         with open(id_file) as f:
             return os.path.join(gdir, "checkpoints"), f.read().strip()
     os.makedirs(gdir, exist_ok=True)
+    if base is not None:
+        with open(os.path.join(gdir, "group.json"), "w") as f:
+            json.dump(jsonable(base), f, sort_keys=True)
     run_id = uuid.uuid4().hex[:12]
     with open(id_file, "w") as f:
         f.write(run_id)
@@ -242,7 +247,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
             print(f"[sweep] {i}/{len(groups)} {label} on {env}: complete in {out_jsonl}, skipped")
             continue
         gdir = group_dir(checkpoint_dir, base) if checkpoint_dir else None
-        restore, run_id = resume_point(gdir) if gdir else (None, uuid.uuid4().hex[:12])
+        restore, run_id = resume_point(gdir, base) if gdir else (None, uuid.uuid4().hex[:12])
         print(f"[sweep] {i}/{len(groups)} {label} on {env}: {num_seeds} seeds x {num_timesteps} steps"
               + (f" (resuming {restore})" if restore else ""))
 

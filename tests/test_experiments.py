@@ -78,6 +78,8 @@ def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
     assert all(math.isfinite(r["diag_head_cosine"]) and math.isfinite(r["diag_critic_distance_ratio"])
                for r in epochs), epochs[0]
     (gdir,) = os.listdir(tmp_path / "ck")
+    with open(tmp_path / "ck" / gdir / "group.json") as f:  # found by its overrides, not its name
+        assert json.load(f)["overrides"]["buffer_size"] == 128
     ckpts = tmp_path / "ck" / gdir / "checkpoints"
     assert sorted(os.listdir(ckpts)) == ["1", "2"]
     # Cut after epoch 1: its checkpoint and rows are all that a killed run would have left.
@@ -97,6 +99,21 @@ def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
     assert [r["final"] for r in finals] == [True, True]
     np.testing.assert_allclose([r["eval_return_mean"] for r in finals],
                                [r["eval_return_mean"] for r in full if r["final"]], rtol=1e-5)
+    # The collapse experiment takes this group as its independent arm (no run of its own).
+    from experiments import collapse
+    cdir = tmp_path / "collapse"
+    cdir.mkdir()
+    (cdir / "diag.jsonl").write_text(json.dumps({"mode": "shared", "seed": 0, "env_steps": 64}) + "\n")
+    assert collapse.main(["--plot-only", "--out-dir", str(cdir), "--independent-from", str(out),
+                          str(tmp_path / "ck" / gdir)]) == 0
+    got = lines(cdir / "diag.jsonl")
+    assert got[0]["mode"] == "shared" and [r["mode"] for r in got[1:]] == ["independent"] * len(epochs)
+    assert [(r["seed"], r["env_steps"], r["diag_head_cosine"]) for r in got[1:]] == [
+        (r["seed"], r["env_steps"], r["diag_head_cosine"]) for r in epochs]
+    from esac_mjx import envs
+    assert np.load(cdir / "cands_independent.npy").shape == (
+        TINY["num_heads"], TINY["num_particles"], envs.env_dims(envs.make_env("point_mass"))[1])
+    assert (cdir / "pca.png").exists() and "independent (n=2)" in (cdir / "summary.md").read_text()
 
 
 def test_report_table_and_curves(swept, tmp_path):
