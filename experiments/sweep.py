@@ -168,10 +168,11 @@ def _now() -> str:
 
 
 # ----------------------------------------------------------------------------- the sweep
-def group_dir(checkpoint_dir: str, base: dict) -> str:
-    """A group's checkpoint directory: readable label and env, plus a hash of its whole key (two
-    groups differing only in num_timesteps must not share one)."""
-    key = json.dumps(group_key(base)).encode()
+def group_dir(checkpoint_dir: str, base: dict, seeds: Sequence[int] = ()) -> str:
+    """A group's checkpoint directory: readable label and env, plus a hash of its whole key, its
+    evaluation settings and its seeds (runs differing only in num_timesteps or seeds must not
+    share one)."""
+    key = json.dumps([group_key(base), base.get("num_evals"), base.get("num_eval_envs"), list(seeds)]).encode()
     slug = re.sub(r"[^\w.=,-]+", "_", f"{base['label']}_{base['env']}").strip("_")[:80]
     return os.path.join(checkpoint_dir, f"{slug}_{hashlib.sha1(key).hexdigest()[:10]}")
 
@@ -246,7 +247,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
         if set(seeds) <= done.get(group_key(base), set()):
             print(f"[sweep] {i}/{len(groups)} {label} on {env}: complete in {out_jsonl}, skipped")
             continue
-        gdir = group_dir(checkpoint_dir, base) if checkpoint_dir else None
+        gdir = group_dir(checkpoint_dir, base, seeds) if checkpoint_dir else None
         restore, run_id = resume_point(gdir, base) if gdir else (None, uuid.uuid4().hex[:12])
         print(f"[sweep] {i}/{len(groups)} {label} on {env}: {num_seeds} seeds x {num_timesteps} steps"
               + (f" (resuming {restore})" if restore else ""))
