@@ -62,10 +62,14 @@ def test_two_processes_equal_one(tmp_path):
                                f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
                               env=env2, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for i in range(2)]
+    # The pair first, without the single-process run beside it: XLA's gloo collectives wait at most
+    # 30 s for the other process, and on a busy 2-core machine one process can be that late (seen
+    # under pytest -n 4 plus other load: "CoordinationServiceError ... duration: 29.99s"). This
+    # takes one of the competing processes away; it does not make the test immune to heavy load.
+    outs = [p.communicate(timeout=900) for p in procs]
     env4 = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     single = subprocess.run([*cmd, "--logdir", str(tmp_path / "single")], env=env4,
                             capture_output=True, text=True, timeout=900)
-    outs = [p.communicate(timeout=900) for p in procs]
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, (out[-2000:], err[-3000:])
     assert single.returncode == 0, single.stderr[-3000:]
