@@ -363,11 +363,15 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     if not metrics and restore_checkpoint_path:
         # Restored at the end (a run stopped after its last checkpoint, before its caller had the
         # metrics): the last epoch's evaluation again, on that epoch's own key stream.
-        ep = num_epochs - 1
-        returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
-        metrics = {"epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
-                   "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1)}
+        metrics = _evaluation(trainer, ts, num_epochs - 1, seed, num_seeds)
     return policy_factory(trainer), hosts.to_host(params_of(trainer, ts)), metrics
+
+
+def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds: int) -> Metrics:
+    """Epoch `ep`'s evaluation (on that epoch's own key stream) and step counters."""
+    returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
+    return {"epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
+            "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1)}
 
 
 def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int, num_seeds: int,
@@ -380,12 +384,10 @@ def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int
     ts, m = trainer.epoch(ts, length)
     m = hosts.to_host(m)
     dt = time.time() - t0
-    returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
     metrics = {k: np.asarray(v) for k, v in m.items()}
     first_bad = int(np.min(metrics.pop("first_nonfinite_iter")))
+    metrics.update(_evaluation(trainer, ts, ep, seed, num_seeds))
     metrics.update({
-        "epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
-        "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1),
         "env_steps_per_s": length * trainer.num_envs / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
         "epoch_time_s": dt, "wall_time_s": time.time() - t_start,
     })

@@ -26,7 +26,7 @@ import esac_mjx
 from esac_mjx import envs, presets
 from esac_mjx.backbones import sample_heads
 from esac_mjx.checkpoint import saved_steps
-from experiments.sweep import parse_override, resume_point
+from experiments.sweep import parse_override, read_rows, resume_point
 
 MODES = ("shared", "independent")
 CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
@@ -165,9 +165,7 @@ def import_sweep_run(out_dir: str, sweep_jsonl: str, group: str) -> int:
     from esac_mjx.checkpoint import load_params
     with open(os.path.join(group, "run_id")) as fh:
         run_id = fh.read().strip()
-    with open(sweep_jsonl) as fh:
-        rows = [json.loads(x) for x in fh if x.strip()]
-    rows = [r for r in rows if r.get("run_id") == run_id and not r.get("final") and "error" not in r]
+    rows = [r for r in read_rows(sweep_jsonl) if r.get("run_id") == run_id and not r.get("final") and "error" not in r]
     if not rows or not saved_steps(group):
         raise SystemExit(f"{sweep_jsonl} has no epoch rows of run {run_id} ({group}), or {group} no checkpoint")
     cfg, _, params = load_params(os.path.join(group, "checkpoints"))
