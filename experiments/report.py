@@ -6,7 +6,9 @@ writes report/tables.md and report/curves_<env>.png and prints the table. A cell
 "mean ± std" over seeds (population std, ddof=0) of each seed's final evaluation return; the best
 mean per environment is bold; "(n=k)" marks a cell with fewer seeds than the table's most. If a
 group ran more than once, each seed's latest final row counts. With paper numbers, a
-"<method> (paper)" row follows each of our methods that the paper reports.
+"<method> (paper)" row follows each of our methods that the paper reports: looked up by label, or
+else by the label without schedule overrides (`SCHEDULE_FIELDS`) and overrides that repeat the
+preset's own value.
 """
 from __future__ import annotations
 
@@ -17,9 +19,27 @@ import sys
 import textwrap
 from typing import Iterable, Sequence
 
-from experiments.sweep import label_of, read_rows
+from esac_mjx import presets
+from experiments.sweep import config_overrides, label_of, read_rows
 
 Paper = dict[str, dict[str, tuple[float, float]]]
+
+
+# Overrides that change how a run is scheduled, not the method: with num_envs they keep the paper's
+# update-to-data ratio (20 envs x 4 updates per step = 5 x 1), so the paper's row still applies.
+SCHEDULE_FIELDS = ("updates_per_step",)
+
+
+def method_label(preset: str, overrides: dict | None) -> str:
+    """The label of the method a run is, for finding the paper's number: schedule overrides and
+    overrides equal to the preset's own value left out."""
+    ov = config_overrides(dict(overrides or {}))
+    if preset not in presets.names():
+        return label_of(preset, ov)
+    own = presets.get(preset)
+    kept = {k: v for k, v in ov.items()
+            if k not in SCHEDULE_FIELDS and getattr(own, k, object()) != v}
+    return label_of(preset, kept)
 
 
 def _rows(jsonl: str | Iterable[dict]) -> list[dict]:
@@ -49,6 +69,7 @@ class _Collected:
         varying = [i for i in range(3) if len({s[i] for s in settings}) > 1]
         names = ("T", "E", "L")
         self.methods: list[tuple[str, str]] = []    # (label, base label), first-seen order
+        self.method_of: dict[str, str] = {}          # base label -> method_label
         self.envs: list[str] = []
         self.final: dict[tuple[str, str], dict[int, dict]] = {}
         self.failed: set[tuple[str, str]] = set()
@@ -62,6 +83,7 @@ class _Collected:
             label = f"{base} [{suffix}]" if suffix else base
             if (label, base) not in self.methods:
                 self.methods.append((label, base))
+                self.method_of[base] = method_label(r["preset"], r.get("overrides"))
             env = r["env"]
             if env not in self.envs:
                 self.envs.append(env)
@@ -132,7 +154,7 @@ def tables(jsonl: str | Iterable[dict], *, paper: Paper | None = None,
                 text = "–"
             cells.append(text)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        pname = paper_names.get(base)
+        pname = paper_names.get(base, paper_names.get(c.method_of.get(base, "")))
         if paper is not None and pname in paper:
             pcells = [_fmt_paper(*paper[pname][e]) if e in paper[pname] else "–" for e in envs]
             lines.append(f"| {pname} (paper) | " + " | ".join(pcells) + " |")

@@ -140,6 +140,21 @@ def test_report_marks_best_and_missing():
     assert t[3] == "| b | **5.00 ± 0.00** (n=1) | **-1.00 ± 0.00** (n=1) |"
 
 
+def test_report_paper_row_ignores_schedule_and_default_overrides():
+    def row(preset, overrides):
+        return {"preset": preset, "env": "ant", "overrides": overrides, "seed": 0, "env_steps": 10,
+                "eval_return_mean": 1.0, "num_timesteps": 10, "num_envs": 20, "episode_length": 5,
+                "run_id": str(overrides), "final": True}
+    rows = [row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),   # the paper's method
+            row("esac_flow", {"exploration": "ucb"}),                          # another method
+            row("sdac", {"hidden": [512, 512, 512]})]                          # another network
+    paper = {"ESAC (FM)": {"ant": (5646, 1001)}, "SDAC": {"ant": (798, 190)}}
+    t = report.tables(rows, paper=paper, paper_names={"esac_flow": "ESAC (FM)", "sdac": "SDAC"})
+    assert t.count("(paper)") == 1
+    assert "| esac_flow (exploration=tide updates_per_step=4) | **1.00 ± 0.00** |\n| ESAC (FM) (paper) |" in t
+    assert report.method_label("brax_sac", {"updates_per_step": 4}) == "brax_sac (updates_per_step=4)"
+
+
 def test_parse_override():
     assert sweep.parse_override("hidden=512,512") == {"hidden": (512, 512)}
     assert sweep.parse_override("hidden=512,512,critic_hidden=512x512 lr=1e-3;num_heads=3") == {
