@@ -9,7 +9,7 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_run_args, parse_override, run_kwargs, run_sweep
+from experiments.sweep import _csv, add_run_args, label_of, parse_override, run_kwargs, run_sweep
 
 RULES = ("thompson", "ucb", "tide")
 # Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).
@@ -20,6 +20,18 @@ PAPER_TABLE3 = {
     ("humanoid", "diffusion"): (6044, 6631, 6493), ("humanoid", "flow"): (5578, 6674, 6597),
     ("halfcheetah", "diffusion"): (12054, 12431, 12186), ("halfcheetah", "flow"): (11816, 11717, 10328),
 }
+_BACKBONE_PRESET = {"diffusion": "esac_diffusion", "flow": "esac_flow"}
+_PAPER_METHOD = {"diffusion": "ESAC (Diff)", "flow": "ESAC (FM)"}
+
+# Table 3 in the report's form, {paper method: {env: (value, None)}} (one seed, so no std), and
+# our labels for them: tide is the presets' own rule, so its label carries no override.
+PAPER_TABLE3_ROWS: dict[str, dict[str, tuple[float, None]]] = {}
+PAPER_NAMES: dict[str, str] = {}
+for (_env, _bb), _vals in PAPER_TABLE3.items():
+    for _rule, _v in zip(RULES, _vals):
+        _name = f"{_PAPER_METHOD[_bb]}, {_rule}"
+        PAPER_TABLE3_ROWS.setdefault(_name, {})[_env] = (_v, None)
+        PAPER_NAMES[label_of(_BACKBONE_PRESET[_bb], {} if _rule == "tide" else {"exploration": _rule})] = _name
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -30,6 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-sdac", action="store_true", help="leave out SDAC (best_of_n, K = 1)")
     p.add_argument("--out", default="ablation.jsonl")
     p.add_argument("--report-dir", default=None)
+    p.add_argument("--with-paper", action="store_true", help="show the paper's Table 3 values too")
     p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                    help="config fields set in every run, SDAC's too (repeatable; e.g. updates_per_step=4)")
     add_run_args(p)
@@ -44,7 +57,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not a.no_sdac:
         run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds, "overrides": [common]},
                   a.out, **run_kwargs(a))
-    print(report.render(a.out, a.report_dir), end="")
+    paper = (PAPER_TABLE3_ROWS, PAPER_NAMES) if a.with_paper else (None, None)
+    print(report.render(a.out, a.report_dir, paper=paper[0], paper_names=paper[1]), end="")
     return 0
 
 

@@ -1,6 +1,6 @@
 """Tables and learning curves from a sweep's JSONL.
 
-    python -m experiments.report results.jsonl --out-dir report/ [--with-paper table1|table4]
+    python -m experiments.report results.jsonl --out-dir report/ [--with-paper table1|table3|table4]
 
 writes report/tables.md and report/curves_<env>.png and prints the table. A cell is
 "mean ± std" over seeds (population std, ddof=0) of each seed's final evaluation return; the best
@@ -22,7 +22,7 @@ from typing import Iterable, Sequence
 from esac_mjx import presets
 from experiments.sweep import config_overrides, label_of, read_rows
 
-Paper = dict[str, dict[str, tuple[float, float]]]
+Paper = dict[str, dict[str, tuple[float, float | None]]]   # std None: a single-seed value
 
 
 # Overrides that change how a run is scheduled, not the method: with num_envs they keep the paper's
@@ -52,8 +52,8 @@ def _fmt(mean: float, std: float) -> str:
     return f"{mean:.{nd}f} ± {std:.{nd}f}"
 
 
-def _fmt_paper(mean: float, std: float) -> str:
-    return f"{mean:g} ± {std:g}"
+def _fmt_paper(mean: float, std: float | None) -> str:
+    return f"{mean:g}" if std is None else f"{mean:g} ± {std:g}"
 
 
 def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
@@ -212,6 +212,9 @@ def curves(jsonl: str | Iterable[dict], out_dir: str, *, envs: Sequence[str] | N
 
 
 def _paper(which: str | None) -> tuple[Paper | None, dict[str, str] | None]:
+    if which == "table3":
+        from experiments.exploration_ablation import PAPER_NAMES, PAPER_TABLE3_ROWS
+        return PAPER_TABLE3_ROWS, PAPER_NAMES
     if which == "table1":
         from experiments.main_table import PAPER_NAMES, PAPER_TABLE1
         return PAPER_TABLE1, PAPER_NAMES
@@ -245,8 +248,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("jsonl", help="a sweep's JSONL log")
     p.add_argument("--out-dir", default="report", help="where tables.md and the PNGs go")
-    p.add_argument("--with-paper", choices=("table1", "table4"), default=None,
-                   help="add the paper's numbers (Table 1 or Table 4) under each method")
+    p.add_argument("--with-paper", choices=("table1", "table3", "table4"), default=None,
+                   help="add the paper's numbers (Table 1, 3 or 4) under each method")
     args = p.parse_args(argv)
     if not os.path.exists(args.jsonl):
         p.error(f"{args.jsonl} does not exist")

@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from esac_mjx import presets  # noqa: E402
 from esac_mjx.agent import Agent  # noqa: E402
 from esac_mjx.networks import param_count  # noqa: E402
-from experiments import capacity, main_table, report, sweep  # noqa: E402
+from experiments import capacity, exploration_ablation, main_table, report, sweep  # noqa: E402
 
 # buffer_size 48 < 64 keeps the replay below the diagnostics probe size (one compile fewer).
 TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=2, denoise_steps=4, num_particles=4,
@@ -140,14 +140,17 @@ def test_report_marks_best_and_missing():
     assert t[3] == "| b | **5.00 ± 0.00** (n=1) | **-1.00 ± 0.00** (n=1) |"
 
 
+def _final_row(preset: str, overrides: dict, ret: float = 1.0) -> dict:
+    """One seed's final Ant row, as a sweep writes it."""
+    return {"preset": preset, "env": "ant", "overrides": overrides, "seed": 0, "env_steps": 10,
+            "eval_return_mean": ret, "num_timesteps": 10, "num_envs": 20, "episode_length": 5,
+            "run_id": str(overrides), "final": True}
+
+
 def test_report_paper_row_ignores_schedule_and_default_overrides():
-    def row(preset, overrides):
-        return {"preset": preset, "env": "ant", "overrides": overrides, "seed": 0, "env_steps": 10,
-                "eval_return_mean": 1.0, "num_timesteps": 10, "num_envs": 20, "episode_length": 5,
-                "run_id": str(overrides), "final": True}
-    rows = [row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),   # the paper's method
-            row("esac_flow", {"exploration": "ucb"}),                          # another method
-            row("sdac", {"hidden": [512, 512, 512]})]                          # another network
+    rows = [_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),   # the paper's method
+            _final_row("esac_flow", {"exploration": "ucb"}),                          # another method
+            _final_row("sdac", {"hidden": [512, 512, 512]})]                          # another network
     paper = {"ESAC (FM)": {"ant": (5646, 1001)}, "SDAC": {"ant": (798, 190)}}
     t = report.tables(rows, paper=paper, paper_names={"esac_flow": "ESAC (FM)", "sdac": "SDAC"})
     assert t.count("(paper)") == 1
@@ -211,6 +214,25 @@ def test_paper_tables_transcribed():
             assert [t1[name][e] for e in envs] == vals, name
     parsed = _paper_rows(text, "Method\tAnt-v4", 6)
     assert [[tuple(v) for v in t4[k].values()] for k in t4] == list(parsed.values())
+
+
+def test_paper_table3_transcribed_and_shown_under_our_rules():
+    t3 = exploration_ablation.PAPER_TABLE3
+    t = report.tables([_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}, 2.0),
+                       _final_row("esac_flow", {"exploration": "ucb"})],
+                      paper=exploration_ablation.PAPER_TABLE3_ROWS, paper_names=exploration_ablation.PAPER_NAMES)
+    assert "| ESAC (FM), tide (paper) | 5733 |" in t and "| ESAC (FM), ucb (paper) | 4357 |" in t
+    if not os.path.exists(PAPER):
+        pytest.skip("paper text not present")
+    with open(PAPER) as f:
+        lines_ = f.read().splitlines()
+    i = next(n for n, x in enumerate(lines_) if x.startswith("Environment\tBackbone\tThompson\tUCB\tTIDE"))
+    env, parsed = None, {}
+    for line in lines_[i + 1:i + 11]:
+        cols = line.split("\t")
+        env = cols[0].split("-")[0].lower() or env
+        parsed[(env, "diffusion" if cols[1] == "Diffusion" else "flow")] = tuple(int(c) for c in cols[2:5])
+    assert parsed == t3
 
 
 def test_resume_needs_every_seed_and_survives_a_torn_line(tmp_path):
