@@ -95,7 +95,7 @@ elif [ "$mode" = experiments ]; then
   g=$(grep -l '"exploration": "tide"' $d/ck_ablation/*/group.json 2>/dev/null | head -1)
   if [ -n "$g" ]; then imp="--independent-from $d/ablation.jsonl $(dirname $g)"; else imp=""; fi
   python3 -m experiments.collapse --plot-only --out-dir $d/collapse $imp 2>&1 | quiet | tail -8
-  python3 -m experiments.report $d/ablation.jsonl --out-dir $d/ablation 2>&1 | quiet | tail -12
+  python3 -m experiments.report $d/ablation.jsonl --out-dir $d/ablation --with-paper table3 2>&1 | quiet | tail -12
   tail -n 4 "$out"/*.log | quiet
   cp -r $d/collapse $d/ablation $d/*.jsonl "$out/" 2>/dev/null
 elif [ "$mode" = scaling ]; then
