@@ -147,7 +147,7 @@ def _final_row(preset: str, overrides: dict, ret: float = 1.0) -> dict:
             "run_id": str(overrides), "final": True}
 
 
-def test_report_paper_row_ignores_schedule_and_default_overrides():
+def test_report_paper_row_ignores_same_ratio_and_default_overrides():
     rows = [_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),   # the paper's method
             _final_row("esac_flow", {"exploration": "ucb"}),                          # another method
             _final_row("sdac", {"hidden": [512, 512, 512]})]                          # another network
@@ -156,6 +156,9 @@ def test_report_paper_row_ignores_schedule_and_default_overrides():
     assert t.count("(paper)") == 1
     assert "| esac_flow (exploration=tide updates_per_step=4) | **1.00 ± 0.00** |\n| ESAC (FM) (paper) |" in t
     assert report.method_label("brax_sac", {"updates_per_step": 4}) == "brax_sac (updates_per_step=4)"
+    # 4 updates per step at 5 envs is 4x the paper's update-to-data ratio: another method
+    assert report.method_label("esac_flow", {"updates_per_step": 4}, 5) == "esac_flow (updates_per_step=4)"
+    assert report.method_label("esac_flow", {"updates_per_step": 4}, 20) == "esac_flow"
 
 
 def test_parse_override():
