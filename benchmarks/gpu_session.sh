@@ -89,7 +89,7 @@ elif [ "$mode" = experiments ]; then
     timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.exploration_ablation --envs $x $sel $common \
       --override updates_per_step=4 --override "$xo" --checkpoint-dir $d/ck_ablation --out $d/ablation.jsonl > "$out/ablation_$r.log" 2>&1 &
   done
-  timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.main_table --envs $x --presets sac $common \
+  timeout -s INT -k 20 $(( $(left) - 40 )) python3 -m experiments.main_table --envs $x --presets sac $common --override updates_per_step=4 --override "$xo" \
     --checkpoint-dir $d/ck_main --out $d/main.jsonl > "$out/main_sac.log" 2>&1 &
   wait
   g=$(grep -l '"exploration": "tide"' $d/ck_ablation/*/group.json 2>/dev/null | head -1)

@@ -9,7 +9,8 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_run_args, label_of, parse_override, run_kwargs, run_sweep
+from experiments.sweep import (_csv, add_common_override_arg, add_run_args, common_overrides, label_of,
+                               run_kwargs, run_sweep)
 
 RULES = ("thompson", "ucb", "tide")
 # Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).
@@ -43,14 +44,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="ablation.jsonl")
     p.add_argument("--report-dir", default=None)
     p.add_argument("--with-paper", action="store_true", help="show the paper's Table 3 values too")
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                   help="config fields set in every run, SDAC's too (repeatable; e.g. updates_per_step=4)")
+    add_common_override_arg(p)
     add_run_args(p)
     a = p.parse_args(argv)
-    try:
-        common = parse_override(" ".join(a.override))
-    except ValueError as e:
-        p.error(str(e))
+    common = common_overrides(p, a)   # SDAC's runs get them too
     grid = {"presets": a.backbones, "envs": a.envs, "num_seeds": a.num_seeds,
             "overrides": [{**common, "exploration": r} for r in a.rules]}
     run_sweep(grid, a.out, **run_kwargs(a))

@@ -2,7 +2,8 @@ r"""The paper's Table 1: ESAC (FM), ESAC (Diff), SDAC and SAC on seven MuJoCo ta
 1M env steps (5 vectorised envs, episodes of 1000 steps, 10 evaluations).
 
     python -m experiments.main_table --out results/main.jsonl [--envs ant,hopper] \
-        [--presets esac_flow,sdac] [--num-timesteps 1000000] [--with-paper] [--report-dir DIR]
+        [--presets esac_flow,sdac] [--num-timesteps 1000000] [--override updates_per_step=4] \
+        [--with-paper] [--report-dir DIR]
 
 Runs (or resumes) the sweep, then prints the table; --with-paper adds the paper's row under each
 method. Swimmer is in the paper but not among the Brax MJX envs, so it is not in the default grid.
@@ -14,7 +15,7 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_run_args, run_kwargs, run_sweep
+from experiments.sweep import _csv, add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
 
 PRESETS = ("esac_flow", "esac_diffusion", "sdac", "sac")
 ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher")
@@ -50,12 +51,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--with-paper", action="store_true", help="show the paper's Table 1 rows too")
     p.add_argument("--report-dir", default=None, help="also write tables.md and curve PNGs here")
     p.add_argument("--report-only", action="store_true", help="print the table of --out; train nothing")
+    add_common_override_arg(p)
     add_run_args(p)
     args = p.parse_args(argv)
+    common = common_overrides(p, args)
     try:
         rows = [] if args.report_only else run_sweep(
-            {"presets": args.presets, "envs": args.envs, "num_seeds": args.num_seeds}, args.out,
-            **run_kwargs(args))
+            {"presets": args.presets, "envs": args.envs, "num_seeds": args.num_seeds,
+             "overrides": [common]}, args.out, **run_kwargs(args))
     except ValueError as e:  # raised before anything trains
         p.error(str(e))
     paper = (PAPER_TABLE1, PAPER_NAMES) if args.with_paper else (None, None)

@@ -7,8 +7,8 @@ writes report/tables.md and report/curves_<env>.png and prints the table. A cell
 mean per environment is bold; "(n=k)" marks a cell with fewer seeds than the table's most. If a
 group ran more than once, each seed's latest final row counts. With paper numbers, a
 "<method> (paper)" row follows each of our methods that the paper reports: looked up by label, or
-else by `method_label` (the label without overrides that repeat the preset's own value, or that
-keep the paper's update-to-data ratio).
+else by `method_label` (the label without schedule overrides and overrides that repeat the
+preset's own value). The table's labels still show every override.
 """
 from __future__ import annotations
 
@@ -25,21 +25,19 @@ from experiments.sweep import config_overrides, label_of, read_rows
 Paper = dict[str, dict[str, tuple[float, float | None]]]   # std None: a single-seed value
 
 
-PAPER_NUM_ENVS = 5   # the paper's vectorised envs, one update per vectorised step
+# Fields that set how much a run trains, not which method it is (like num_timesteps and num_envs,
+# which are not overrides): a paper row is a reference at the paper's own budget either way.
+SCHEDULE_FIELDS = ("updates_per_step",)
 
 
-def method_label(preset: str, overrides: dict | None, num_envs: int | None = None) -> str:
-    """The label of the method a run is, for finding the paper's number: overrides equal to the
-    preset's own value left out, and `updates_per_step` too where with `num_envs` it keeps the
-    paper's update-to-data ratio (20 envs x 4 updates per step = 5 x 1)."""
+def method_label(preset: str, overrides: dict | None) -> str:
+    """The label of the method a run is, for finding the paper's number: schedule overrides and
+    overrides equal to the preset's own value left out."""
     ov = config_overrides(dict(overrides or {}))
     if preset not in presets.names():
         return label_of(preset, ov)
     own = presets.get(preset)
-    same_ratio = num_envs is not None and "updates_per_step" in ov and (
-        ov["updates_per_step"] * PAPER_NUM_ENVS == own.updates_per_step * num_envs)
-    kept = {k: v for k, v in ov.items()
-            if getattr(own, k, object()) != v and not (k == "updates_per_step" and same_ratio)}
+    kept = {k: v for k, v in ov.items() if k not in SCHEDULE_FIELDS and getattr(own, k, object()) != v}
     return label_of(preset, kept)
 
 
@@ -84,7 +82,7 @@ class _Collected:
             label = f"{base} [{suffix}]" if suffix else base
             if (label, base) not in self.methods:
                 self.methods.append((label, base))
-                self.method_of[base] = method_label(r["preset"], r.get("overrides"), r["num_envs"])
+                self.method_of[base] = method_label(r["preset"], r.get("overrides"))
             env = r["env"]
             if env not in self.envs:
                 self.envs.append(env)

@@ -317,6 +317,20 @@ def add_run_args(p: argparse.ArgumentParser, *, num_timesteps: int | None = 1_00
                    "rerunning the same command continues a group cut short from its last epoch")
 
 
+def add_common_override_arg(p: argparse.ArgumentParser) -> None:
+    """`--override KEY=VALUE` for the table CLIs: fields set in every group they run."""
+    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                   help="config fields set in every run (repeatable; e.g. updates_per_step=4)")
+
+
+def common_overrides(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
+    """The parsed `--override`s of `add_common_override_arg` (a bad one exits via p.error)."""
+    try:
+        return parse_override(" ".join(args.override))
+    except ValueError as e:
+        p.error(str(e))
+
+
 def run_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {"num_timesteps": args.num_timesteps, "num_envs": args.num_envs,
             "episode_length": args.episode_length, "num_evals": args.num_evals,

@@ -147,7 +147,7 @@ def _final_row(preset: str, overrides: dict, ret: float = 1.0) -> dict:
             "run_id": str(overrides), "final": True}
 
 
-def test_report_paper_row_ignores_same_ratio_and_default_overrides():
+def test_report_paper_row_ignores_schedule_and_default_overrides():
     rows = [_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),   # the paper's method
             _final_row("esac_flow", {"exploration": "ucb"}),                          # another method
             _final_row("sdac", {"hidden": [512, 512, 512]})]                          # another network
@@ -156,9 +156,7 @@ def test_report_paper_row_ignores_same_ratio_and_default_overrides():
     assert t.count("(paper)") == 1
     assert "| esac_flow (exploration=tide updates_per_step=4) | **1.00 ± 0.00** |\n| ESAC (FM) (paper) |" in t
     assert report.method_label("brax_sac", {"updates_per_step": 4}) == "brax_sac (updates_per_step=4)"
-    # 4 updates per step at 5 envs is 4x the paper's update-to-data ratio: another method
-    assert report.method_label("esac_flow", {"updates_per_step": 4}, 5) == "esac_flow (updates_per_step=4)"
-    assert report.method_label("esac_flow", {"updates_per_step": 4}, 20) == "esac_flow"
+    assert report.method_label("esac_flow", {"updates_per_step": 4, "lr": 1e-3}) == "esac_flow (lr=0.001)"
 
 
 def test_parse_override():
@@ -170,6 +168,16 @@ def test_parse_override():
         sweep.parse_override("no_such_field=1")
     with pytest.raises(ValueError, match="num_heads"):
         sweep.parse_override("num_heads=two")
+
+
+def test_table_clis_refuse_a_bad_override_before_training(tmp_path, capsys):
+    out = tmp_path / "t.jsonl"
+    for cli in (main_table, exploration_ablation):
+        with pytest.raises(SystemExit):
+            cli.main(["--envs", "point_mass", "--override", "updates_per_step=4 no_such_field=1",
+                      "--out", str(out), "--num-timesteps", "64"])
+        assert "unknown config field 'no_such_field'" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_capacity_param_counts_match_an_init():
