@@ -9,8 +9,7 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import (_csv, add_common_override_arg, add_run_args, common_overrides, label_of,
-                               run_kwargs, run_sweep)
+from experiments.sweep import _csv, add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
 
 RULES = ("thompson", "ucb", "tide")
 # Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).
@@ -25,14 +24,14 @@ _BACKBONE_PRESET = {"diffusion": "esac_diffusion", "flow": "esac_flow"}
 _PAPER_METHOD = {"diffusion": "ESAC (Diff)", "flow": "ESAC (FM)"}
 
 # Table 3 in the report's form, {paper method: {env: (value, None)}} (one seed, so no std), and
-# our labels for them: tide is the presets' own rule, so its label carries no override.
+# the method labels (report.method_label) of our runs of them.
 PAPER_TABLE3_ROWS: dict[str, dict[str, tuple[float, None]]] = {}
 PAPER_NAMES: dict[str, str] = {}
 for (_env, _bb), _vals in PAPER_TABLE3.items():
     for _rule, _v in zip(RULES, _vals):
         _name = f"{_PAPER_METHOD[_bb]}, {_rule}"
         PAPER_TABLE3_ROWS.setdefault(_name, {})[_env] = (_v, None)
-        PAPER_NAMES[label_of(_BACKBONE_PRESET[_bb], {} if _rule == "tide" else {"exploration": _rule})] = _name
+        PAPER_NAMES[report.method_label(_BACKBONE_PRESET[_bb], {"exploration": _rule})] = _name
 
 
 def main(argv: Sequence[str] | None = None) -> int:

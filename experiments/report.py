@@ -153,7 +153,7 @@ def tables(jsonl: str | Iterable[dict], *, paper: Paper | None = None,
                 text = "–"
             cells.append(text)
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        pname = paper_names.get(base, paper_names.get(c.method_of.get(base, "")))
+        pname = paper_names.get(base, paper_names.get(c.method_of[base]))
         if paper is not None and pname in paper:
             pcells = [_fmt_paper(*paper[pname][e]) if e in paper[pname] else "–" for e in envs]
             lines.append(f"| {pname} (paper) | " + " | ".join(pcells) + " |")
