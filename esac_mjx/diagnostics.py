@@ -140,6 +140,7 @@ def probe_diagnostics(agent: "Agent", agent_state: "AgentState", probe_obs: jax.
         fn_out = preds.reshape(preds.shape[0], -1, preds.shape[-1])        # all heads, shared inputs
 
     out["diag_head_cosine"] = head_cosine(actions)
+    out["diag_head_cosine_state_mean"] = head_cosine(actions, state_mean=True)  # Fig. 4's reading
     out["diag_action_std"] = action_std(actions)
     out["diag_function_distance"] = function_distance(fn_out)
     out["diag_param_distance"] = param_distance(pol)

@@ -16,6 +16,18 @@ from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 
 Metrics = dict[str, Any]
+PROBE_SIZE = 64  # transitions in each seed's diagnostics probe batch
+
+
+@flax.struct.dataclass
+class ProbeBatch:
+    """A seed's fixed diagnostics probe: PROBE_SIZE replay transitions drawn uniformly (with
+    replacement) over the slots that warm-up fills, taken from the buffer at the first learning
+    iteration and kept for the rest of the run. It lives in the state, so checkpoints keep it
+    (also those without the replay) and a resumed run probes the same transitions."""
+    index: jax.Array    # (P,) replay slots, drawn at init
+    obs: jax.Array      # (P, obs); zeros until drawn
+    action: jax.Array   # (P, d)
 
 
 @flax.struct.dataclass
@@ -26,6 +38,7 @@ class SeedState:
     env: envs.EnvCarry
     key: jax.Array
     reset_key: jax.Array   # fixed for the run: the restart pool's key (cfg.reset_pool_size)
+    probe: ProbeBatch
 
 
 @flax.struct.dataclass
@@ -59,13 +72,19 @@ class Trainer:
 
     # ---------------------------------------------------------------- init
     def init_seed(self, key: jax.Array) -> SeedState:
-        k_agent, k_ex, k_env, k_run = jax.random.split(key, 4)
+        # A fifth key leaves the first four as they were (split(key, n)[i] does not depend on n).
+        k_agent, k_ex, k_env, k_run, k_probe = jax.random.split(key, 5)
+        filled = min(self.capacity, max(math.ceil(self.cfg.warmup_steps / self.num_envs), 1)
+                     * self.num_envs)  # slots holding data at the first learning iteration
+        probe = ProbeBatch(jax.random.randint(k_probe, (PROBE_SIZE,), 0, filled),
+                           jnp.zeros((PROBE_SIZE, self.obs_dim)),
+                           jnp.zeros((PROBE_SIZE, self.action_dim)))
         return SeedState(
             agent=self.agent.init(k_agent),
             explore=self.agent.init_explore(k_ex, self.num_envs),
             replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
             env=envs.reset(self.env, k_env, self.num_envs),
-            key=k_run, reset_key=jax.random.fold_in(k_env, 1))
+            key=k_run, reset_key=jax.random.fold_in(k_env, 1), probe=probe)
 
     def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
@@ -137,9 +156,12 @@ class Trainer:
         seeds, acc, k_upd = jax.vmap(per_seed)(ts.seeds, pool)
         env_steps = ts.env_steps + self.num_envs
         learn = env_steps >= cfg.warmup_steps
+        first_learn = ts.env_steps < max(cfg.warmup_steps, 1)  # read inside the learn branch
 
         def updates(carry):
             seeds, g = carry
+            seeds = seeds.replace(probe=jax.vmap(_take_probe, in_axes=(0, 0, None))(
+                seeds.probe, seeds.replay, first_learn))
 
             def one(c, _):
                 seeds, g, = c
@@ -228,14 +250,25 @@ class Trainer:
         critic distance also relative to the critics at initialisation (`init_critic`)."""
         return self._diagnose(ts.seeds.agent, init_critic, probe[0], probe[1], np.asarray(keys))
 
-    def probe_batch(self, ts: TrainState, size: int = 64):
-        """The first `size` replay slots of each seed: a fixed set of visited states and actions."""
-        n = min(size, self.capacity)
-        return ts.seeds.replay.obs[:, :n], ts.seeds.replay.action[:, :n]
+    def probe_ready(self, ts: TrainState) -> bool:
+        """Whether the probe batch has been drawn (learning has started)."""
+        return int(hosts.to_host(ts.env_steps)) >= max(self.cfg.warmup_steps, 1)
+
+    def probe_batch(self, ts: TrainState) -> tuple[jax.Array, jax.Array]:
+        """Each seed's fixed probe (obs (S, P, obs), actions (S, P, d)); see ProbeBatch."""
+        return ts.seeds.probe.obs, ts.seeds.probe.action
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, np.asarray(keys))
+
+
+def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:
+    """The probe's transitions from the buffer where `now` (a select, not a cond: no extra
+    branch per iteration), else the probe unchanged."""
+    pick = lambda new, old: jnp.where(now, new, old)
+    return probe.replace(obs=pick(rb.obs[probe.index], probe.obs),
+                         action=pick(rb.action[probe.index], probe.action))
 
 
 def _placed(ts: TrainState, sharding) -> TrainState:
@@ -337,16 +370,14 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     manager = (checkpoint.manager(checkpoint_logdir, checkpoint_keep, checkpoint_replay)
                if checkpoint_logdir else None)
     metrics: Metrics = {}
-    probe = None
     t_start = time.time()
     try:
         for ep in range(start_epoch, num_epochs):
             length = min(epoch_len, trainer.num_iterations - ep * epoch_len)
             metrics, ts = _run_epoch(trainer, ts, length, ep, seed, num_seeds, t_start)
-            if probe is None and int(hosts.to_host(ts.seeds.replay.size)[0]) >= 64:
-                probe = trainer.probe_batch(ts)
-            if probe is not None:
-                d = trainer.diagnose(ts, init_critic, probe, _eval_keys(seed + 7, num_seeds, ep))
+            if trainer.probe_ready(ts):
+                d = trainer.diagnose(ts, init_critic, trainer.probe_batch(ts),
+                                     _eval_keys(seed + 7, num_seeds, ep))
                 metrics.update({k: np.asarray(v) for k, v in hosts.to_host(d).items()})
             if metrics["nonfinite"]:
                 raise FloatingPointError(
