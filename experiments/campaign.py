@@ -1,0 +1,177 @@
+r"""The paper's comparisons as numbered cells at one budget, run one after another and resumable.
+
+    python -m experiments.campaign list
+    python -m experiments.campaign run --cells 1,3 --dir runs/campaign --seconds 580
+    python -m experiments.campaign report runs/campaign/rows/*.jsonl --out-dir report/
+
+Protocol (every cell): 300k env steps per seed, seeds 0-2 vmapped in one program, the preset's
+paper settings, 20 envs x 4 updates per vectorised step (the paper's one update per 5 env steps
+with a quarter of its sequential acting steps), an evaluation every 10k env steps on 10 episodes.
+
+`run` trains the cells in the order given, each as a `experiments.main_table` process whose
+checkpoints live under DIR/ck: running the same command again continues every cell from its last
+finished epoch, so a budget longer than one process's limit is spread over several calls on the
+same machine. At `--seconds` the running cell gets SIGINT (its last finished epoch's checkpoint
+stays) and nothing later starts. Each cell's rows (one per seed per evaluation, with the diag_*
+diagnostics once learning has started) go to DIR/rows/cellNN_<env>_<name>.jsonl, its log to
+DIR/logs/.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+PROTOCOL = {"num_timesteps": 300_000, "num_seeds": 3, "num_envs": 20, "updates_per_step": 4,
+            "eval_every": 10_000, "num_eval_envs": 10}
+
+
+@dataclass(frozen=True)
+class Cell:
+    env: str
+    preset: str
+    overrides: dict[str, str] = field(default_factory=dict)
+    reference: str = ""
+
+    @property
+    def name(self) -> str:
+        extra = "_".join(f"{k}-{v}" for k, v in self.overrides.items())
+        return f"{self.env}_{self.preset}" + (f"_{extra}" if extra else "")
+
+
+CELLS: dict[int, Cell] = {
+    1: Cell("ant", "esac_flow", {}, "Table 1, Table 3; the collapse experiment's independent arm"),
+    2: Cell("ant", "sdac", {}, "Table 1"),
+    3: Cell("ant", "sac", {}, "Table 1"),
+    4: Cell("ant", "esac_flow", {"exploration": "ucb"}, "Table 3"),
+    5: Cell("ant", "esac_flow", {"exploration": "thompson"}, "Table 3"),
+    6: Cell("ant", "esac_flow", {"critic_mode": "shared"}, "collapse arm, Fig. 2 / 4 / 7"),
+    7: Cell("hopper", "esac_flow", {}, "Table 1"),
+    8: Cell("hopper", "sdac", {}, "Table 1"),
+    9: Cell("hopper", "sac", {}, "Table 1"),
+    10: Cell("ant", "esac_flow", {"policy_candidates": "reverse"}, "the SDAC code's cheaper loss"),
+    11: Cell("ant", "esac_diffusion", {}, "Table 1, diffusion row"),
+}
+
+
+def rows_path(run_dir: str, number: int) -> str:
+    return os.path.join(run_dir, "rows", f"cell{number:02d}_{CELLS[number].name}.jsonl")
+
+
+def cell_command(number: int, run_dir: str, p: dict, env_as: str | None, extra: str) -> list[str]:
+    """The main_table command line of one cell under protocol `p`."""
+    c = CELLS[number]
+    fields = {"updates_per_step": str(p["updates_per_step"]), **c.overrides}
+    override = " ".join(f"{k}={v}" for k, v in fields.items()) + (f" {extra}" if extra else "")
+    return [sys.executable, "-m", "experiments.main_table", "--envs", env_as or c.env,
+            "--presets", c.preset, "--override", override,
+            "--num-timesteps", str(p["num_timesteps"]), "--num-seeds", str(p["num_seeds"]),
+            "--num-envs", str(p["num_envs"]),
+            "--num-evals", str(max(1, p["num_timesteps"] // p["eval_every"])),
+            "--num-eval-envs", str(p["num_eval_envs"]),
+            "--checkpoint-dir", os.path.join(run_dir, "ck"), "--out", rows_path(run_dir, number)]
+
+
+def _parse_cells(text: str) -> list[int]:
+    try:
+        cells = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        cells = []
+    bad = [c for c in cells if c not in CELLS]
+    if not cells or bad:
+        raise argparse.ArgumentTypeError(f"--cells {text!r}: choose from {sorted(CELLS)} (comma-separated)")
+    return cells
+
+
+def _run_one(cmd: list[str], log: str, deadline: float) -> str:
+    """Run until it ends or `deadline`; at the deadline SIGINT, then SIGKILL 60 s later."""
+    with open(log, "a") as fh:
+        fh.write(f"\n$ {' '.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+        try:
+            rc = proc.wait(timeout=max(deadline - time.time(), 1))
+            return "finished" if rc == 0 else f"exit {rc}"
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+            return "stopped at the time limit"
+
+
+def run(args: argparse.Namespace) -> int:
+    p = {**PROTOCOL, **{k: v for k, v in vars(args).items() if k in PROTOCOL and v is not None}}
+    os.makedirs(os.path.join(args.dir, "rows"), exist_ok=True)
+    os.makedirs(os.path.join(args.dir, "logs"), exist_ok=True)
+    deadline = time.time() + args.seconds
+    status = 0
+    for n in args.cells:
+        if time.time() > deadline - 30:
+            print(f"cell {n}: not started (time limit)")
+            status = 1
+            continue
+        t0 = time.time()
+        cmd = cell_command(n, args.dir, p, args.env_as, args.override)
+        log = os.path.join(args.dir, "logs", f"cell{n:02d}_{CELLS[n].name}.log")
+        outcome = _run_one(cmd, log, deadline)
+        print(f"cell {n} ({CELLS[n].name}): {outcome} after {time.time() - t0:.0f} s", flush=True)
+        status = status or int(outcome != "finished")
+    return status
+
+
+def report(args: argparse.Namespace) -> int:
+    from experiments import main_table, report as rep
+    from experiments.sweep import read_rows
+
+    rows = [r for path in args.rows for r in read_rows(path)]
+    if not rows:
+        print("campaign report: no rows in the given files", file=sys.stderr)
+        return 2
+    text = rep.tables(rows, paper=main_table.PAPER_TABLE1, paper_names=main_table.PAPER_NAMES)
+    if args.out_dir:
+        os.makedirs(args.out_dir, exist_ok=True)
+        with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:
+            fh.write(text)
+        rep.curves(rows, args.out_dir)
+    print(text, end="")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.campaign", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                allow_abbrev=False)
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="print the cells")
+    r = sub.add_parser("run", help="train cells (resumable)", allow_abbrev=False)
+    r.add_argument("--cells", type=_parse_cells, required=True, help="e.g. 1,3")
+    r.add_argument("--dir", required=True, help="rows, logs and checkpoints go here")
+    r.add_argument("--seconds", type=float, default=1e9, help="stop everything after this long")
+    r.add_argument("--num-timesteps", type=int, default=None, help="env steps per seed (300000)")
+    r.add_argument("--num-seeds", type=int, default=None, help="seeds in one program (3)")
+    r.add_argument("--num-envs", type=int, default=None, help="envs per seed (20)")
+    r.add_argument("--eval-every", type=int, default=None, help="env steps between evaluations")
+    r.add_argument("--num-eval-envs", type=int, default=None, help="episodes per evaluation (10)")
+    r.add_argument("--env-as", default=None, help="run every cell on this env (a smoke test)")
+    r.add_argument("--override", default="", help="extra KEY=VALUE fields for every cell")
+    g = sub.add_parser("report", help="table and curves of rows files")
+    g.add_argument("rows", nargs="+")
+    g.add_argument("--out-dir", default=None)
+    args = p.parse_args(argv)
+    if args.command == "list":
+        for n, c in CELLS.items():
+            print(f"{n:2d}  {c.name:40s} {c.reference}")
+        return 0
+    return run(args) if args.command == "run" else report(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
