@@ -1,0 +1,38 @@
+"""experiments.campaign: each cell's command carries the protocol and the cell's own fields, rows
+files are one per cell, and bad cell numbers are refused before anything runs."""
+from __future__ import annotations
+
+import pytest
+
+from experiments import campaign
+
+
+def _flag(cmd: list[str], name: str) -> str:
+    return cmd[cmd.index(name) + 1]
+
+
+def test_cell_commands_carry_protocol_and_overrides(tmp_path):
+    p = dict(campaign.PROTOCOL)
+    names = {c.name for c in campaign.CELLS.values()}
+    assert len(names) == len(campaign.CELLS) == 11          # every cell its own rows file
+    cmd = campaign.cell_command(4, str(tmp_path), p, None, "")
+    assert _flag(cmd, "--envs") == "ant" and _flag(cmd, "--presets") == "esac_flow"
+    assert set(_flag(cmd, "--override").split()) == {"updates_per_step=4", "exploration=ucb"}
+    assert _flag(cmd, "--num-timesteps") == "300000" and _flag(cmd, "--num-seeds") == "3"
+    assert _flag(cmd, "--num-envs") == "20" and _flag(cmd, "--num-eval-envs") == "10"
+    assert _flag(cmd, "--num-evals") == "30"                # one evaluation every 10k env steps
+    assert _flag(cmd, "--out") == campaign.rows_path(str(tmp_path), 4)
+    assert _flag(cmd, "--out").endswith("cell04_ant_esac_flow_exploration-ucb.jsonl")
+    p.update(num_timesteps=1000, eval_every=300)
+    small = campaign.cell_command(9, str(tmp_path), p, "point_mass", "hidden=8,8")
+    assert _flag(small, "--envs") == "point_mass" and _flag(small, "--presets") == "sac"
+    assert _flag(small, "--num-evals") == "3"
+    assert _flag(small, "--override").split() == ["updates_per_step=4", "hidden=8,8"]
+
+
+@pytest.mark.parametrize("cells", ["0", "12", "1,x", ""])
+def test_bad_cells_refused(cells, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        campaign.main(["run", "--cells", cells, "--dir", str(tmp_path / "c")])
+    assert e.value.code == 2 and "--cells" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
