@@ -14,7 +14,8 @@ import numpy as np
 Rows = list[dict[str, Any]]
 
 # Diagnostics panels, in this order first; any other diag_* key follows.
-DIAG_KEYS = ("diag_head_cosine", "diag_critic_distance_ratio", "diag_function_distance",
+DIAG_KEYS = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_critic_distance_ratio",
+             "diag_function_distance",
              "tide_rho", "tide_beta")
 
 
