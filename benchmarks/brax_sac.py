@@ -125,17 +125,11 @@ def run_brax_sac(
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--env", default="inverted_pendulum")
-    p.add_argument("--num-timesteps", type=int, default=100_000)
-    p.add_argument("--num-envs", type=int, default=128)
-    p.add_argument("--batch-size", type=int, default=256)
+    add_flags(p, env="inverted_pendulum", num_timesteps=100_000, num_envs=128, batch_size=256,
+              episode_length=1000, seed=0, num_evals=2, num_eval_envs=128)
     p.add_argument("--grad-updates-per-step", type=int, default=1)
-    p.add_argument("--episode-length", type=int, default=1000)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-replay-size", type=int, default=8192)
     p.add_argument("--max-replay-size", type=int, default=None)
-    p.add_argument("--num-evals", type=int, default=2)
-    p.add_argument("--num-eval-envs", type=int, default=128)
     a = p.parse_args(argv)
     out = run_brax_sac(
         a.env, a.num_timesteps, a.num_envs, a.batch_size, a.grad_updates_per_step,

@@ -18,6 +18,7 @@ import numpy as np
 from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
 from esac_mjx.train import make_train, seed_keys
+from experiments.cli_args import add_flags
 from experiments.sweep import parse_override
 
 
@@ -57,16 +58,10 @@ def check_seeds(num_seeds: int, num_devices: int) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
-    p.add_argument("--preset", default="esac_flow")
-    p.add_argument("--num-seeds", type=int, default=8)
-    p.add_argument("--num-timesteps", type=int, default=20_000, help="env steps per seed")
-    p.add_argument("--num-envs", type=int, default=5)
-    p.add_argument("--episode-length", type=int, default=1000)
+    add_flags(p, env="ant", preset="esac_flow", num_seeds=8, num_timesteps=20_000, num_envs=5,
+              episode_length=1000, override=[], out="devices.jsonl")
     p.add_argument("--epochs", type=int, default=4, help="equal epochs; the first holds the compile")
-    p.add_argument("--override", action="append", default=[], help="field=value (as experiments.sweep)")
     p.add_argument("--rtol", type=float, default=1e-4, help="tolerance of the per-seed comparison")
-    p.add_argument("--out", default="devices.jsonl")
     a = p.parse_args(argv)
     devs = jax.local_devices()
     check_seeds(a.num_seeds, len(devs))

@@ -6,7 +6,7 @@ The policy loss's candidate sampling calls the K stacked [256, 256, 256] Mish po
 B x N_mc rows each, T times per update; this times a T-step chain of such calls (all heads,
 vmapped as in `backbones.sample_heads`, each step's action fed back), beside the plain XLA path at
 each precision and the matmul ceilings of the same process. A chain, not one lone call: XLA
-compiled a lone call 2.5x slower per step than the same work inside training (H100, session 8),
+compiled a lone call 2.5x slower per step than the same work inside training (H100, 2026-12-15),
 which made the kernel look faster than it is there."""
 from __future__ import annotations
 

@@ -19,6 +19,7 @@ from benchmarks.profile import random_batch
 from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
 from esac_mjx.agent import Agent
+from experiments.cli_args import add_flags
 
 
 def interleaved(fns: dict[str, tuple], rounds: int = 15, reps: int = 3) -> dict[str, float]:
@@ -77,11 +78,8 @@ def update_rows(obs_dim: int, d: int, batch_size: int) -> dict[str, float]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
-    p.add_argument("--num-envs", type=int, default=5)
+    add_flags(p, env="ant", num_envs=5, batch_size=256, out="overheads.jsonl")
     p.add_argument("--iters", type=int, default=200, help="env steps per timed call")
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--out", default="overheads.jsonl")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     base = {"env": a.env, "device": str(jax.devices()[0].device_kind), "date": time.strftime("%Y-%m-%d")}

@@ -27,6 +27,7 @@ from esac_mjx import envs, presets, replay
 from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
 from esac_mjx.config import FUSED_PRECISIONS, ESACConfig
+from experiments.cli_args import add_flags
 
 
 # Parts the fused kernel does not touch: not re-timed in the fused variant.
@@ -208,14 +209,10 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
-    p.add_argument("--preset", default="esac_flow")
-    p.add_argument("--num-envs", type=int, default=5)
+    add_flags(p, env="ant", preset="esac_flow", num_envs=5, out="profile.jsonl", compile_workers=4)
     p.add_argument("--precision", default="tf32", help="comma list of config.PRECISIONS")
     p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the sampling parts with fused_sampling (tf32/bf16 only)")
-    p.add_argument("--out", default="profile.jsonl")
-    p.add_argument("--compile-workers", type=int, default=4, help="threads compiling the parts ahead of timing")
     p.add_argument("--flops-only", action="store_true",
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run nothing")
     p.add_argument("--updates-per-step", type=int, default=1, help="with --flops-only")

@@ -16,20 +16,18 @@ import jax
 from benchmarks.rows import emit_row
 from benchmarks.throughput import SETTINGS, measure_or_error, prepare_all
 from esac_mjx import envs
+from experiments.cli_args import add_flags
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
-    p.add_argument("--preset", default="esac_flow")
+    add_flags(p, env="ant", preset="esac_flow", out="scaling.jsonl", compile_workers=4)
     p.add_argument("--seeds", default="1,2,4,8,16,32")
     p.add_argument("--num-envs", default="5,64,256,1024,4096")
     p.add_argument("--precision", default="", help="comma list of config precisions for the seed axis "
                    "(default: the preset's own); each is its own row per seed count. 'bf16@5' is bf16 at "
                    "5 seeds only, 'default' the preset's own precision")
     p.add_argument("--iters", type=int, default=50)
-    p.add_argument("--out", default="scaling.jsonl")
-    p.add_argument("--compile-workers", type=int, default=4, help="threads compiling the sizes ahead of timing")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     device = str(jax.devices()[0].device_kind)

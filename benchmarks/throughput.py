@@ -16,13 +16,14 @@ import numpy as np
 from benchmarks.rows import emit_row, error_row, run_concurrently
 from esac_mjx import envs, presets
 from esac_mjx.train import make_train, seed_keys
+from experiments.cli_args import add_flags
 
 SETTINGS = {
     # The paper protocol: 5 envs, one gradient step per vectorised env step, batch 256.
     "paper": {"num_envs": 5, "updates_per_step": 1, "batch_size": 256, "iters": 300},
     # Massively parallel: 1024 envs, one gradient step per 64 env steps.
     "parallel": {"num_envs": 1024, "updates_per_step": 16, "batch_size": 256, "iters": 20},
-    # Performance target 5 (issue 8): 4096 envs, one gradient step per 64 env steps.
+    # Performance target 5 (benchmarks/RESULTS.md): 4096 envs, one gradient step per 64 env steps.
     "massive": {"num_envs": 4096, "updates_per_step": 64, "batch_size": 256, "iters": 5},
 }
 METHODS = {
@@ -123,13 +124,10 @@ def measure_or_error(p: Any) -> dict[str, Any]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
+    add_flags(p, env="ant", out="throughput.jsonl", compile_workers=4)
     p.add_argument("--settings", default="paper,parallel")
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma list of {list(METHODS)}")
     p.add_argument("--brax", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--out", default="throughput.jsonl")
-    p.add_argument("--compile-workers", type=int, default=4,
-                   help="threads compiling the methods' epochs ahead of their timing (1: one at a time)")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     device = str(jax.devices()[0].device_kind)

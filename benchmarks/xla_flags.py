@@ -14,6 +14,7 @@ import tempfile
 from typing import Any
 
 from benchmarks.rows import emit_row
+from experiments.cli_args import add_flags
 
 # Why each set might help the epoch scan: at the paper protocol (5 envs) an iteration is ~hundreds
 # of small kernels, so launch latency rules; CUDA graphs over whole loop bodies (WHILE/CONDITIONAL
@@ -66,12 +67,11 @@ def add_ratios(rows: list[dict[str, Any]], base: dict[tuple, float]) -> list[dic
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
+    add_flags(p, env="ant", out="xla_flags.jsonl")
     p.add_argument("--setting", default="paper")
     p.add_argument("--methods", default="esac_flow_tide")
     p.add_argument("--sets", default=",".join(FLAG_SETS), help=f"comma list of {list(FLAG_SETS)}")
     p.add_argument("--timeout", type=float, default=240.0, help="seconds per flag set")
-    p.add_argument("--out", default="xla_flags.jsonl")
     a = p.parse_args(argv)
     names = a.sets.split(",")
     check_sets(names)

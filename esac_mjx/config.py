@@ -1,4 +1,4 @@
-"""The one frozen config of the trainer. Defaults are ../shared/SPEC.md's (the paper protocol)."""
+"""The one frozen config of the trainer. Defaults are the paper protocol (docs/algorithm.md)."""
 from __future__ import annotations
 
 import dataclasses

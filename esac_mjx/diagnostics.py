@@ -1,4 +1,4 @@
-"""Ensemble-diversity diagnostics on a fixed probe batch (SPEC "Diagnostics"; paper Fig. 2, 4, 7).
+"""Ensemble-diversity diagnostics on a fixed probe batch (docs/algorithm.md; paper Fig. 2, 4, 7).
 
 Every function is pure JAX on arrays with a leading member axis (K heads or C critics), so it jits
 and vmaps over a leading seed axis. The member count is a static shape, so the K = 1 cases are

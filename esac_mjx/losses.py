@@ -100,7 +100,7 @@ def critic_loss(critic_params: Params, critic_net: CriticNet, s: jax.Array, a: j
 def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Generative, policy_net,
                            critic_net, critic_params: Params, s: jax.Array, alpha: jax.Array,
                            key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Q-weighted denoising / flow-matching loss, averaged over batch and heads (SPEC 'Policy update').
+    """Q-weighted denoising / flow-matching loss, averaged over batch and heads (docs/algorithm.md).
     Candidates come from the (stop-gradient) online heads, weights from each head's critic pair."""
     K, B, M = cfg.num_heads, s.shape[0], cfg.num_mc
     pairs = critic_pairs(cfg)

@@ -18,11 +18,12 @@ import sys
 from typing import Any, Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_run_args, label_of, run_kwargs, run_sweep
+from experiments.cli_args import add_flags
+from experiments.sweep import add_run_args, label_of, run_kwargs, run_sweep
 
 ENVS = ("ant", "walker2d", "hopper", "halfcheetah")
 
-# Table 4 of the paper, transcribed from ../shared/paper/esac-paper.txt ({method: {env: (mean,
+# Table 4 of the paper, transcribed from the paper's text ({method: {env: (mean,
 # std)}}, mean ± std over 5 seeds at 1M steps; the -v4 tasks under our Brax env names).
 PAPER_TABLE4: dict[str, dict[str, tuple[float, float]]] = {
     "SAC, h=256 (0.43M)": {"ant": (2480, 820), "walker2d": (3110, 950), "hopper": (3110, 345), "halfcheetah": (8745, 415)},
@@ -83,7 +84,7 @@ def count_table(rows: Sequence[tuple[str, dict[str, Any], str]], obs_dim: int, a
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.capacity", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--envs", type=_csv, default=list(ENVS), help="comma-separated envs")
+    add_flags(p, envs=list(ENVS))
     p.add_argument("--out", default="results/capacity.jsonl",
                    help="JSONL log (resumable; main_table's log also serves: done groups are skipped)")
     p.add_argument("--sac-layers", type=int, choices=(2, 3), default=2,

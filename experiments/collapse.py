@@ -7,7 +7,7 @@ and pca.png (K x N candidate actions at the end, per-head centroids) for each mo
 `--modes shared` and `--modes independent` may run as two processes at once into one out-dir
 (on one GPU at 5 envs each is latency-bound, so the two overlap); `--plot-only` then draws the
 figures from what both wrote (diag.jsonl, cands_<mode>.npy). With --checkpoint-dir a mode cut
-short (a device call's time limit) continues from its last finished epoch when run again.
+short (e.g. by a job's time limit) continues from its last finished epoch when run again.
 `--independent-from SWEEP_JSONL GROUP_DIR` takes the independent arm from a checkpointed sweep
 group of the same configuration (the exploration ablation's TIDE run) instead of training it."""
 from __future__ import annotations
@@ -26,6 +26,7 @@ import esac_mjx
 from esac_mjx import envs, presets
 from esac_mjx.backbones import sample_heads
 from esac_mjx.checkpoint import saved_steps
+from experiments.cli_args import add_flags
 from experiments.sweep import parse_override, read_rows, resume_point
 
 MODES = ("shared", "independent")
@@ -86,22 +87,14 @@ def curves_plot(rows: list[dict], path: str) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--env", default="ant")
-    p.add_argument("--preset", default="esac_flow")
-    p.add_argument("--num-timesteps", type=int, default=300_000)
-    p.add_argument("--num-seeds", type=int, default=3)
-    p.add_argument("--num-envs", type=int, default=5)
-    p.add_argument("--num-evals", type=int, default=10)
-    p.add_argument("--episode-length", type=int, default=1000)
-    p.add_argument("--override", action="append", default=[], help="field=value, repeatable (parsed as by experiments.sweep)")
+    add_flags(p, env="ant", preset="esac_flow", num_timesteps=300_000, num_seeds=3, num_envs=5,
+              num_evals=10, episode_length=1000, override=[], checkpoint_dir=None)
     p.add_argument("--out-dir", default="collapse")
     p.add_argument("--modes", default=",".join(MODES), help="comma list of critic modes to run")
     p.add_argument("--plot-only", action="store_true", help="only draw the figures from --out-dir")
     p.add_argument("--independent-from", nargs=2, metavar=("SWEEP_JSONL", "GROUP_DIR"), default=None,
                    help="take the independent arm from an experiments.sweep group (its rows and final "
                    "checkpoint) instead of training it here; with --plot-only, only that")
-    p.add_argument("--checkpoint-dir", default=None, help="save each mode's run after every epoch in "
-                   "CHECKPOINT_DIR/<mode>; the same command again continues a run cut short")
     a = p.parse_args(argv)
     modes = a.modes.split(",")
     if any(m not in MODES for m in modes):

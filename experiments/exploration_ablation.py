@@ -9,7 +9,8 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
+from experiments.cli_args import add_flags, csv
+from experiments.sweep import add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
 
 RULES = ("thompson", "ucb", "tide")
 # Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).
@@ -36,11 +37,10 @@ for (_env, _bb), _vals in PAPER_TABLE3.items():
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.exploration_ablation", description=__doc__)
-    p.add_argument("--envs", type=_csv, default=["ant", "hopper", "walker2d"])
-    p.add_argument("--backbones", type=_csv, default=["esac_diffusion", "esac_flow"])
-    p.add_argument("--rules", type=_csv, default=list(RULES))
+    add_flags(p, envs=["ant", "hopper", "walker2d"], out="ablation.jsonl")
+    p.add_argument("--backbones", type=csv, default=["esac_diffusion", "esac_flow"])
+    p.add_argument("--rules", type=csv, default=list(RULES))
     p.add_argument("--no-sdac", action="store_true", help="leave out SDAC (best_of_n, K = 1)")
-    p.add_argument("--out", default="ablation.jsonl")
     p.add_argument("--report-dir", default=None)
     p.add_argument("--with-paper", action="store_true", help="show the paper's Table 3 values too")
     add_common_override_arg(p)

@@ -15,7 +15,8 @@ import sys
 from typing import Sequence
 
 from experiments import report
-from experiments.sweep import _csv, add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
+from experiments.cli_args import add_flags
+from experiments.sweep import add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
 
 PRESETS = ("esac_flow", "esac_diffusion", "sdac", "sac")
 ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher")
@@ -24,7 +25,7 @@ ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "push
 PAPER_NAMES = {"esac_flow": "ESAC (FM)", "esac_diffusion": "ESAC (Diff)", "sdac": "SDAC", "sac": "SAC"}
 
 # Table 1 of the paper ("Final evaluation return on MuJoCo locomotion tasks, mean ± std over 5
-# seeds"), transcribed from ../shared/paper/esac-paper.txt: {method: {env: (mean, std)}}. The
+# seeds"), transcribed from the paper's text: {method: {env: (mean, std)}}. The
 # paper's -v4 Gymnasium tasks under our Brax env names.
 PAPER_TABLE1: dict[str, dict[str, tuple[float, float]]] = {
     "PPO": {"ant": (3320, 945), "halfcheetah": (4715, 810), "hopper": (3155, 220), "walker2d": (4220, 740), "humanoid": (1015, 280), "reacher": (-7.56, 10.68), "pusher": (-27.52, 3.40), "swimmer": (84.5, 12.4)},
@@ -45,9 +46,7 @@ PAPER_TABLE1: dict[str, dict[str, tuple[float, float]]] = {
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.main_table", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--envs", type=_csv, default=list(ENVS), help="comma-separated envs")
-    p.add_argument("--presets", type=_csv, default=list(PRESETS), help="comma-separated presets")
-    p.add_argument("--out", default="results/main_table.jsonl", help="JSONL log (resumable)")
+    add_flags(p, envs=list(ENVS), presets=list(PRESETS), out="results/main_table.jsonl")
     p.add_argument("--with-paper", action="store_true", help="show the paper's Table 1 rows too")
     p.add_argument("--report-dir", default=None, help="also write tables.md and curve PNGs here")
     p.add_argument("--report-only", action="store_true", help="print the table of --out; train nothing")

@@ -32,6 +32,8 @@ import traceback
 import uuid
 from typing import Any, Iterable, Sequence
 
+from experiments.cli_args import add_flags, csv
+
 KEY_FIELDS = ("preset", "env", "overrides", "num_timesteps", "num_envs", "episode_length")
 
 
@@ -298,29 +300,19 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
 
 
 # ----------------------------------------------------------------------------- CLI
-def _csv(text: str) -> list[str]:
-    return [x.strip() for x in text.split(",") if x.strip()]
+_csv = csv  # the name the table scripts import
 
 
 def add_run_args(p: argparse.ArgumentParser, *, num_timesteps: int | None = 1_000_000,
                  num_seeds: int = 5) -> None:
-    """Flags shared by the sweep, main_table and capacity CLIs (paper protocol defaults)."""
-    p.add_argument("--num-seeds", type=int, default=num_seeds, help="seeds per group (vmapped)")
-    p.add_argument("--num-timesteps", type=int, default=num_timesteps,
-                   required=num_timesteps is None, help="env steps per seed")
-    p.add_argument("--num-envs", type=int, default=5, help="parallel envs per seed")
-    p.add_argument("--episode-length", type=int, default=1000, help="time limit")
-    p.add_argument("--num-evals", type=int, default=10, help="epochs (one eval after each)")
-    p.add_argument("--num-eval-envs", type=int, default=10, help="eval episodes per seed")
-    p.add_argument("--seed", type=int, default=0, help="first seed (seeds are seed..seed+n-1)")
-    p.add_argument("--checkpoint-dir", default=None, help="save each group after every epoch here; "
-                   "rerunning the same command continues a group cut short from its last epoch")
+    """Flags shared by the sweep and table CLIs (paper protocol defaults)."""
+    add_flags(p, num_seeds=num_seeds, num_timesteps=num_timesteps, num_envs=5, episode_length=1000,
+              num_evals=10, num_eval_envs=10, seed=0, checkpoint_dir=None)
 
 
 def add_common_override_arg(p: argparse.ArgumentParser) -> None:
     """`--override KEY=VALUE` for the table CLIs: fields set in every group they run."""
-    p.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                   help="config fields set in every run (repeatable; e.g. updates_per_step=4)")
+    add_flags(p, override=[])
 
 
 def common_overrides(p: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
@@ -340,8 +332,7 @@ def run_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--presets", type=_csv, required=True, help="comma-separated preset names")
-    p.add_argument("--envs", type=_csv, required=True, help="comma-separated environment names")
+    add_flags(p, presets=None, envs=None)
     p.add_argument("--override", action="append", default=None, metavar="KEY=VALUE[ KEY=VALUE]",
                    help="one overrides set per flag (repeatable); '' = the preset unchanged")
     p.add_argument("--out", default="results.jsonl", help="JSONL log (appended; resumable)")

@@ -120,7 +120,7 @@ def test_step_flops_adds_the_update_share():
     f = profile.flop_counts(cfg, 27, 8, 5)
     want = f["act_tide"] + 3 * (f["critic_step"] + f["policy_step"] / cfg.policy_delay)
     assert profile.step_flops(cfg, 27, 8, 5, 3) == pytest.approx(want)
-    # the paper protocol's figure from the performance issue: ~73 PFLOP per 1M env steps per seed
+    # the paper protocol's hand-counted figure: ~73 PFLOP per 1M env steps per seed
     assert profile.step_flops(cfg, 27, 8, 5, 1) / 5 * 1e6 == pytest.approx(72.4e15, rel=0.01)
 
 

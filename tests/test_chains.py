@@ -1,4 +1,4 @@
-"""The diffusion (DDPM) and flow (Euler) chains of ../shared/SPEC.md against numpy float64 references.
+"""The DDPM and flow (Euler) chains of docs/algorithm.md against numpy float64 references.
 
 As in test_math: the references re-draw the same jax.random numbers and do the arithmetic in numpy."""
 from __future__ import annotations
@@ -79,7 +79,7 @@ def test_diffusion_sample_exact_predictor_and_trajectory(T):
 
 
 def np_ddpm_chain(T, x_T, noises, predictor):
-    """Ancestral DDPM in float64 from SPEC: calls n = T-1..0, x0 clipped, abar_{-1} = 1."""
+    """Ancestral DDPM in float64: calls n = T-1..0, x0 clipped, abar_{-1} = 1."""
     betas, abar = np_ddpm_schedule(T)
     x = x_T
     xs, preds = {}, {}

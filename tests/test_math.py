@@ -1,6 +1,6 @@
-"""Each formula of ../shared/SPEC.md against an independent numpy float64 reference.
+"""Each formula of docs/algorithm.md against an independent numpy float64 reference.
 
-The references below are written from the SPEC text, not by calling the function under test; where a
+The references below are written from the formulas, not by calling the function under test; where a
 function draws its own randomness, the test only re-draws the same jax.random numbers (documented
 key splits) and does the arithmetic in numpy. Tolerances are for float32 (~1e-5 relative).
 """

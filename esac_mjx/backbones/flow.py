@@ -39,7 +39,7 @@ def make(cfg: ESACConfig) -> Generative:
         sample=sample,
         noise=noise,
         target=lambda a0, eps: eps - a0,
-        # U(0, T_MAX_INVERT]: SPEC's U(0, 1] less the last 0.1%, so both candidate modes can invert.
+        # U(0, T_MAX_INVERT]: U(0, 1] less its last 0.1%, so both candidate modes can invert.
         draw_time=lambda key, shape: T_MAX_INVERT * (1.0 - jax.random.uniform(key, shape)),
         invert=invert,
     )
