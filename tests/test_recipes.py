@@ -116,3 +116,18 @@ def test_runner_limits_concurrency_and_failures(tmp_path, capsys):
     assert elapsed < 10, elapsed                         # 3 s limit (6 s left x 0.5), 1 s grace, c
     shown = capsys.readouterr().out
     assert "done c" in shown and "start a" not in shown  # concurrent steps only go to their logs
+
+
+def test_shared_flags_defaults_required_and_unknown():
+    from experiments.cli_args import add_flags
+    p = argparse.ArgumentParser()
+    add_flags(p, env="ant", envs=["ant", "hopper"], num_envs=5, num_timesteps=None, override=[])
+    a = p.parse_args(["--num-timesteps", "7", "--envs", "walker2d, hopper,", "--override", "x=1",
+                      "--override", "y=2"])
+    assert (a.env, a.envs, a.num_envs, a.num_timesteps) == ("ant", ["walker2d", "hopper"], 5, 7)
+    assert a.override == ["x=1", "y=2"]
+    assert p.parse_args(["--num-timesteps", "1"]).envs == ["ant", "hopper"]
+    with pytest.raises(SystemExit):                      # num_timesteps=None: required
+        p.parse_args([])
+    with pytest.raises(KeyError, match="num_env"):
+        add_flags(argparse.ArgumentParser(), num_env=5)
