@@ -107,16 +107,21 @@ def _model_on_local_device():
         mjcf.mjx.put_model = orig
 
 
-def make_env(environment: Env | str, backend: str = "mjx") -> Env:
-    """A `brax.envs.Env` from an instance (returned as is) or a known name; `playground:<Name>`
-    gives a MuJoCo Playground env wrapped for the trainer (`esac_mjx.playground.PlaygroundEnv`)."""
+def make_env(environment: Env | str, backend: str = "mjx", *, obs_key: str | None = None) -> Env:
+    """A `brax.envs.Env` from an instance (returned as is) or a known name; `playground:<Name>`, or
+    a Playground env instance, gives it wrapped for the trainer (`esac_mjx.playground.PlaygroundEnv`;
+    `obs_key` picks the array of dict observations, default 'state')."""
+    from esac_mjx import playground  # imports mujoco_playground only when asked to build from it
+
+    if playground.is_playground_env(environment):
+        return playground.from_instance(environment, obs_key=obs_key)
     if not isinstance(environment, str):
         return environment
     with _model_on_local_device():
-        return _make_named(environment, backend)
+        return _make_named(environment, backend, obs_key)
 
 
-def _make_named(environment: str, backend: str) -> Env:
+def _make_named(environment: str, backend: str, obs_key: str | None = None) -> Env:
     if environment in EMBEDDED_ENVS:
         return _point_mass_cls()(backend=backend)
     if environment in BRAX_ENVS:
@@ -124,7 +129,7 @@ def _make_named(environment: str, backend: str) -> Env:
         return brax_envs.get_environment(environment, backend=backend)
     if environment.startswith(PLAYGROUND_PREFIX):
         from esac_mjx import playground  # imports mujoco_playground only now
-        return playground.make(environment)
+        return playground.make(environment, obs_key=obs_key)
     raise ValueError(f"unknown environment {environment!r}; known environments: {known_envs()}")
 
 
@@ -210,3 +215,112 @@ def take_from_pool(pool: State, key: jax.Array, num: int) -> State:
     if rng is not None and rng.shape == (num,) + k_rng.shape and rng.dtype == k_rng.dtype:
         st = st.replace(info={**info, "rng": jax.random.split(k_rng, num)})
     return st
+
+
+# ---------------------------------------------------------------- Brax's training wrappers, unbatched
+class _Wrapper:
+    """Forwards what it does not define to the env inside (dt, sys, render, auto_reset, ...)."""
+
+    def __init__(self, env: Env):
+        self.env = env
+
+    @property
+    def action_size(self) -> int:
+        return int(self.env.action_size)
+
+    def __getattr__(self, attr: str):
+        if attr.startswith("__") or attr == "env":
+            raise AttributeError(attr)
+        return getattr(self.env, attr)
+
+
+class ActionRepeat(_Wrapper):
+    """Each action held for `repeat` env steps: rewards summed; done if any of them ended the
+    episode (Brax's EpisodeWrapper keeps the last step's done); the state is the last one."""
+
+    def __init__(self, env: Env, repeat: int):
+        super().__init__(env)
+        self.repeat = int(repeat)
+
+    def reset(self, rng: jax.Array) -> State:
+        return self.env.reset(rng)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        def one(c, _):
+            st, reward, done = c
+            st = self.env.step(st, action)
+            return (st, reward + st.reward, jnp.maximum(done, st.done)), None
+
+        z = jnp.zeros_like(state.reward)
+        (state, reward, done), _ = jax.lax.scan(one, (state, z, z), None, length=self.repeat)
+        return state.replace(reward=reward, done=done)
+
+    @property
+    def dt(self):
+        return self.env.dt * self.repeat
+
+
+class DomainRandomization(_Wrapper):
+    """Brax's domain randomisation for the trainer's own vmap: `randomization_fn(model, rng=keys)`
+    is called once, as Brax's DomainRandomizationVmapWrapper does, with `num_models` keys, and
+    returns (models, in_axes). Each episode then runs on one of those models, drawn at its reset
+    and kept in the state (`info[MODEL_KEY]`), so a restart from a pool of reset states keeps the
+    model it was reset with. (Brax ties model i to env slot i for the whole run.)
+
+    The model is a Brax env's `sys`, or a Playground env's `mjx_model`, as each suite's own
+    wrapper passes it; it is swapped in while the env steps, as those wrappers do."""
+
+    MODEL_KEY = "randomized_model"
+
+    def __init__(self, env: Env, randomization_fn: Any, key: jax.Array, num_models: int):
+        super().__init__(env)
+        self._target, self._attr = _model_holder(env)
+        base = getattr(self._target, self._attr)
+        self.num_models = int(num_models)
+        self._models, self._in_axes = randomization_fn(base, rng=jax.random.split(key, num_models))
+
+    def __getattr__(self, attr: str):
+        if attr == "auto_reset":  # its restart states would lack the model index
+            raise AttributeError(attr)
+        return super().__getattr__(attr)
+
+    def _model(self, idx: jax.Array):
+        take = lambda ax, x: x if ax is None else jnp.take(x, idx, axis=ax)  # noqa: E731
+        return jax.tree_util.tree_map(take, self._in_axes, self._models,
+                                      is_leaf=lambda a: a is None)
+
+    @contextlib.contextmanager
+    def _swapped(self, idx: jax.Array):
+        old = getattr(self._target, self._attr)
+        setattr(self._target, self._attr, self._model(idx))
+        try:
+            yield
+        finally:
+            setattr(self._target, self._attr, old)
+
+    def reset(self, rng: jax.Array) -> State:
+        k_model, k_reset = jax.random.split(rng)
+        idx = jax.random.randint(k_model, (), 0, self.num_models)
+        with self._swapped(idx):
+            st = self.env.reset(k_reset)
+        return st.replace(info={**st.info, self.MODEL_KEY: idx})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        idx = state.info[self.MODEL_KEY]
+        with self._swapped(idx):
+            st = self.env.step(state, action)
+        return st.replace(info={**st.info, self.MODEL_KEY: idx})
+
+
+def _model_holder(env: Env) -> tuple[Any, str]:
+    """(object, attribute) holding the model that the env's step reads."""
+    from esac_mjx import playground
+    if isinstance(env, playground.PlaygroundEnv):
+        return env.env.unwrapped, "_mjx_model"  # what Playground's own DR wrapper swaps
+    if playground.is_playground_env(env):
+        return env.unwrapped, "_mjx_model"
+    unwrapped = getattr(env, "unwrapped", env)
+    if not hasattr(unwrapped, "sys"):
+        raise ValueError(f"randomization_fn needs a Brax env (with .sys) or a Playground env; "
+                         f"got {type(env).__name__}")
+    return unwrapped, "sys"

@@ -2,19 +2,26 @@
 `pip install -e '.[playground]'` (package `playground`, import `mujoco_playground`; it brings
 warp-lang, ~400 MB, so the base install never imports it).
 
-Envs load with `impl="jax"` (MJX; Playground's default is Warp). Playground's `State` already has
-`obs`, `reward`, `done` and flax's `replace`, so `PlaygroundEnv` forwards `reset` / `step` (their
-states gain Brax's `pipeline_state`, q and qd, for esac-render) and adds what code reads from a Brax
-env (`action_size`, `observation_size`, `dt`, `sys.mj_model`), plus `auto_reset`, which
-`envs.step` uses to restart finished episodes cheaply (see `PlaygroundEnv`).
+Envs load with `impl="jax"` (MJX) unless asked for `impl="warp"` (needs mujoco-warp; Playground's
+own default). An env instance loaded with `registry.load` is taken as it is, with its impl.
+Playground's `State` already has `obs`, `reward`, `done` and flax's `replace`, so `PlaygroundEnv`
+forwards `reset` / `step` (their states gain Brax's `pipeline_state`, q and qd, for esac-render)
+and adds what code reads from a Brax env (`action_size`, `observation_size`, `dt`,
+`sys.mj_model`), plus `auto_reset`, which `envs.step` uses to restart finished episodes cheaply
+(see `PlaygroundEnv`). Dict observations (the locomotion envs': 'state', 'privileged_state')
+give the agent one of their arrays, `obs_key` ('state' by default, Playground's policy input).
 
-The dm_control-suite envs ship with the package. Locomotion and manipulation envs need MuJoCo
-Menagerie, which Playground git-clones on first use; where that download cannot be made (an
-offline machine) they fail with a RuntimeError that says so."""
+Only Playground's public API is used (`registry`, `State`, `MjxEnv`). The dm_control-suite envs
+ship with the package. Locomotion and manipulation envs need MuJoCo Menagerie's robot assets,
+which Playground's `load` git-clones on first use and reads from disk after; where that download
+cannot be made (an offline machine) they fail with a RuntimeError that says so."""
 from __future__ import annotations
 
 import functools
+import importlib.util
+import json
 import subprocess
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -24,6 +31,8 @@ import jax
 PREFIX = "playground:"
 INSTALL = "install with pip install -e '.[playground]'"
 EXAMPLE = "playground:CheetahRun"
+IMPLS = ("jax", "warp")
+DEFAULT_OBS_KEY = "state"   # Playground's (and Brax's networks') policy observation key
 
 
 def _registry():
@@ -63,18 +72,29 @@ def _offline_error(name: str, cause: BaseException) -> RuntimeError:
         f"package, e.g. {EXAMPLE}; all of them: {names()}")
 
 
-def _ensure_assets(name: str) -> None:
-    """Fetch Menagerie (what Playground's locomotion / manipulation `load` does first), turning a
-    failed download into a clear RuntimeError."""
-    from mujoco_playground._src import mjx_env
-
+@functools.lru_cache(maxsize=8)
+def _load(bare: str, overrides_json: str):
+    """Playground's `registry.load`, cached so checking a name and then building it loads once.
+    A locomotion / manipulation `load` first fetches Menagerie (a no-op once it is on disk); a
+    download that fails becomes a clear RuntimeError."""
     try:
-        mjx_env.ensure_menagerie_exists()
-    except (subprocess.SubprocessError, OSError) as e:
-        raise _offline_error(name, e) from e
+        return _registry().load(bare, config_overrides=json.loads(overrides_json))
+    except (subprocess.SubprocessError, OSError) as e:  # the git clone Playground tried
+        raise _offline_error(bare, e) from e
 
 
-def check_name(name: str) -> None:
+def _overrides(bare: str, impl: str, config_overrides: dict[str, Any] | None) -> str:
+    if impl not in IMPLS:
+        raise ValueError(f"impl={impl!r} is not allowed; choose one of {list(IMPLS)}")
+    if impl == "warp" and importlib.util.find_spec("mujoco_warp") is None:
+        raise ImportError("impl='warp' needs MuJoCo Warp (import mujoco_warp), which is not "
+                          "installed: pip install mujoco-warp, or use impl='jax' (MJX)")
+    overrides = {"impl": impl} if "impl" in _registry().get_default_config(bare) else {}
+    overrides.update(config_overrides or {})
+    return json.dumps(overrides, sort_keys=True)
+
+
+def check_name(name: str, impl: str = "jax") -> None:
     """Raise unless `name` (`playground:<Name>` or `<Name>`) can be built here: ImportError with the
     install command when the extra is missing, ValueError naming the dm_control-suite envs when the
     name is unknown, RuntimeError when its assets need a download that cannot be made."""
@@ -83,26 +103,33 @@ def check_name(name: str) -> None:
     if bare in reg.dm_control_suite.ALL_ENVS:
         return
     if bare in reg.ALL_ENVS:
-        _ensure_assets(bare)
+        _load(bare, _overrides(bare, impl, None))  # fetches the robot assets, or says why not
         return
     raise ValueError(f"unknown Playground environment {PREFIX}{bare}; dm_control-suite envs "
                      f"(no download needed): {names()}")
 
 
-def make(name: str, *, config_overrides: dict[str, Any] | None = None,
-         pool_size: int = 1024) -> "PlaygroundEnv":
-    """The Playground env `name` (`playground:<Name>` or `<Name>`) with impl="jax", wrapped for the
-    trainer. `config_overrides` go to Playground's config (e.g. {"ctrl_dt": 0.02})."""
-    check_name(name)
-    reg = _registry()
+def make(name: str, *, impl: str = "jax", obs_key: str | None = None,
+         config_overrides: dict[str, Any] | None = None, pool_size: int = 1024) -> "PlaygroundEnv":
+    """The Playground env `name` (`playground:<Name>` or `<Name>`) wrapped for the trainer, with
+    `impl` "jax" (MJX) or "warp" (MuJoCo Warp, where installed). `config_overrides` go to
+    Playground's config (e.g. {"ctrl_dt": 0.02}); `obs_key` picks the array of dict observations."""
     bare = _bare(name)
-    overrides = {"impl": "jax"} if "impl" in reg.get_default_config(bare) else {}
-    overrides.update(config_overrides or {})
-    try:
-        env = reg.load(bare, config_overrides=overrides)
-    except (subprocess.SubprocessError, OSError) as e:  # a download Playground tried and failed
-        raise _offline_error(bare, e) from e
-    return PlaygroundEnv(bare, env, pool_size=pool_size)
+    check_name(bare, impl)
+    overrides = _overrides(bare, impl, config_overrides)
+    return PlaygroundEnv(bare, _load(bare, overrides), pool_size=pool_size, obs_key=obs_key)
+
+
+def is_playground_env(env: Any) -> bool:
+    """Whether `env` is a Playground `MjxEnv` (not ours: a `PlaygroundEnv` is already wrapped).
+    Never imports Playground: an instance of it means the module is loaded already."""
+    mod = sys.modules.get("mujoco_playground")
+    return mod is not None and isinstance(env, mod.MjxEnv)
+
+
+def from_instance(env: Any, *, obs_key: str | None = None, pool_size: int = 1024) -> "PlaygroundEnv":
+    """A Playground env instance (e.g. from `registry.load`) wrapped for the trainer."""
+    return PlaygroundEnv(type(env).__name__, env, pool_size=pool_size, obs_key=obs_key)
 
 
 @flax.struct.dataclass
@@ -163,14 +190,21 @@ class PlaygroundEnv:
 
     backend = "mjx"
 
-    def __init__(self, name: str, env: Any, *, pool_size: int = 1024):
+    def __init__(self, name: str, env: Any, *, pool_size: int = 1024, obs_key: str | None = None):
         self.name, self.env, self.pool_size = name, env, int(pool_size)
         self._pool = None
         obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+        self.obs_key = None
         if isinstance(obs, Mapping):
-            raise ValueError(
-                f"{PREFIX}{name} has dict observations (keys {sorted(obs)}); the trainer needs one "
-                f"flat observation array. dm_control-suite envs have one, e.g. {EXAMPLE}")
+            key = obs_key if obs_key is not None else DEFAULT_OBS_KEY
+            if key not in obs:
+                raise ValueError(
+                    f"{PREFIX}{name} has dict observations (keys {sorted(obs)}) and no key "
+                    f"obs_key={key!r}; pass obs_key= one of {sorted(obs)}")
+            self.obs_key, obs = key, obs[key]
+        elif obs_key is not None:
+            raise ValueError(f"obs_key={obs_key!r} given, but {PREFIX}{name} has one observation "
+                             f"array, not a dict; leave obs_key out")
         if len(obs.shape) != 1:
             raise ValueError(f"{PREFIX}{name} has observations of shape {tuple(obs.shape)}; the "
                              f"trainer needs a flat vector")
@@ -180,7 +214,13 @@ class PlaygroundEnv:
         self.action_repeat = int(cfg.action_repeat) if cfg is not None and "action_repeat" in cfg else 1
 
     def __repr__(self) -> str:
-        return f"PlaygroundEnv({PREFIX}{self.name}, impl=jax)"
+        key = f", obs_key={self.obs_key!r}" if self.obs_key else ""
+        return f"PlaygroundEnv({PREFIX}{self.name}, impl={self.impl}{key})"
+
+    @property
+    def impl(self) -> str:
+        impl = getattr(self.env.mjx_model, "impl", None)
+        return getattr(impl, "value", str(impl))
 
     # ---------------------------------------------------------------- what the trainer uses
     @property
@@ -188,17 +228,34 @@ class PlaygroundEnv:
         return int(self.env.action_size)
 
     def reset(self, rng: jax.Array):
-        return _wrap(self.env.reset(rng))
+        return self._wrap(self.env.reset(rng))
 
     def step(self, state, action: jax.Array):
+        # Playground's step reads its own observation dict back (some envs keep history in it).
+        state = self._unwrap(state)
         if self.action_repeat == 1:
-            return _wrap(self.env.step(state, action))
+            return self._wrap(self.env.step(state, action))
         reward, done = 0.0, 0.0
         for _ in range(self.action_repeat):
             state = self.env.step(state, action)
             reward = reward + state.reward
             done = jax.numpy.maximum(done, state.done)
-        return _wrap(state.replace(reward=reward, done=done))
+        return self._wrap(state.replace(reward=reward, done=done))
+
+    # The agent sees obs[obs_key]; the whole dict rides in info so the env gets it back.
+    _FULL_OBS = "playground_obs"
+
+    def _wrap(self, state):
+        if self.obs_key is None:
+            return _wrap(state)
+        info = {**state.info, self._FULL_OBS: state.obs}
+        return _wrap(state.replace(obs=state.obs[self.obs_key], info=info))
+
+    def _unwrap(self, state):
+        if self.obs_key is None:
+            return state
+        info = dict(state.info)
+        return state.replace(obs=info.pop(self._FULL_OBS), info=info)
 
     def auto_reset(self, key: jax.Array, num: int):
         """`num` states to restart episodes from (batched like `jax.vmap(reset)`)."""

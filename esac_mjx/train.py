@@ -2,6 +2,7 @@
 with seeds as a vmapped leading axis of the whole state. Host code only evaluates and logs."""
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from typing import Any, Callable
@@ -301,35 +302,81 @@ def policy_factory(trainer: Trainer) -> Callable:
     return make_policy
 
 
-def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = None,
-          num_envs: int = 5, episode_length: int = 1000, num_seeds: int = 1, seed: int = 0,
+def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
+          config: ESACConfig | None = None, num_envs: int = 5, num_seeds: int = 1, seed: int = 0,
           num_evals: int = 10, num_eval_envs: int = 10, eval_env: Any = None,
           progress_fn: Callable[[int, Metrics], None] | None = None,
           checkpoint_logdir: str | None = None, restore_checkpoint_path: str | None = None,
-          checkpoint_keep: int = 3, checkpoint_replay: bool = True
+          checkpoint_keep: int = 3, checkpoint_replay: bool = True,
+          learning_rate: float | None = None, discounting: float | None = None,
+          reward_scaling: float | None = None, batch_size: int | None = None,
+          grad_updates_per_step: int | None = None, tau: float | None = None,
+          max_replay_size: int | None = None, min_replay_size: int | None = None,
+          wrap_env: bool = True, wrap_env_fn: Callable | None = None, action_repeat: int = 1,
+          randomization_fn: Callable | None = None, normalize_observations: bool = False,
+          deterministic_eval: bool = True, max_devices_per_host: int | None = None,
+          obs_key: str | None = None, native_metrics: bool = False, **unsupported: Any
           ) -> tuple[Callable, dict[str, Any], Metrics]:
-    """Brax-style entry point -> (make_policy, params, metrics). Params keep the seed axis.
+    """`brax.training.agents.sac.train`'s call -> (make_policy, params, metrics); params keep the
+    seed axis. Every argument is checked before anything compiles.
 
-    Every argument is checked before anything compiles. With `checkpoint_logdir`, the whole train
-    state is saved after each epoch (the last `checkpoint_keep`; without the replay buffer if
-    `checkpoint_replay` is False); `restore_checkpoint_path` continues such a run exactly."""
-    from esac_mjx import checkpoint
-    from esac_mjx.validation import check_memory, check_train_args
+    Brax's arguments keep Brax's meaning (esac_mjx.brax_compat says how each one maps, and where
+    the two differ); left as None, a mapped one keeps the config's value, so the defaults are
+    esac-mjx's (config default: ESACConfig(), the paper protocol). A value given both as a Brax
+    keyword and in `config` takes the keyword's; that effective config (`make_policy.config`) is
+    what checkpoints record. min_replay_size -> warmup_steps: Brax prefills its buffer by acting
+    with the freshly initialised policy; here those first steps take uniform random actions.
+    deterministic_eval defaults to True (Brax: False), the paper's evaluation protocol.
+    progress_fn(step, metrics) gets Brax's keys at step 0 (when num_evals > 1) and after each of
+    the max(num_evals - 1, 1) epochs; the last metrics are returned. Brax's arguments with no
+    meaning here (network_factory, ...) are refused by name.
 
-    cfg = (config or ESACConfig()).validate()
-    check_train_args(environment=environment, num_timesteps=num_timesteps, num_envs=num_envs,
-                     episode_length=episode_length, num_seeds=num_seeds, num_evals=num_evals,
-                     num_eval_envs=num_eval_envs, config=cfg)
-    env = envs.make_env(environment)
-    ev_env = envs.make_env(eval_env) if eval_env is not None else None
-    trainer = make_train(cfg, env, num_envs=num_envs, episode_length=episode_length,
-                         num_timesteps=num_timesteps, num_eval_envs=num_eval_envs, eval_env=ev_env)
+    Not Brax's: `config`, `num_seeds` (a vmapped seed axis; seed i is the run of seed + i),
+    `obs_key` (the array of dict observations, default 'state'), `checkpoint_keep` and
+    `checkpoint_replay`. With `checkpoint_logdir` the whole train state is saved after each
+    epoch (the last `checkpoint_keep`; without the replay buffer if `checkpoint_replay` is False);
+    `restore_checkpoint_path` continues such a run exactly (Brax's restores the policy only).
+    `native_metrics=True` is esac-train's reporting: num_evals epochs each followed by one
+    evaluation, none at step 0, and the trainer's own metric dict (numpy arrays with a seed axis,
+    as metrics.jsonl has them) for progress_fn and the return."""
+    from esac_mjx import brax_compat, checkpoint
+    from esac_mjx.validation import check_memory
+
+    brax_compat.refuse(unsupported, [p for p in inspect.signature(train).parameters
+                                     if p != "unsupported"])
+    plan = brax_compat.plan(
+        environment, eval_env, config=config, num_timesteps=num_timesteps,
+        episode_length=episode_length, num_envs=num_envs, num_eval_envs=num_eval_envs,
+        num_evals=num_evals, num_seeds=num_seeds, seed=seed, progress=progress_fn is not None,
+        native=native_metrics, action_repeat=action_repeat, wrap_env=wrap_env,
+        wrap_env_fn=wrap_env_fn, randomization_fn=randomization_fn, obs_key=obs_key,
+        normalize_observations=normalize_observations, max_devices_per_host=max_devices_per_host,
+        brax=dict(learning_rate=learning_rate, discounting=discounting,
+                  reward_scaling=reward_scaling, batch_size=batch_size,
+                  grad_updates_per_step=grad_updates_per_step, tau=tau,
+                  max_replay_size=max_replay_size, min_replay_size=min_replay_size))
+    cfg, num_timesteps, episode_length = plan.config, plan.num_timesteps, plan.episode_length
+    trainer = make_train(cfg, plan.env, num_envs=num_envs, episode_length=episode_length,
+                         num_timesteps=num_timesteps, num_eval_envs=num_eval_envs,
+                         eval_env=plan.eval_env)
     check_memory(trainer, num_seeds)
     meta = checkpoint.run_meta(cfg, environment, num_envs, episode_length, num_seeds, seed,
                                num_timesteps, trainer.obs_dim, trainer.action_dim)
-    ts = trainer.init(seed_keys(seed, num_seeds))
+    ts = trainer.init(seed_keys(seed, num_seeds), brax_compat.local_devices(max_devices_per_host))
+    make_policy = policy_factory(trainer)
+    make_policy.config = cfg
+    evaluator = brax_compat.Evaluator(trainer, make_policy, deterministic_eval)
+
+    def report(native: Metrics | None, ep: int) -> Metrics:
+        """What progress_fn gets: the trainer's metrics, or Brax's with their own evaluation (on
+        the trainer's evaluation keys: with deterministic_eval, the same episodes)."""
+        if native_metrics:
+            return native
+        ev = evaluator(params_of(trainer, ts), _eval_keys(seed, num_seeds, ep))
+        return brax_compat.brax_metrics(ev, native, num_seeds, plan.env_step_scale)
+
     init_critic = jax.tree_util.tree_map(jnp.copy, ts.seeds.agent.critic)  # before donation
-    epoch_len = math.ceil(trainer.num_iterations / num_evals)
+    epoch_len = math.ceil(trainer.num_iterations / plan.num_epochs)
     num_epochs = math.ceil(trainer.num_iterations / epoch_len)
     start_epoch = 0
     if restore_checkpoint_path:
@@ -337,6 +384,8 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
     manager = (checkpoint.manager(checkpoint_logdir, checkpoint_keep, checkpoint_replay)
                if checkpoint_logdir else None)
     metrics: Metrics = {}
+    if plan.step0_eval and start_epoch == 0:  # Brax's first call: the untrained policy
+        progress_fn(0, report(None, num_epochs))  # (a key stream no epoch uses)
     probe = None
     t_start = time.time()
     try:
@@ -355,8 +404,10 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
                     f"checkpoint (if any) is kept untouched")
             if manager is not None:
                 checkpoint.save(manager, ep + 1, ts, meta, params_of(trainer, ts))
+            if progress_fn is not None or ep == num_epochs - 1:
+                metrics = report(metrics, ep)
             if progress_fn is not None:
-                progress_fn(metrics["env_steps"], metrics)
+                progress_fn(int(ts.env_steps) * plan.env_step_scale, metrics)
     finally:
         if manager is not None:
             manager.close()
@@ -364,7 +415,8 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
         # Restored at the end (a run stopped after its last checkpoint, before its caller had the
         # metrics): the last epoch's evaluation again, on that epoch's own key stream.
         metrics = _evaluation(trainer, ts, num_epochs - 1, seed, num_seeds)
-    return policy_factory(trainer), hosts.to_host(params_of(trainer, ts)), metrics
+        metrics = report(metrics, num_epochs - 1)
+    return make_policy, hosts.to_host(params_of(trainer, ts)), metrics
 
 
 def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds: int) -> Metrics:
