@@ -55,6 +55,8 @@ class RunLog:
     """Writer of one run directory. `log(step, metrics)` is the CLI's `progress_fn`; `finish()`
     writes summary.md and closes the TensorBoard writers."""
 
+    native_metrics = True  # train() hands `log` the trainer's own metric dict, not Brax's keys
+
     def __init__(self, run_dir: str, *, num_seeds: int, seed: int = 0, num_timesteps: int | None = None,
                  command: str = "", quiet: bool = False, tensorboard: bool = True, plots: bool = True,
                  resumed: bool = False, prefix: str = "[esac-train]"):

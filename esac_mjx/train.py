@@ -315,7 +315,7 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
           wrap_env: bool = True, wrap_env_fn: Callable | None = None, action_repeat: int = 1,
           randomization_fn: Callable | None = None, normalize_observations: bool = False,
           deterministic_eval: bool = True, max_devices_per_host: int | None = None,
-          obs_key: str | None = None, native_metrics: bool = False, **unsupported: Any
+          obs_key: str | None = None, native_metrics: bool | None = None, **unsupported: Any
           ) -> tuple[Callable, dict[str, Any], Metrics]:
     """`brax.training.agents.sac.train`'s call -> (make_policy, params, metrics); params keep the
     seed axis. Every argument is checked before anything compiles.
@@ -338,12 +338,15 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
     `restore_checkpoint_path` continues such a run exactly (Brax's restores the policy only).
     `native_metrics=True` is esac-train's reporting: num_evals epochs each followed by one
     evaluation, none at step 0, and the trainer's own metric dict (numpy arrays with a seed axis,
-    as metrics.jsonl has them) for progress_fn and the return."""
+    as metrics.jsonl has them) for progress_fn and the return; None (default): True when
+    progress_fn is the method of an object that asks for it (`RunLog.native_metrics`)."""
     from esac_mjx import brax_compat, checkpoint
     from esac_mjx.validation import check_memory
 
     brax_compat.refuse(unsupported, [p for p in inspect.signature(train).parameters
                                      if p != "unsupported"])
+    if native_metrics is None:
+        native_metrics = bool(getattr(getattr(progress_fn, "__self__", None), "native_metrics", False))
     plan = brax_compat.plan(
         environment, eval_env, config=config, num_timesteps=num_timesteps,
         episode_length=episode_length, num_envs=num_envs, num_eval_envs=num_eval_envs,

@@ -138,7 +138,8 @@ def main(argv=None) -> int:
         env = envs.make_env(a.env)
         mp, params, _ = esac_mjx.train(env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
                                        episode_length=a.episode_length, num_seeds=a.num_seeds,
-                                       num_evals=a.num_evals, progress_fn=progress, **ckpt)
+                                       num_evals=a.num_evals, progress_fn=progress,
+                                       native_metrics=True, **ckpt)
         save_candidates(a.out_dir, mode, env, cfg, jax.tree_util.tree_map(lambda x: x[0], params))
         plot_dir(a.out_dir)  # after each mode, so a run cut short still leaves its figures
     return 0

@@ -276,7 +276,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                                   num_evals=num_evals, num_eval_envs=num_eval_envs,
                                   progress_fn=progress,
                                   checkpoint_logdir=os.path.join(gdir, "checkpoints") if gdir else None,
-                                  restore_checkpoint_path=restore)
+                                  restore_checkpoint_path=restore, native_metrics=True)
         except Exception as e:  # one diverged / failed group must not end a long sweep
             traceback.print_exc()
             row = {**base, "seed": None, "error": f"{type(e).__name__}: {e}", "date": _now(),

@@ -32,7 +32,8 @@ class Stop(Exception):
 
 
 def _train(**kw):
-    return esac_mjx.train("point_mass", STEPS, config=kw.pop("config", CFG), **{**ARGS, **kw})
+    return esac_mjx.train("point_mass", STEPS, config=kw.pop("config", CFG), native_metrics=True,
+                          **{**ARGS, **kw})
 
 
 def _leaves(t):
@@ -130,7 +131,8 @@ def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path):
     env = NaNAfter(envs.make_env("point_mass"))
     with pytest.raises(FloatingPointError, match=r"non-finite .*critic_loss.* epoch 1 \(first at env step 1\d\d\)"):
         esac_mjx.train(env, 160, config=CFG, num_envs=2, episode_length=100, num_evals=2,
-                       num_eval_envs=2, checkpoint_logdir=str(tmp_path), eval_env=envs.make_env("point_mass"))
+                       num_eval_envs=2, checkpoint_logdir=str(tmp_path), eval_env=envs.make_env("point_mass"),
+                       native_metrics=True)
     assert sorted(os.listdir(tmp_path)) == ["1"]
 
 

@@ -143,7 +143,8 @@ def test_restarts_come_from_a_pool_of_resets(pg):
 
 def test_trains_one_tiny_epoch(pg):
     _, params, m = esac_mjx.train("playground:CartpoleBalance", 64, config=presets.get("quick", **TINY),
-                                  num_envs=2, episode_length=20, num_evals=1, num_eval_envs=2)
+                                  num_envs=2, episode_length=20, num_evals=1, num_eval_envs=2,
+                                  native_metrics=True)
     assert m["nonfinite"] == [] and m["env_steps"] == 64 and m["grad_steps"] > 0
     assert np.all(np.isfinite(m["eval_return_mean"])) and np.all(np.isfinite(m["critic_loss"]))
     assert np.all(m["eval_return_mean"] > 1.0)  # Balance pays ~1 a step from upright: rewards flow

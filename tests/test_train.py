@@ -141,7 +141,8 @@ def test_training_updates_and_resets(trainer):
 def test_learns_point_mass(preset, steps, threshold):
     # A random policy scores about -80 (and far worse once it drifts off); a learned one -5..-15.
     _, params, m = esac_mjx.train("point_mass", steps, config=presets.get(preset), num_envs=4,
-                                  episode_length=100, num_evals=2, num_eval_envs=8)
+                                  episode_length=100, num_evals=2, num_eval_envs=8,
+                                  native_metrics=True)
     assert float(m["eval_return_mean"][0]) > threshold, m["eval_return_mean"]
     assert jax.tree_util.tree_leaves(params["policy"])[0].shape[0] == 1  # seed axis kept
 
