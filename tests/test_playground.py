@@ -4,6 +4,7 @@ CI installs `.[test]` only: there the tests that need the extra skip with a reas
 error-message tests run as they are (where the extra is installed they hide it from imports)."""
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 import esac_mjx
-from esac_mjx import envs, playground, presets
+from esac_mjx import brax_compat, envs, playground, presets
 from esac_mjx.validation import check_train_args
 
 TINY = dict(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_particles=4,
@@ -116,8 +117,50 @@ def test_dims_and_flat_observations(pg):
             st = base.reset(rng)
             return st.replace(obs={"state": st.obs, "privileged_state": st.obs})
 
-    with pytest.raises(ValueError, match=r"dict observations \(keys \['privileged_state', 'state'\]\)"):
-        playground.PlaygroundEnv("Fake", DictObs())
+    with pytest.raises(ValueError, match=r"dict observations \(keys \['privileged_state', 'state'\]\) "
+                                         r"and no key obs_key='nope'"):
+        playground.PlaygroundEnv("Fake", DictObs(), obs_key="nope")
+
+
+def test_dict_observations_impl_and_instances(pg):
+    from mujoco_playground import wrapper
+
+    base = pg.registry.load("CartpoleBalance", config_overrides={"impl": "jax"})
+    dict_obs = lambda st: st.replace(obs={"state": st.obs, "privileged_state": 2.0 * st.obs})  # noqa: E731
+
+    class DictObs:  # observations as the locomotion envs give them
+        action_size = base.action_size
+
+        def reset(self, rng):
+            return dict_obs(base.reset(rng))
+
+        def step(self, st, a):
+            assert set(st.obs) == {"state", "privileged_state"}  # gets its own dict back
+            return dict_obs(base.step(st.replace(obs=st.obs["state"]), a))
+
+    key, act = jax.random.PRNGKey(2), np.full((1,), 0.5, np.float32)
+    want0 = base.reset(key)
+    want1 = base.step(want0, act)
+    for obs_key, scale in ((None, 1.0), ("privileged_state", 2.0)):
+        env = playground.PlaygroundEnv("Fake", DictObs(), obs_key=obs_key)
+        assert envs.env_dims(env) == (5, 1) and env.obs_key == (obs_key or "state")
+        st0 = env.reset(key)
+        st1 = jax.jit(env.step)(st0, act)
+        np.testing.assert_allclose(np.asarray(st0.obs), scale * np.asarray(want0.obs), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(st1.obs), scale * np.asarray(want1.obs), rtol=1e-5,
+                                   atol=1e-6)
+    with pytest.raises(ValueError, match=r"obs_key='state' given, but .* one observation array"):
+        playground.PlaygroundEnv("CartpoleBalance", base, obs_key="state")
+    with pytest.raises(ValueError, match=r"impl='cuda' is not allowed; choose one of \['jax', 'warp'\]"):
+        playground.make("playground:CartpoleBalance", impl="cuda")
+    if importlib.util.find_spec("mujoco_warp") is None:
+        with pytest.raises(ImportError, match=r"impl='warp' needs MuJoCo Warp"):
+            playground.make("playground:CartpoleBalance", impl="warp")
+    # An instance, bare or wrapped for Brax training, is what the trainer steps (no second vmap).
+    env = envs.make_env(base)
+    assert isinstance(env, playground.PlaygroundEnv) and env.env is base and env.impl == "jax"
+    wrapped = wrapper.wrap_for_brax_training(base, episode_length=10)
+    assert brax_compat.unwrap_training(wrapped, 1) is base
 
 
 def test_restarts_come_from_a_pool_of_resets(pg):
