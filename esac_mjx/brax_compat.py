@@ -71,7 +71,8 @@ def check_args(*, normalize_observations: bool, action_repeat: int, max_devices_
             "exist (esac_mjx.normalization) but the trainer does not yet update them in its "
             "training scan, apply them to the policy and critic inputs or checkpoint them; pass "
             "normalize_observations=False")
-    for name, v in (("action_repeat", action_repeat), ("max_devices_per_host", max_devices_per_host)):
+    for name, v in (("action_repeat", action_repeat),
+                    ("max_devices_per_host", max_devices_per_host)):
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
             raise ValueError(f"{name}={v!r} must be an integer >= 1")
     if not wrap_env and (randomization_fn is not None or wrap_env_fn is not None):

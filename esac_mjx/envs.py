@@ -108,8 +108,8 @@ def _model_on_local_device():
 
 
 def make_env(environment: Env | str, backend: str = "mjx", *, obs_key: str | None = None) -> Env:
-    """A `brax.envs.Env` from an instance (returned as is) or a known name; `playground:<Name>`, or
-    a Playground env instance, gives it wrapped for the trainer (`esac_mjx.playground.PlaygroundEnv`;
+    """A `brax.envs.Env` from an instance (returned as is) or a known name; `playground:<Name>`,
+    or a Playground env instance, gives it wrapped for the trainer (`playground.PlaygroundEnv`;
     `obs_key` picks the array of dict observations, default 'state')."""
     from esac_mjx import playground  # imports mujoco_playground only when asked to build from it
 
@@ -217,7 +217,7 @@ def take_from_pool(pool: State, key: jax.Array, num: int) -> State:
     return st
 
 
-# ---------------------------------------------------------------- Brax's training wrappers, unbatched
+# ------------------------------------------------------------ Brax's training wrappers, unbatched
 class _Wrapper:
     """Forwards what it does not define to the env inside (dt, sys, render, auto_reset, ...)."""
 

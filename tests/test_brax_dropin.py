@@ -28,7 +28,7 @@ def _scratch_cwd(tmp_path, monkeypatch):
 
 
 def _fail(*_, **__):
-    raise AssertionError("got past argument checks: the error must come before building or compiling")
+    raise AssertionError("got past argument checks: the error must come before building anything")
 
 
 def _notebook_cell(train, env, **extra):
@@ -176,7 +176,8 @@ def test_action_repeat_and_domain_randomization_step_as_written():
     assert np.array_equal(np.asarray(nxt.info[dr.MODEL_KEY]), idx)
     for i in range(3):   # the same step on an env whose damping is set by hand
         manual = envs.make_env("point_mass")
-        manual.unwrapped.sys = env.sys.tree_replace({"dof_damping": env.sys.dof_damping * factors[i]})
+        damping = env.sys.dof_damping * factors[i]
+        manual.unwrapped.sys = env.sys.tree_replace({"dof_damping": damping})
         s_i = jax.tree_util.tree_map(lambda x: x[idx == i], sts)
         s_i = s_i.replace(info={})
         want = jax.vmap(manual.step, in_axes=(0, None))(s_i, act)
@@ -201,8 +202,8 @@ def test_metrics_translation():
               "epoch": 3, "env_steps": 40, "env_steps_per_s": 100.0, "wall_time_s": 9.0,
               "eval_return_mean": np.array([7.0, 8.0]), "nonfinite": [],
               "first_nonfinite_env_step": None}
-    ev = {"returns": np.array([[1.0, 3.0], [2.0, 2.0]]), "lengths": np.array([[5.0, 7.0], [7.0, 7.0]]),
-          "time": 0.5}
+    ev = {"returns": np.array([[1.0, 3.0], [2.0, 2.0]]),
+          "lengths": np.array([[5.0, 7.0], [7.0, 7.0]]), "time": 0.5}
     m = brax_compat.brax_metrics(ev, native, num_seeds=2, action_repeat=2)
     np.testing.assert_allclose(m["eval/episode_reward"], [2.0, 2.0])
     np.testing.assert_allclose(m["eval/episode_reward_std"], [1.0, 0.0])

@@ -117,8 +117,8 @@ def test_dims_and_flat_observations(pg):
             st = base.reset(rng)
             return st.replace(obs={"state": st.obs, "privileged_state": st.obs})
 
-    with pytest.raises(ValueError, match=r"dict observations \(keys \['privileged_state', 'state'\]\) "
-                                         r"and no key obs_key='nope'"):
+    with pytest.raises(ValueError, match=r"dict observations \(keys \['privileged_state', "
+                                         r"'state'\]\) and no key obs_key='nope'"):
         playground.PlaygroundEnv("Fake", DictObs(), obs_key="nope")
 
 
@@ -126,7 +126,8 @@ def test_dict_observations_impl_and_instances(pg):
     from mujoco_playground import wrapper
 
     base = pg.registry.load("CartpoleBalance", config_overrides={"impl": "jax"})
-    dict_obs = lambda st: st.replace(obs={"state": st.obs, "privileged_state": 2.0 * st.obs})  # noqa: E731
+    def dict_obs(st):
+        return st.replace(obs={"state": st.obs, "privileged_state": 2.0 * st.obs})
 
     class DictObs:  # observations as the locomotion envs give them
         action_size = base.action_size
