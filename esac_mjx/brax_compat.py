@@ -2,7 +2,21 @@
 keyword arguments mapped onto the config, the ones with no meaning here refused by name, the
 env prepared as Brax's training wrappers would (action repeat, domain randomisation; a
 `wrap_env_fn` or an already-wrapped env taken apart, because the trainer vmaps, limits episodes
-and auto-resets itself), and the trainer's metrics reported under Brax's keys."""
+and auto-resets itself, keeping each true next observation), and the trainer's metrics reported
+under Brax's keys.
+
+Where the meaning differs from Brax's:
+- defaults are esac-mjx's (a mapped keyword left None keeps the config's value): e.g. num_envs 5,
+  num_eval_envs 10, deterministic_eval True (the paper's evaluation protocol; Brax: False);
+- learning_rate sets config lr, from which the rate still decays linearly to lr_final;
+- min_replay_size -> warmup_steps: uniform random actions until then (Brax acts with the freshly
+  initialised policy to prefill), and no gradient step before;
+- restore_checkpoint_path resumes a whole run saved by checkpoint_logdir (Brax: policy only);
+- training/sps is env steps per second of one seed (seeds run side by side);
+- randomization_fn: each episode draws one of the num_envs randomised models at its reset
+  (Brax: env slot i keeps model i), see envs.DomainRandomization;
+- action repeat ends the step if any repeated step ended the episode (Brax: the last one's);
+- normalize_observations=True is refused until the trainer keeps observation statistics."""
 from __future__ import annotations
 
 import dataclasses
@@ -79,6 +93,20 @@ def check_args(*, normalize_observations: bool, action_repeat: int, max_devices_
         what = "randomization_fn" if randomization_fn is not None else "wrap_env_fn"
         raise ValueError(f"{what} is given but wrap_env=False: Brax would not use it either; "
                          "pass wrap_env=True (the default) or leave it out")
+
+
+def wants_native(native_metrics: bool | None, progress_fn: Any) -> bool:
+    """`native_metrics`, or when None whether progress_fn's object asks for the trainer's own
+    metrics (`native_metrics = True`, as esac-train's RunLog does). Process 0's answer holds for
+    every process: only it logs (the others pass no progress_fn), and all must run the same
+    epochs and evaluations."""
+    if native_metrics is None:
+        native_metrics = bool(getattr(getattr(progress_fn, "__self__", None), "native_metrics",
+                                      False))
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+            native_metrics = bool(multihost_utils.broadcast_one_to_all(np.int32(native_metrics)))
+    return bool(native_metrics)
 
 
 def local_devices(max_devices_per_host: int | None) -> list | None:

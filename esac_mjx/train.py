@@ -345,9 +345,7 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
 
     brax_compat.refuse(unsupported, [p for p in inspect.signature(train).parameters
                                      if p != "unsupported"])
-    if native_metrics is None:
-        owner = getattr(progress_fn, "__self__", None)
-        native_metrics = bool(getattr(owner, "native_metrics", False))
+    native_metrics = brax_compat.wants_native(native_metrics, progress_fn)
     plan = brax_compat.plan(
         environment, eval_env, config=config, num_timesteps=num_timesteps,
         episode_length=episode_length, num_envs=num_envs, num_eval_envs=num_eval_envs,

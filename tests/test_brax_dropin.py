@@ -222,6 +222,20 @@ def test_metrics_translation():
         brax_compat.brax_metrics(ev, {"note": "x"}, num_seeds=2)
 
 
+def test_esac_train_run_log_gets_the_trainer_metrics():
+    from esac_mjx.runlog import RunLog
+
+    class Log:
+        native_metrics = True
+
+        def log(self, step, metrics):
+            pass
+
+    assert RunLog.native_metrics and brax_compat.wants_native(None, Log().log)
+    assert not brax_compat.wants_native(None, print) and not brax_compat.wants_native(None, None)
+    assert not brax_compat.wants_native(False, Log().log) and brax_compat.wants_native(True, None)
+
+
 # ------------------------------------------------------------------ refusals
 def test_refusals_come_before_anything_is_built(monkeypatch):
     monkeypatch.setattr(brax_compat, "prepare_env", _fail)
