@@ -12,7 +12,8 @@ from esac_mjx import exploration as xp
 from esac_mjx import losses
 from esac_mjx.backbones import gaussian, make_generative, sample_heads
 from esac_mjx.config import ESACConfig
-from esac_mjx.networks import init_stacked, make_critic_net, make_policy_net
+from esac_mjx.networks import (init_stacked, make_critic_net, make_policy_net, policy_optimizer,
+                               tie_policy_init)
 
 Params = Any
 
@@ -62,7 +63,7 @@ class Agent:
             return optax.adam(optax.linear_schedule(cfg.lr, cfg.lr_final, max(int(steps), 1)))
 
         self.critic_tx = adam(total_updates)
-        self.policy_tx = adam(total_updates // cfg.policy_delay)
+        self.policy_tx = policy_optimizer(cfg, adam(total_updates // cfg.policy_delay))
         self.alpha_tx = optax.adam(cfg.alpha_lr)
         self.target_entropy = cfg.target_entropy_scale * action_dim
 
@@ -76,6 +77,7 @@ class Agent:
             policy = init_stacked(self.policy_net, kp, cfg.num_heads, s)
         else:
             policy = init_stacked(self.policy_net, kp, cfg.num_heads, a, jnp.zeros((1,)), s)
+            policy = tie_policy_init(cfg, policy)
         critic = init_stacked(self.critic_net, kc, cfg.num_critics, s, a)
         log_alpha = jnp.asarray(jnp.log(cfg.init_alpha), jnp.float32)
         return AgentState(policy, policy, critic, critic, log_alpha, self.policy_tx.init(policy),

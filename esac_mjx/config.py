@@ -12,6 +12,7 @@ POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
 PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
+POLICY_SHARINGS = ("independent", "backbone")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
@@ -100,6 +101,16 @@ class ESACConfig:
     log_std_max: float = _f(2.0, "Gaussian actor: upper clip of log std")
     # --- evaluation
     eval_candidates: int = _f(32, "candidates per head in deterministic evaluation")
+    # --- Theorem 1's variants (the collapse experiment's arms)
+    policy_sharing: str = _f("independent", f"policy parameters across heads, one of "
+                             f"{POLICY_SHARINGS}: 'backbone' = f_k = h_k o phi (paper Thm. 1), one "
+                             "torso phi tied across the K heads: the time embedding and every "
+                             "hidden layer but the last are shared, each head keeps its own last "
+                             "hidden layer and output layer (h_k); generative backbones, >= 2 "
+                             "hidden layers")
+    prior_scale: float = _f(0.0, "randomized prior functions (Osband et al. 2018): each head's "
+                            "output plus prior_scale x a fixed, never-trained copy of its network "
+                            "with its own init; 0 = off; generative backbones only")
 
     def replace(self, **changes: Any) -> "ESACConfig":
         return dataclasses.replace(self, **changes)
@@ -125,7 +136,7 @@ class ESACConfig:
         enums = {
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS, "activation": ACTIVATIONS,
-            "precision": PRECISIONS,
+            "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)
@@ -159,6 +170,17 @@ class ESACConfig:
             raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' and "
                              f"precision in {FUSED_PRECISIONS} (got backbone={self.backbone!r}, "
                              f"activation={self.activation!r}, precision={self.precision!r})")
+        if (isinstance(self.prior_scale, bool) or not isinstance(self.prior_scale, (int, float))
+                or not 0.0 <= self.prior_scale < float("inf")):
+            raise ValueError(f"prior_scale={self.prior_scale!r} must be a finite number >= 0 (0: off)")
+        for name, on in (("policy_sharing", self.policy_sharing == "backbone"),
+                         ("prior_scale", self.prior_scale > 0)):
+            if on and self.backbone == "gaussian":
+                raise ValueError(f"{name}={getattr(self, name)!r} needs a generative backbone "
+                                 "('flow' or 'diffusion'); the Gaussian SAC actor has one head")
+        if self.policy_sharing == "backbone" and len(self.hidden) < 2:
+            raise ValueError(f"policy_sharing='backbone' needs >= 2 hidden layers (a torso and a "
+                             f"head layer); got hidden={self.hidden!r}")
         if self.redq_subset > self.num_critics:
             raise ValueError(f"redq_subset={self.redq_subset} exceeds the number of critics "
                              f"({self.num_critics} for num_heads={self.num_heads}); allowed 1..{self.num_critics}")

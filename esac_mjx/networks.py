@@ -8,6 +8,7 @@ from typing import Any, Callable, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 
 from esac_mjx.config import ESACConfig
 
@@ -93,6 +94,10 @@ def policy_forward(net: "PolicyNet", params: Params, x: jax.Array, time: jax.Arr
                    s: jax.Array) -> jax.Array:
     """net.apply(params, x, time, s), or with `net.fused` the same function through the fused
     Pallas kernel (forward only: for chains under stop_gradient)."""
+    if isinstance(net, WithPrior):  # the same two nets `WithPrior.apply` adds, fused or not
+        prior = {"params": jax.lax.stop_gradient(params["prior"])}
+        return (policy_forward(net.net, {"params": params["params"]}, x, time, s)
+                + net.scale * policy_forward(net.net, prior, x, time, s))
     if not net.fused:
         return net.apply(params, x, time, s)
     from esac_mjx import kernels
@@ -134,13 +139,14 @@ class GaussianActor(nn.Module):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
-def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module:
+def make_policy_net(cfg: ESACConfig, action_dim: int) -> "nn.Module | WithPrior":
     if cfg.backbone == "gaussian":
         return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max,
                              cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
-    return PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision,
-                     cfg.fused_sampling)
+    net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision,
+                    cfg.fused_sampling)
+    return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 
 def make_critic_net(cfg: ESACConfig) -> CriticNet:
@@ -162,3 +168,85 @@ def apply_stacked(module: nn.Module, params: Params, *inputs: jax.Array,
 
 def param_count(params: Params) -> int:
     return sum(int(x.size) for x in jax.tree_util.tree_leaves(params))
+
+
+# ----------------------------------------------------------------------------- Theorem 1's variants
+class WithPrior:
+    """Randomized prior functions (Osband et al. 2018): `net`'s output plus `scale` times the
+    output of a fixed copy of `net` with its own initialisation. The prior's weights sit beside the
+    trained ones, {"params": trained, "prior": prior}, so they are stacked per head, checkpointed
+    and vmapped like them; `apply` reads them through stop_gradient, so their gradient is exactly
+    zero and Adam leaves them unchanged. Other attributes (action_dim, fused, ...) are `net`'s."""
+
+    def __init__(self, net: nn.Module, scale: float):
+        self.net, self.scale = net, float(scale)
+
+    def init(self, key: jax.Array, *example: jax.Array) -> Params:
+        k_net, k_prior = jax.random.split(key)
+        return {"params": self.net.init(k_net, *example)["params"],
+                "prior": self.net.init(k_prior, *example)["params"]}
+
+    def apply(self, variables: Params, *inputs: jax.Array) -> jax.Array:
+        prior = jax.lax.stop_gradient(variables["prior"])
+        return (self.net.apply({"params": variables["params"]}, *inputs)
+                + self.scale * self.net.apply({"params": prior}, *inputs))
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or name == "net":
+            raise AttributeError(name)
+        return getattr(self.net, name)
+
+    def __repr__(self) -> str:
+        return f"WithPrior({self.net!r}, scale={self.scale})"
+
+
+def torso_mask(params: Params, num_hidden: int) -> Params:
+    """True on the torso leaves of a policy tree (cfg.policy_sharing): every trained layer but the
+    MLP's last hidden layer and its output layer, i.e. the time embedding and hidden layers
+    0 .. num_hidden - 2; False on those two head layers and on a prior's (untrained) leaves."""
+    def is_torso(path: tuple, _leaf: Any) -> bool:
+        keys = [getattr(k, "key", None) for k in path]
+        if not keys or keys[0] != "params":
+            return False
+        if "MLP_0" in keys:
+            layer = keys[keys.index("MLP_0") + 1]
+            return int(str(layer).split("_")[-1]) < num_hidden - 1
+        return True
+
+    return jax.tree_util.tree_map_with_path(is_torso, params)
+
+
+def tie_heads(params: Params, mask: Params) -> Params:
+    """Stacked params with head 0's copy of every masked (torso) leaf in every head."""
+    return jax.tree_util.tree_map(lambda x, m: jnp.broadcast_to(x[:1], x.shape) if m else x,
+                                  params, mask)
+
+
+def tied_torso(tx: optax.GradientTransformation,
+               is_torso: Callable[[Params], Params]) -> optax.GradientTransformation:
+    """`tx` on stacked params whose torso copies are one tied parameter: each torso leaf's
+    gradient is replaced by its sum over the head axis (the gradient of the shared-parameter
+    model), broadcast back to every head. Copies that start equal (`tie_heads`) then get equal
+    updates under any elementwise `tx` (Adam), and stay bit-identical through Polyak averaging."""
+    def update(grads: Params, state: Any, params: Params | None = None):
+        mask = is_torso(grads)
+        tied = jax.tree_util.tree_map(
+            lambda g, m: jnp.broadcast_to(g.sum(0, keepdims=True), g.shape) if m else g, grads, mask)
+        return tx.update(tied, state, params)
+
+    return optax.GradientTransformation(tx.init, update)
+
+
+def policy_optimizer(cfg: ESACConfig, tx: optax.GradientTransformation) -> optax.GradientTransformation:
+    """The policy's optimiser: `tx`, with the torso tied across heads under policy_sharing="backbone"."""
+    if cfg.policy_sharing != "backbone":
+        return tx
+    return tied_torso(tx, lambda p: torso_mask(p, len(cfg.hidden)))
+
+
+def tie_policy_init(cfg: ESACConfig, params: Params) -> Params:
+    """Freshly initialised stacked policy params as cfg.policy_sharing wants them: unchanged, or
+    ("backbone") with head 0's torso in every head."""
+    if cfg.policy_sharing != "backbone":
+        return params
+    return tie_heads(params, torso_mask(params, len(cfg.hidden)))

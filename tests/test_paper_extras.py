@@ -1,0 +1,176 @@
+"""Theorem 1's variants (policy_sharing="backbone", prior_scale), the K = 1, N = 160 preset, the
+per-env budgets of experiments.main_table and the gait / Q-landscape analysis maths."""
+from __future__ import annotations
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from esac_mjx import networks, presets
+from esac_mjx.agent import Agent, Batch
+from esac_mjx.config import ESACConfig
+from tests.numpy_reference import np64
+
+TINY = dict(num_heads=3, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_particles=4,
+            num_mc=4, eval_candidates=4, batch_size=8, buffer_size=64, warmup_steps=0,
+            tide_window=8)
+OBS, ACT = 4, 2
+
+
+def _heads(x: np.ndarray) -> list[np.ndarray]:
+    return [np.asarray(x[k]) for k in range(x.shape[0])]
+
+
+def forward(xp, p: dict, x, t, s, time_scale: float, temb: int):
+    """One head of PolicyNet written out with array module `xp` (numpy or jax.numpy), so it runs
+    in float64 (the flax MLP computes in float32): Mish MLP on [s, x, emb(t)]."""
+    def dense(layer, h):
+        return h @ layer["kernel"] + layer["bias"]
+
+    mish = lambda v: v * xp.tanh(xp.logaddexp(0.0, v))
+    half = temb // 2
+    freqs = xp.exp(-np.log(10000.0) * xp.arange(half) / max(half - 1, 1))
+    ang = (t * time_scale)[..., None] * freqs
+    e = xp.concatenate([xp.sin(ang), xp.cos(ang)], axis=-1)
+    e = dense(p["Dense_0"], mish(dense(p["Dense_1"], e)))  # the inner Dense(2 temb) is Dense_1
+    h = xp.concatenate([s, x, e], axis=-1)
+    layers = sorted(p["MLP_0"], key=lambda n: int(n.split("_")[1]))
+    for j, name in enumerate(layers):
+        h = dense(p["MLP_0"][name], h)
+        if j < len(layers) - 1:
+            h = mish(h)
+    return h
+
+
+def np_policy(p: dict, k: int, x, t, s, time_scale: float, temb: int) -> np.ndarray:
+    """Head k of a stacked PolicyNet parameter dict in float64 numpy."""
+    head = jax.tree_util.tree_map(lambda v: np64(v[k]), p)
+    return forward(np, head, np64(x), np64(t), np64(s), time_scale, temb)
+
+
+def test_backbone_sharing_and_priors_through_real_updates():
+    """One agent with both variants, several critic + policy steps on random batches: the torso
+    copies stay bit-identical in the online and target policies while they train, the head layers
+    and the priors differ across heads, Adam leaves the priors exactly as initialised, and each
+    head's output is its trained net plus prior_scale x its prior (float64 reference)."""
+    cfg = presets.get("esac_flow", **TINY, policy_sharing="backbone", prior_scale=0.7)
+    agent = Agent(cfg, OBS, ACT, total_updates=20)
+    assert isinstance(agent.policy_net, networks.WithPrior)
+    st0 = agent.init(jax.random.PRNGKey(0))
+    step = jax.jit(lambda st, b, k: agent.policy_step(agent.critic_step(st, b, k)[0], b, k)[0])
+    r = np.random.default_rng(0)
+    st = st0
+    for i in range(6):
+        b = Batch(jnp.asarray(r.normal(size=(8, OBS)), jnp.float32),
+                  jnp.asarray(r.uniform(-1, 1, (8, ACT)), jnp.float32),
+                  jnp.asarray(r.normal(size=8), jnp.float32),
+                  jnp.asarray(r.normal(size=(8, OBS)), jnp.float32), jnp.zeros(8))
+        st = step(st, b, jax.random.PRNGKey(i + 1))
+    mask = networks.torso_mask(st.policy, len(cfg.hidden))
+    flat = jax.tree_util.tree_leaves_with_path(mask)
+    assert sum(m for _, m in flat) == 6  # embedding (2 layers) + hidden layer 0, kernel and bias
+    for tree in (st.policy, st.policy_target):
+        for (path, m), x, x0 in zip(flat, jax.tree_util.tree_leaves(tree),
+                                    jax.tree_util.tree_leaves(st0.policy)):
+            hs = _heads(x)
+            if m:
+                assert all(np.array_equal(h, hs[0]) for h in hs[1:]), path
+                assert not np.array_equal(hs[0], np.asarray(x0[0])), f"{path} did not train"
+            elif not (path[0].key == "prior" and path[-1].key == "bias"):  # zero-initialised
+                assert not np.array_equal(hs[0], hs[1]), f"{path} is equal across heads"
+    same = jax.tree_util.tree_map(np.array_equal, st.policy["prior"], st0.policy["prior"])
+    assert all(jax.tree_util.tree_leaves(same)), "Adam moved the prior"
+    # The target copy of the prior is Polyak-averaged with equal values: float rounding only.
+    for a, b0 in zip(jax.tree_util.tree_leaves(st.policy_target["prior"]),
+                     jax.tree_util.tree_leaves(st0.policy["prior"])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b0), rtol=1e-6, atol=1e-7)
+
+    x = r.normal(size=(5, ACT)).astype(np.float32)
+    t, s = r.uniform(size=5).astype(np.float32), r.normal(size=(5, OBS)).astype(np.float32)
+    out = np.asarray(networks.apply_stacked(agent.policy_net, st.policy, x, t, s))
+    net = agent.policy_net.net
+    for k in range(cfg.num_heads):
+        want = (np_policy(st.policy["params"], k, x, t, s, net.time_scale, net.temb_dim)
+                + 0.7 * np_policy(st.policy["prior"], k, x, t, s, net.time_scale, net.temb_dim))
+        np.testing.assert_allclose(out[k], want, rtol=1e-4, atol=1e-5)
+    # The fused kernel's path (Pallas interpreter on CPU) adds the same prior.
+    fused = networks.WithPrior(net.clone(fused=True), 0.7)
+    pf = lambda n: jax.vmap(lambda p: networks.policy_forward(n, p, x, t, s))(st.policy)
+    np.testing.assert_allclose(np.asarray(pf(fused)), np.asarray(pf(agent.policy_net)),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_tied_gradient_is_the_shared_parameter_models_gradient_float64():
+    """tied_torso's torso gradient = d/d(phi) of the model whose K heads read ONE torso phi, and
+    its head gradients are unchanged; checked in float64 against autodiff of the shared model and
+    against central finite differences of it."""
+    K = 3
+    with jax.enable_x64(True):
+        net = networks.PolicyNet((8, 8), ACT, "mish", 8, 20.0, "float32")
+        ex = (jnp.zeros((1, ACT)), jnp.zeros((1,)), jnp.zeros((1, OBS)))
+        p = networks.init_stacked(net, jax.random.PRNGKey(1), K, *ex)
+        p = jax.tree_util.tree_map(lambda v: v.astype(jnp.float64), p)
+        mask = networks.torso_mask(p, 2)
+        p = networks.tie_heads(p, mask)
+        r = np.random.default_rng(2)
+        x, t = jnp.asarray(r.normal(size=(K, 6, ACT))), jnp.asarray(r.uniform(size=(K, 6)))
+        s, y = jnp.asarray(r.normal(size=(K, 6, OBS))), jnp.asarray(r.normal(size=(K, 6, ACT)))
+        w = jnp.asarray([0.5, 1.0, 2.0])  # heads weigh differently, as bootstrap masks make them
+
+        def loss(stacked):
+            out = jax.vmap(lambda q, *i: forward(jnp, q["params"], *i, 20.0, 8))(stacked, x, t, s)
+            return jnp.sum(w * jnp.mean((out - y) ** 2, axis=(1, 2)))
+
+        def split(tree):
+            torso = jax.tree_util.tree_map(lambda v, m: v[0] if m else None, tree, mask)
+            head = jax.tree_util.tree_map(lambda v, m: None if m else v, tree, mask)
+            return torso, head
+
+        def join(torso, head):  # the shared model: one torso read by every head
+            return jax.tree_util.tree_map(
+                lambda m, tv, hv: jnp.broadcast_to(tv, (K,) + tv.shape) if m else hv,
+                mask, torso, head, is_leaf=lambda v: v is None)
+
+        torso, head = split(p)
+        g_torso, g_head = jax.grad(lambda a, b: loss(join(a, b)), argnums=(0, 1))(torso, head)
+        tied, _ = networks.tied_torso(optax.identity(), lambda g: mask).update(
+            jax.grad(loss)(p), optax.identity().init(p), p)
+        t_torso, t_head = split(tied)
+        for a, b in zip(jax.tree_util.tree_leaves(t_torso), jax.tree_util.tree_leaves(g_torso)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12)
+        for a, b in zip(jax.tree_util.tree_leaves(t_head), jax.tree_util.tree_leaves(g_head)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12)
+        # Central finite differences of the shared model, in a few torso coordinates.
+        flat, unravel = jax.flatten_util.ravel_pytree(torso)
+        got = jax.flatten_util.ravel_pytree(t_torso)[0]
+        shared = lambda v: loss(join(unravel(v), head))
+        for i in r.choice(flat.size, 5, replace=False):
+            e = jnp.zeros_like(flat).at[i].set(1e-5)
+            fd = (shared(flat + e) - shared(flat - e)) / 2e-5
+            np.testing.assert_allclose(float(got[i]), float(fd), rtol=1e-6, atol=1e-9)
+        # Without the tie, one head's copy sees only its own loss term: not the shared gradient.
+        untied = split(jax.grad(loss)(p))[0]
+        assert not np.allclose(np.asarray(untied["params"]["Dense_0"]["kernel"]),
+                               np.asarray(g_torso["params"]["Dense_0"]["kernel"]))
+
+
+def test_variant_fields_reject_bad_values():
+    with pytest.raises(ValueError, match=r"policy_sharing='trunk' is not allowed"):
+        ESACConfig(policy_sharing="trunk").validate()
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"prior_scale=.* must be a finite number >= 0"):
+            ESACConfig(prior_scale=bad).validate()
+    with pytest.raises(ValueError, match=r"policy_sharing='backbone' needs >= 2 hidden layers"):
+        ESACConfig(policy_sharing="backbone", hidden=(64,)).validate()
+    with pytest.raises(ValueError, match=r"prior_scale=0.5 needs a generative backbone"):
+        presets.get("sac", prior_scale=0.5)
+    with pytest.raises(ValueError, match=r"policy_sharing='backbone' needs a generative backbone"):
+        presets.get("sac", policy_sharing="backbone")
+    # Off by default: the plain network and the plain optimiser.
+    cfg = ESACConfig()
+    assert isinstance(networks.make_policy_net(cfg, 2), networks.PolicyNet)
+    tx = optax.adam(1e-3)
+    assert networks.policy_optimizer(cfg, tx) is tx
