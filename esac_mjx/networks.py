@@ -230,15 +230,17 @@ def tied_torso(tx: optax.GradientTransformation,
     updates under any elementwise `tx` (Adam), and stay bit-identical through Polyak averaging."""
     def update(grads: Params, state: Any, params: Params | None = None):
         mask = is_torso(grads)
-        tied = jax.tree_util.tree_map(
-            lambda g, m: jnp.broadcast_to(g.sum(0, keepdims=True), g.shape) if m else g, grads, mask)
+        tie = lambda g, m: jnp.broadcast_to(g.sum(0, keepdims=True), g.shape) if m else g
+        tied = jax.tree_util.tree_map(tie, grads, mask)
         return tx.update(tied, state, params)
 
     return optax.GradientTransformation(tx.init, update)
 
 
-def policy_optimizer(cfg: ESACConfig, tx: optax.GradientTransformation) -> optax.GradientTransformation:
-    """The policy's optimiser: `tx`, with the torso tied across heads under policy_sharing="backbone"."""
+def policy_optimizer(cfg: ESACConfig,
+                     tx: optax.GradientTransformation) -> optax.GradientTransformation:
+    """The policy's optimiser: `tx`, with the torso tied across heads under
+    policy_sharing="backbone"."""
     if cfg.policy_sharing != "backbone":
         return tx
     return tied_torso(tx, lambda p: torso_mask(p, len(cfg.hidden)))
