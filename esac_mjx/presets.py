@@ -11,6 +11,12 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "esac_diffusion": {"backbone": "diffusion"},
     # SDAC (Ma et al. 2025): one diffusion head with twin critics, best-of-N acting.
     "sdac": {"backbone": "diffusion", "num_heads": 1, "exploration": "best_of_n", "bootstrap": "none"},
+    # The paper's K = 1, N = 160 ablation (App. G): SDAC with 5x the candidates per decision, as
+    # many as ESAC's K x N = 5 x 32 pool, so candidate count alone is compared with the ensemble.
+    # N sets acting's and the TD target's a' candidates (one field in this trainer); evaluation
+    # also pools 160.
+    "sdac_n160": {"backbone": "diffusion", "num_heads": 1, "exploration": "best_of_n",
+                  "bootstrap": "none", "num_particles": 160, "eval_candidates": 160},
     # Standard SAC (tanh-Gaussian actor, twin [256, 256] ReLU critics), same trainer.
     "sac": {
         "backbone": "gaussian", "num_heads": 1, "exploration": "sample", "bootstrap": "none",

@@ -1,5 +1,6 @@
 r"""The paper's Table 1: ESAC (FM), ESAC (Diff), SDAC and SAC on seven MuJoCo tasks, 5 seeds,
-1M env steps (5 vectorised envs, episodes of 1000 steps, 10 evaluations).
+the paper's budgets (5 vectorised envs, episodes of 1000 steps, 10 evaluations): 5M env steps
+on humanoid, 1M on the others (`BUDGETS`), unless --num-timesteps sets one budget for all.
 
     python -m experiments.main_table --out results/main.jsonl [--envs ant,hopper] \
         [--presets esac_flow,sdac] [--num-timesteps 1000000] [--override updates_per_step=4] \
@@ -19,6 +20,17 @@ from experiments.sweep import _csv, add_common_override_arg, add_run_args, commo
 
 PRESETS = ("esac_flow", "esac_diffusion", "sdac", "sac")
 ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher")
+
+# The paper's training budgets in env steps per seed ("1M environment steps except Humanoid which
+# runs for 5M"); an env not named here gets DEFAULT_BUDGET.
+DEFAULT_BUDGET = 1_000_000
+BUDGETS = {"humanoid": 5_000_000}
+
+
+def budget(env: str, num_timesteps: int | None = None) -> int:
+    """Env steps per seed for `env`: `num_timesteps` if given, else the paper's budget."""
+    return int(num_timesteps) if num_timesteps is not None else BUDGETS.get(env, DEFAULT_BUDGET)
+
 
 # Our preset -> the paper's method name in PAPER_TABLE1.
 PAPER_NAMES = {"esac_flow": "ESAC (FM)", "esac_diffusion": "ESAC (Diff)", "sdac": "SDAC", "sac": "SAC"}
@@ -53,12 +65,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--report-only", action="store_true", help="print the table of --out; train nothing")
     add_common_override_arg(p)
     add_run_args(p)
+    p.set_defaults(num_timesteps=None)  # None: each env's budget from BUDGETS
     args = p.parse_args(argv)
     common = common_overrides(p, args)
+    # One sweep per budget, in --envs order. Presets and overrides are the same in every sweep, so
+    # the first one's checks cover them; env names are checked here, before anything trains.
+    runs: dict[int, list[str]] = {}
+    for env in args.envs:
+        runs.setdefault(budget(env, args.num_timesteps), []).append(env)
+    grids = [({"presets": args.presets, "envs": es, "num_seeds": args.num_seeds,
+               "overrides": [common]}, {**run_kwargs(args), "num_timesteps": n})
+             for n, es in runs.items()]
+    from esac_mjx import envs
+
     try:
-        rows = [] if args.report_only else run_sweep(
-            {"presets": args.presets, "envs": args.envs, "num_seeds": args.num_seeds,
-             "overrides": [common]}, args.out, **run_kwargs(args))
+        for env in args.envs:
+            envs.check_name(env)
+        rows = [] if args.report_only else [r for grid, kw in grids
+                                            for r in run_sweep(grid, args.out, **kw)]
     except ValueError as e:  # raised before anything trains
         p.error(str(e))
     paper = (PAPER_TABLE1, PAPER_NAMES) if args.with_paper else (None, None)

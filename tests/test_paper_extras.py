@@ -174,3 +174,28 @@ def test_variant_fields_reject_bad_values():
     assert isinstance(networks.make_policy_net(cfg, 2), networks.PolicyNet)
     tx = optax.adam(1e-3)
     assert networks.policy_optimizer(cfg, tx) is tx
+
+
+def test_k1_n160_preset_and_main_table_budgets(tmp_path, monkeypatch, capsys):
+    """sdac_n160 is SDAC with N = 160 (and 160 evaluation candidates), nothing else changed;
+    main_table runs humanoid at 5M env steps and the others at 1M unless --num-timesteps says."""
+    from experiments import main_table
+
+    sdac, n160 = presets.get("sdac"), presets.get("sdac_n160")
+    assert n160.num_heads == 1 and n160.num_particles == 160 and n160.eval_candidates == 160
+    assert n160.replace(num_particles=32, eval_candidates=32) == sdac
+    assert main_table.budget("humanoid") == 5_000_000 and main_table.budget("ant") == 1_000_000
+    assert main_table.budget("humanoid", 64) == 64
+    calls = []
+    monkeypatch.setattr(main_table, "run_sweep",
+                        lambda grid, out, **kw: calls.append((grid["envs"], kw["num_timesteps"])) or [])
+    monkeypatch.setattr(main_table.report, "render", lambda *a, **k: "")
+    out = str(tmp_path / "t.jsonl")
+    assert main_table.main(["--envs", "ant,humanoid,hopper", "--out", out]) == 0
+    assert calls == [(["ant", "hopper"], 1_000_000), (["humanoid"], 5_000_000)]
+    calls.clear()
+    assert main_table.main(["--envs", "ant,humanoid", "--out", out, "--num-timesteps", "64"]) == 0
+    assert calls == [(["ant", "humanoid"], 64)]
+    with pytest.raises(SystemExit) as e:
+        main_table.main(["--envs", "ant,no_such_env", "--out", out])
+    assert e.value.code == 2 and "no_such_env" in capsys.readouterr().err and not calls[1:]
