@@ -1,5 +1,10 @@
 """Shared-critic collapse (paper Thm. 1, Fig. 2 and 4): ESAC with critic_mode="shared" vs
-"independent", same seeds and budget, all seeds in one program per mode.
+"independent", same seeds and budget, all seeds in one program per mode. Two more modes are
+Theorem 1's variants under the shared critic: "shared_backbone" (policy_sharing="backbone": one
+torso tied across the heads, the theorem's own setting) and "shared_prior" (randomized prior
+functions, prior_scale = --prior-scale), which the paper argues cannot stop the collapse either.
+Their param_distance counts every policy leaf: the tied torso (0 across heads) and, for
+shared_prior, the fixed priors (different across heads by construction) too.
 
 python -m experiments.collapse --env ant --num-timesteps 300000 --num-seeds 3 --out-dir collapse/
 Writes diag.jsonl (per epoch, per seed), curves.png (cosine, function and parameter distance)
@@ -28,7 +33,21 @@ from esac_mjx.backbones import sample_heads
 from esac_mjx.checkpoint import saved_steps
 from experiments.sweep import parse_override, read_rows, resume_point
 
-MODES = ("shared", "independent")
+MODES = ("shared", "independent")                 # the default pair: the critic modes
+VARIANTS = ("shared_backbone", "shared_prior")     # Theorem 1's variants, on request
+ALL_MODES = MODES + VARIANTS
+COLORS = {"shared": "tab:red", "independent": "tab:blue", "shared_backbone": "tab:purple",
+          "shared_prior": "tab:orange"}
+
+
+def arm_config(mode: str, prior_scale: float = 1.0) -> dict:
+    """The config fields that make `mode` (before --override)."""
+    arms = {"shared": {"critic_mode": "shared"}, "independent": {"critic_mode": "independent"},
+            "shared_backbone": {"critic_mode": "shared", "policy_sharing": "backbone"},
+            "shared_prior": {"critic_mode": "shared", "prior_scale": prior_scale}}
+    return arms[mode]
+
+
 CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
 
 
@@ -54,7 +73,7 @@ def pca_plot(cands: dict[str, np.ndarray], path: str) -> None:
             color = f"C{k}"  # centroid in its head's colour
             ax.scatter(zk[:, 0], zk[:, 1], s=8, alpha=0.5, color=color, label=f"head {k}")
             ax.scatter(*zk.mean(0), marker="X", s=120, color=color, edgecolor="k")
-        ax.set_title(f"critic_mode={mode}: K x N candidates (PCA)")
+        ax.set_title(f"{mode}: K x N candidates (PCA)")
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -67,7 +86,7 @@ def curves_plot(rows: list[dict], path: str) -> None:
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, len(CURVES), figsize=(5 * len(CURVES), 3.8))
     for ax, key in zip(axes, CURVES):
-        for mode, color in (("shared", "tab:red"), ("independent", "tab:blue")):
+        for mode, color in COLORS.items():
             rs = [r for r in rows if r["mode"] == mode and key in r]
             steps = sorted({r["env_steps"] for r in rs})
             vals = np.array([[r[key] for r in rs if r["env_steps"] == s] for s in steps])
@@ -95,7 +114,10 @@ def main(argv=None) -> int:
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--override", action="append", default=[], help="field=value, repeatable (parsed as by experiments.sweep)")
     p.add_argument("--out-dir", default="collapse")
-    p.add_argument("--modes", default=",".join(MODES), help="comma list of critic modes to run")
+    p.add_argument("--modes", default=",".join(MODES),
+                   help=f"comma list of modes to run, from {ALL_MODES}")
+    p.add_argument("--prior-scale", type=float, default=1.0,
+                   help="prior_scale of the shared_prior mode")
     p.add_argument("--plot-only", action="store_true", help="only draw the figures from --out-dir")
     p.add_argument("--independent-from", nargs=2, metavar=("SWEEP_JSONL", "GROUP_DIR"), default=None,
                    help="take the independent arm from an experiments.sweep group (its rows and final "
@@ -104,17 +126,25 @@ def main(argv=None) -> int:
                    "CHECKPOINT_DIR/<mode>; the same command again continues a run cut short")
     a = p.parse_args(argv)
     modes = a.modes.split(",")
-    if any(m not in MODES for m in modes):
-        raise SystemExit(f"--modes {a.modes!r}: each must be one of {MODES}")
+    if any(m not in ALL_MODES for m in modes):
+        raise SystemExit(f"--modes {a.modes!r}: each must be one of {ALL_MODES}")
+    try:
+        over = parse_override(" ".join(a.override))
+    except ValueError as e:
+        p.error(str(e))
+    for mode in modes:  # every arm's config is checked before anything trains
+        try:
+            presets.get(a.preset, **{**arm_config(mode, a.prior_scale), **over})
+        except (TypeError, ValueError) as e:
+            p.error(f"mode {mode}: {e}")
     os.makedirs(a.out_dir, exist_ok=True)
     if a.independent_from:
         print(f"imported {import_sweep_run(a.out_dir, *a.independent_from)} rows of the independent arm")
     if a.plot_only:
         return plot_dir(a.out_dir)
-    over = parse_override(" ".join(a.override))
     device = str(jax.devices()[0].device_kind)
     for mode in modes:
-        cfg = presets.get(a.preset, critic_mode=mode, **over)
+        cfg = presets.get(a.preset, **{**arm_config(mode, a.prior_scale), **over})
 
         def progress(step, m, mode=mode):
             for i in range(a.num_seeds):
@@ -194,7 +224,7 @@ def summary_table(rows: list[dict]) -> str:
     was measured and at the last one (so a table shows the direction of travel)."""
     lines = ["| mode | env steps | " + " | ".join(k.replace("diag_", "") for k in SUMMARY) + " |",
              "|---" * (len(SUMMARY) + 2) + "|"]
-    for mode in MODES:
+    for mode in ALL_MODES:
         rs = [r for r in rows if r["mode"] == mode and "diag_head_cosine" in r]
         steps = sorted({r["env_steps"] for r in rs})
         for step in dict.fromkeys([steps[0], steps[-1]] if steps else []):
@@ -219,7 +249,7 @@ def plot_dir(out_dir: str) -> int:
     with open(os.path.join(out_dir, "summary.md"), "w") as fh:
         fh.write(table)
     print(table, end="")
-    cands = {m: np.load(os.path.join(out_dir, f"cands_{m}.npy")) for m in MODES
+    cands = {m: np.load(os.path.join(out_dir, f"cands_{m}.npy")) for m in ALL_MODES
              if os.path.exists(os.path.join(out_dir, f"cands_{m}.npy"))}
     if cands:
         pca_plot(cands, os.path.join(out_dir, "pca.png"))

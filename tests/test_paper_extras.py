@@ -199,3 +199,21 @@ def test_k1_n160_preset_and_main_table_budgets(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit) as e:
         main_table.main(["--envs", "ant,no_such_env", "--out", out])
     assert e.value.code == 2 and "no_such_env" in capsys.readouterr().err and not calls[1:]
+
+
+def test_collapse_variant_arms(tmp_path, capsys):
+    """The collapse experiment's Theorem 1 arms are the shared critic plus each variant, and a bad
+    arm config is refused before anything is written."""
+    from experiments import collapse
+
+    assert collapse.arm_config("shared_backbone") == {"critic_mode": "shared",
+                                                      "policy_sharing": "backbone"}
+    assert collapse.arm_config("shared_prior", 2.5) == {"critic_mode": "shared", "prior_scale": 2.5}
+    out = tmp_path / "c"
+    with pytest.raises(SystemExit) as e:
+        collapse.main(["--modes", "shared_backbone", "--override", "hidden=16", "--out-dir", str(out)])
+    assert e.value.code == 2 and "needs >= 2 hidden layers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        collapse.main(["--modes", "shared_prior", "--prior-scale", "-1", "--out-dir", str(out)])
+    assert e.value.code == 2 and "prior_scale=-1.0 must be" in capsys.readouterr().err
+    assert not out.exists()
