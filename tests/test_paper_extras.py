@@ -217,3 +217,33 @@ def test_collapse_variant_arms(tmp_path, capsys):
         collapse.main(["--modes", "shared_prior", "--prior-scale", "-1", "--out-dir", str(out)])
     assert e.value.code == 2 and "prior_scale=-1.0 must be" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_gait_spectrum_and_local_maxima_on_known_signals():
+    """A travelling wave of known frequency and per-joint phase step comes back as that frequency
+    and those lags; two separated bumps on a grid have exactly two k-NN local maxima, at their
+    centres; PCA of points on a plane keeps their pairwise distances."""
+    from experiments import q_landscape, swimmer_gaits
+
+    dt, T, f, step = 0.03, 1000, 40 / (1000 * 0.03), 0.6  # f on an FFT bin: 1.333 Hz
+    t = np.arange(T) * dt
+    r = np.random.default_rng(0)
+    angles = np.stack([0.3 * np.sin(2 * np.pi * f * t - j * step) + 0.1 for j in range(5)], axis=1)
+    angles += 0.01 * r.normal(size=angles.shape)
+    g = swimmer_gaits.gait_analysis(angles, dt)
+    assert g["gait_freq_hz"] == pytest.approx(f) and g["joint_freqs_hz"] == pytest.approx([f] * 5)
+    np.testing.assert_allclose(g["phase_lags_rad"], [step] * 4, atol=0.02)  # joint j leads j + 1
+    slow = np.sin(2 * np.pi * 0.5 * t)[:, None] + 0.2 * np.sin(2 * np.pi * 2.0 * t)[:, None]
+    assert swimmer_gaits.action_frequency(slow, dt) == pytest.approx(0.5, abs=1 / (T * dt))
+
+    xs = np.linspace(-1, 1, 41)
+    grid = np.stack(np.meshgrid(xs, xs), axis=-1).reshape(-1, 2)
+    q = (np.exp(-np.sum((grid - [-0.5, -0.5]) ** 2, 1) / 0.05)
+         + 0.8 * np.exp(-np.sum((grid - [0.5, 0.6]) ** 2, 1) / 0.05))
+    mx = q_landscape.knn_local_maxima(grid, q, 8)
+    np.testing.assert_allclose(sorted(map(tuple, grid[mx])), [(-0.5, -0.5), (0.5, 0.6)], atol=1e-9)
+    basis = np.linalg.qr(r.normal(size=(5, 2)))[0]  # an orthonormal plane in 5-D
+    pts = r.normal(size=(50, 2)) @ basis.T + 0.3
+    z = q_landscape.pca_fit(pts)(pts)
+    d = lambda x: np.linalg.norm(x[:, None] - x[None], axis=-1)
+    np.testing.assert_allclose(d(z), d(pts), atol=1e-9)
