@@ -11,13 +11,16 @@ needed, and the paper also draws its states from an on-policy rollout), and eval
 at each on the same `--num-actions` actions drawn uniformly from [-1, 1]^d. Q is the mean over the
 critics (--q mean) or the min over them (--q min), normalised to [0, 1] per state for colour.
 
-Modes: a k-NN graph over the uniform actions in action space (Euclidean, k = --knn): an action is a
-local maximum when its Q exceeds the Q of every one of its k nearest neighbours; the count of such
-actions is the state's number of modes (the same rule on the 2-D embedding is reported too). The
-projection is UMAP when `umap-learn` imports, else PCA by numpy SVD (--projection forces one); it
-is fitted once on the shared action set, so every state's panel has the same layout. Each head's
-eval_candidates candidates are overlaid, and each head's own-pair-best candidate is assigned to
-the local maximum nearest to it in action space, to count the distinct modes the heads occupy.
+Modes, on the k-NN graph of the uniform actions in action space (Euclidean, k = --knn): a k-NN
+local maximum is an action whose Q exceeds that of each of its k nearest neighbours (reported as
+`knn_maxima`; a tilted plane already has many on the boundary of the sampled box), and a mode is a
+peak that survives persistence merging (`persistent_modes`): it stands at least --prominence x the
+state's Q range above the saddle joining it to a higher peak. `modes` counts those in action space,
+`modes_2d` on the 2-D embedding. The projection is UMAP when `umap-learn` imports, else PCA by
+numpy SVD (--projection forces one); it is fitted once on the shared action set, so every state's
+panel has the same layout. Each head's eval_candidates candidates are overlaid, and each head's
+own-pair-best candidate is assigned the mode of its nearest uniform action (the mode's basin), to
+count the distinct modes the heads' choices occupy.
 
 Writes DIR/q_landscape.jsonl (one row per state), DIR/q_landscape.png (embedding coloured by Q,
 local maxima and head candidates) and DIR/q_hist.png (Q distributions over the random actions).
@@ -38,15 +41,54 @@ Q_RULES = ("mean", "min")
 
 
 # ----------------------------------------------------------------------------- numpy analysis
-def knn_local_maxima(points: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the points whose q exceeds the q of all of their k nearest neighbours
-    (Euclidean distance between rows of `points`, the point itself excluded)."""
+def knn_graph(points: np.ndarray, k: int) -> np.ndarray:
+    """(n, k) indices of each row's k nearest other rows (Euclidean)."""
     pts = np.asarray(points, np.float64)
     sq = np.sum(pts**2, axis=1)
     d2 = sq[:, None] + sq[None, :] - 2.0 * pts @ pts.T
     np.fill_diagonal(d2, np.inf)
-    nbrs = np.argpartition(d2, k, axis=1)[:, :k]
-    return np.flatnonzero(np.all(q[:, None] > q[nbrs], axis=1))
+    return np.argpartition(d2, k, axis=1)[:, :k]
+
+
+def knn_local_maxima(points: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the points whose q exceeds the q of all of their k nearest neighbours."""
+    return np.flatnonzero(np.all(q[:, None] > q[knn_graph(points, k)], axis=1))
+
+
+def persistent_modes(points: np.ndarray, q: np.ndarray, k: int, tau: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Modes that stand out by at least `tau` (ToMATo, Chazal et al. 2013, on the symmetrised
+    k-NN graph): points join the graph in decreasing q; a point touching two clusters merges the
+    one with the lower peak into the other when that peak rises less than `tau` above the point
+    (the saddle). Returns (peak indices, highest first; each point's peak). Small bumps, and the
+    many k-NN maxima a tilted plane has on the boundary of a sampled box, merge away."""
+    nbrs = knn_graph(points, k)
+    n = len(q)
+    adj: list[set[int]] = [set(map(int, row)) for row in nbrs]
+    for i, row in enumerate(nbrs):
+        for j in row:
+            adj[int(j)].add(i)
+    root = np.full(n, -1)
+
+    def find(i: int) -> int:
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for i in np.argsort(-q, kind="stable"):
+        roots = {find(j) for j in adj[i] if root[j] >= 0}
+        if not roots:
+            root[i] = i
+            continue
+        top = max(roots, key=lambda r: q[r])
+        root[i] = top
+        for r in roots - {top}:
+            if q[r] - q[i] < tau:
+                root[r] = top
+    labels = np.array([find(i) for i in range(n)])
+    peaks = np.unique(labels)
+    return peaks[np.argsort(-q[peaks])], labels
 
 
 def pca_fit(x: np.ndarray, dim: int = 2):
@@ -137,8 +179,8 @@ def plot(z: np.ndarray, qn: np.ndarray, maxima: list[np.ndarray], cz: np.ndarray
             ax.axis("off")
             continue
         sc = ax.scatter(z[:, 0], z[:, 1], c=qn[i], s=3, cmap="viridis", vmin=0, vmax=1)
-        ax.scatter(z[maxima[i], 0], z[maxima[i], 1], marker="*", s=70, c="red", edgecolor="k",
-                   lw=0.4, label="local max")
+        ax.scatter(z[maxima[i], 0], z[maxima[i], 1], marker="*", s=90, c="red", edgecolor="k",
+                   lw=0.4, label="mode peak")
         for k in range(K):
             ax.scatter(cz[k, i, :, 0], cz[k, i, :, 1], s=9, marker="x", color=f"C{k}", alpha=0.8)
             ax.scatter(bz[k, i, 0], bz[k, i, 1], s=60, marker="o", color=f"C{k}", edgecolor="w",
@@ -186,7 +228,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rollout-steps", type=int, default=1000, help="length of the rollout the "
                    "reference states are taken from")
     p.add_argument("--projection", default="auto", help=f"one of {PROJECTIONS}")
-    p.add_argument("--knn", type=int, default=10, help="k of the local-maximum rule")
+    p.add_argument("--knn", type=int, default=10, help="k of the k-NN graph")
+    p.add_argument("--prominence", type=float, default=0.1, help="a mode's least rise above its "
+                   "saddle, as a fraction of the state's Q range")
     p.add_argument("--q", default="mean", help=f"critic aggregate, one of {Q_RULES}")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
@@ -200,6 +244,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                              ("--rollout-steps", a.rollout_steps, 1)):
         if value < low:
             p.error(f"{name} {value} must be >= {low}")
+    if not 0.0 <= a.prominence <= 1.0:
+        p.error(f"--prominence {a.prominence} must lie in [0, 1]")
     if a.num_actions <= a.knn:
         p.error(f"--num-actions {a.num_actions} must exceed --knn {a.knn}")
     if a.num_states > a.rollout_steps:
@@ -248,26 +294,27 @@ def run(a: argparse.Namespace) -> int:
             "num_heads": cfg.num_heads, "num_actions": a.num_actions, "knn": a.knn, "q": a.q,
             "projection": name, "device": str(jax.devices()[0].device_kind),
             "date": time.strftime("%Y-%m-%d"), "states_from": "deterministic rollout"}
+    nearest = lambda x: np.argmin(np.linalg.norm(x[:, None] - actions[None], axis=-1), axis=1)
     for i in range(a.num_states):
-        mx = knn_local_maxima(actions, q[i], a.knn)
-        mx2 = knn_local_maxima(z, q[i], a.knn)
-        # Each head's best candidate goes to the nearest local maximum in action space.
-        d = np.linalg.norm(best[:, i, None, :] - actions[mx][None], axis=-1)  # (K, M)
-        head_modes = [int(mx[j]) for j in np.argmin(d, axis=1)]
-        rows.append({**base, "state": i, "modes": int(len(mx)), "modes_2d": int(len(mx2)),
-                     "head_modes": len(set(head_modes)), "head_mode_action_index": head_modes,
-                     "q_min": float(q[i].min()), "q_max": float(q[i].max()),
-                     "q_std": float(q[i].std()),
+        tau = a.prominence * float(q[i].max() - q[i].min())
+        peaks, labels = persistent_modes(actions, q[i], a.knn, tau)
+        peaks_2d, _ = persistent_modes(z, q[i], a.knn, tau)
+        head_modes = [int(labels[j]) for j in nearest(best[:, i])]  # a mode = its peak's index
+        rows.append({**base, "state": i, "modes": int(len(peaks)), "modes_2d": int(len(peaks_2d)),
+                     "knn_maxima": int(len(knn_local_maxima(actions, q[i], a.knn))),
+                     "head_modes": len(set(head_modes)), "head_mode_peak_index": head_modes,
+                     "prominence": a.prominence, "q_min": float(q[i].min()),
+                     "q_max": float(q[i].max()), "q_std": float(q[i].std()),
                      "critic_spread": float(qc[:, i].std(0).mean())})
-        maxima.append(mx)
+        maxima.append(peaks)
     with open(os.path.join(a.out_dir, "q_landscape.jsonl"), "w") as fh:
         fh.writelines(json.dumps(r) + "\n" for r in rows)
     plot(z, qn, maxima, cz, bz, rows, name, os.path.join(a.out_dir, "q_landscape.png"))
     plot_hist(q, os.path.join(a.out_dir, "q_hist.png"))
     for r in rows:
-        print(f"state {r['state']}: {r['modes']} modes in action space ({r['modes_2d']} in 2-D), "
-              f"heads' best candidates on {r['head_modes']} of them; Q {r['q_min']:.3g}.."
-              f"{r['q_max']:.3g}")
+        print(f"state {r['state']}: {r['modes']} modes in action space ({r['modes_2d']} in 2-D, "
+              f"{r['knn_maxima']} k-NN maxima), heads' best candidates on {r['head_modes']} of "
+              f"them; Q {r['q_min']:.3g}..{r['q_max']:.3g}")
     return 0
 
 

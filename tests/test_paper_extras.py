@@ -221,8 +221,10 @@ def test_collapse_variant_arms(tmp_path, capsys):
 
 def test_gait_spectrum_and_local_maxima_on_known_signals():
     """A travelling wave of known frequency and per-joint phase step comes back as that frequency
-    and those lags; two separated bumps on a grid have exactly two k-NN local maxima, at their
-    centres; PCA of points on a plane keeps their pairwise distances."""
+    and those lags; two separated bumps on a grid have exactly two k-NN local maxima and two
+    persistent modes, at their centres, and a third, small bump counts only below its height; a
+    tilted plane has many k-NN maxima on a sampled box but one mode; PCA of points on a plane
+    keeps their pairwise distances."""
     from experiments import q_landscape, swimmer_gaits
 
     dt, T, f, step = 0.03, 1000, 40 / (1000 * 0.03), 0.6  # f on an FFT bin: 1.333 Hz
@@ -242,6 +244,16 @@ def test_gait_spectrum_and_local_maxima_on_known_signals():
          + 0.8 * np.exp(-np.sum((grid - [0.5, 0.6]) ** 2, 1) / 0.05))
     mx = q_landscape.knn_local_maxima(grid, q, 8)
     np.testing.assert_allclose(sorted(map(tuple, grid[mx])), [(-0.5, -0.5), (0.5, 0.6)], atol=1e-9)
+    peaks, labels = q_landscape.persistent_modes(grid, q, 8, 0.1)
+    np.testing.assert_allclose(grid[peaks], [(-0.5, -0.5), (0.5, 0.6)], atol=1e-9)  # highest first
+    assert set(labels) == set(peaks) and labels[np.argmin(np.sum((grid - 0.55) ** 2, 1))] == peaks[1]
+    q3 = q + 0.05 * np.exp(-np.sum((grid - [0.6, -0.6]) ** 2, 1) / 0.01)
+    assert len(q_landscape.persistent_modes(grid, q3, 8, 0.1)[0]) == 2
+    assert len(q_landscape.persistent_modes(grid, q3, 8, 0.01)[0]) == 3
+    box = r.uniform(-1, 1, (1500, 5))
+    plane = box @ np.array([1.0, -0.5, 0.3, 0.2, 0.7])
+    assert len(q_landscape.knn_local_maxima(box, plane, 10)) > 3
+    assert len(q_landscape.persistent_modes(box, plane, 10, 0.1 * np.ptp(plane))[0]) == 1
     basis = np.linalg.qr(r.normal(size=(5, 2)))[0]  # an orthonormal plane in 5-D
     pts = r.normal(size=(50, 2)) @ basis.T + 0.3
     z = q_landscape.pca_fit(pts)(pts)
