@@ -20,7 +20,7 @@ Writes DIR/gaits.jsonl (one row per head), DIR/gaits.png (per head: joint angles
 lags; and gait frequency against return) and DIR/run (the trained run's checkpoints).
 
 Playground's dm_control-suite envs need `mujoco_playground` (the `playground` extra); they import
-and run without warp-lang (installed with --no-deps, plus its small pure dependencies).
+and run without warp-lang: `pip install --no-deps playground==0.2.0 tqdm lxml`.
 """
 from __future__ import annotations
 
