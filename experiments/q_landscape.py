@@ -139,7 +139,8 @@ def critic_values(agent, critic: dict, states: np.ndarray, actions: np.ndarray) 
 
     s = jnp.broadcast_to(jnp.asarray(states)[:, None], (len(states), len(actions), states.shape[1]))
     a = jnp.broadcast_to(jnp.asarray(actions)[None], (len(states),) + actions.shape)
-    return np.asarray(jax.jit(jax.vmap(agent.critic_net.apply, in_axes=(0, None, None)))(critic, s, a))
+    every = jax.jit(jax.vmap(agent.critic_net.apply, in_axes=(0, None, None)))
+    return np.asarray(every(critic, s, a))
 
 
 def head_candidates(agent, params: dict, states: np.ndarray, key) -> tuple[np.ndarray, np.ndarray]:
@@ -251,7 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.num_states > a.rollout_steps:
         p.error(f"--num-states {a.num_states} exceeds --rollout-steps {a.rollout_steps}")
     if not saved_steps(a.run_dir):
-        p.error(f"--run-dir {a.run_dir!r} holds no finished checkpoint (RUN_DIR/checkpoints/<step>)")
+        p.error(f"--run-dir {a.run_dir!r} holds no finished checkpoint "
+                "(RUN_DIR/checkpoints/<step>)")
     if a.projection == "umap":
         try:
             import umap  # noqa: F401

@@ -38,7 +38,7 @@ PICKS = ("own", "mean")
 
 # ----------------------------------------------------------------------------- spectra (numpy)
 def spectrum(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """(freqs in Hz, complex rFFT along axis 0) of the mean-removed, Hann-windowed series x (T, ...)."""
+    """(freqs in Hz, complex rFFT along axis 0) of the mean-removed, Hann-windowed x (T, ...)."""
     x = np.asarray(x, np.float64)
     w = np.hanning(x.shape[0]).reshape((-1,) + (1,) * (x.ndim - 1))
     return np.fft.rfftfreq(x.shape[0], dt), np.fft.rfft((x - x.mean(0)) * w, axis=0)
@@ -192,7 +192,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from esac_mjx.checkpoint import saved_steps
 
     if a.run_dir is not None and not saved_steps(a.run_dir):
-        p.error(f"--run-dir {a.run_dir!r} holds no finished checkpoint (RUN_DIR/checkpoints/<step>)")
+        p.error(f"--run-dir {a.run_dir!r} holds no finished checkpoint "
+                "(RUN_DIR/checkpoints/<step>)")
     own = os.path.join(a.out_dir, "run")
     if a.run_dir is None and saved_steps(own):
         p.error(f"{own} already holds a trained run: pass --run-dir {own} to analyse it again, "
@@ -241,7 +242,8 @@ def run(a: argparse.Namespace, cfg) -> int:
     idx = joint_qpos_index(env.sys.mj_model)
     angles = roll["qpos"][:, :, idx]
     dt = float(env.dt)
-    base = {"env": meta["env"], "backbone": cfg.backbone, "pick": a.pick, "source": source, "run_dir": run_dir,
+    base = {"env": meta["env"], "backbone": cfg.backbone, "pick": a.pick, "source": source,
+            "run_dir": run_dir,
             "env_steps": int(meta.get("num_timesteps", 0)), "rollout_steps": a.rollout_steps,
             "dt": dt, "device": str(jax.devices()[0].device_kind),
             "date": time.strftime("%Y-%m-%d"), "num_heads": cfg.num_heads}

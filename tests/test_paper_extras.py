@@ -187,8 +187,8 @@ def test_k1_n160_preset_and_main_table_budgets(tmp_path, monkeypatch, capsys):
     assert main_table.budget("humanoid") == 5_000_000 and main_table.budget("ant") == 1_000_000
     assert main_table.budget("humanoid", 64) == 64
     calls = []
-    monkeypatch.setattr(main_table, "run_sweep",
-                        lambda grid, out, **kw: calls.append((grid["envs"], kw["num_timesteps"])) or [])
+    fake = lambda grid, out, **kw: calls.append((grid["envs"], kw["num_timesteps"])) or []
+    monkeypatch.setattr(main_table, "run_sweep", fake)
     monkeypatch.setattr(main_table.report, "render", lambda *a, **k: "")
     out = str(tmp_path / "t.jsonl")
     assert main_table.main(["--envs", "ant,humanoid,hopper", "--out", out]) == 0
@@ -211,7 +211,8 @@ def test_collapse_variant_arms(tmp_path, capsys):
     assert collapse.arm_config("shared_prior", 2.5) == {"critic_mode": "shared", "prior_scale": 2.5}
     out = tmp_path / "c"
     with pytest.raises(SystemExit) as e:
-        collapse.main(["--modes", "shared_backbone", "--override", "hidden=16", "--out-dir", str(out)])
+        collapse.main(["--modes", "shared_backbone", "--override", "hidden=16",
+                       "--out-dir", str(out)])
     assert e.value.code == 2 and "needs >= 2 hidden layers" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         collapse.main(["--modes", "shared_prior", "--prior-scale", "-1", "--out-dir", str(out)])
@@ -246,7 +247,8 @@ def test_gait_spectrum_and_local_maxima_on_known_signals():
     np.testing.assert_allclose(sorted(map(tuple, grid[mx])), [(-0.5, -0.5), (0.5, 0.6)], atol=1e-9)
     peaks, labels = q_landscape.persistent_modes(grid, q, 8, 0.1)
     np.testing.assert_allclose(grid[peaks], [(-0.5, -0.5), (0.5, 0.6)], atol=1e-9)  # highest first
-    assert set(labels) == set(peaks) and labels[np.argmin(np.sum((grid - 0.55) ** 2, 1))] == peaks[1]
+    assert set(labels) == set(peaks)
+    assert labels[np.argmin(np.sum((grid - 0.55) ** 2, 1))] == peaks[1]  # in the second basin
     q3 = q + 0.05 * np.exp(-np.sum((grid - [0.6, -0.6]) ** 2, 1) / 0.01)
     assert len(q_landscape.persistent_modes(grid, q3, 8, 0.1)[0]) == 2
     assert len(q_landscape.persistent_modes(grid, q3, 8, 0.01)[0]) == 3
