@@ -49,7 +49,8 @@ def arm_config(mode: str, prior_scale: float = 1.0) -> dict:
     return arms[mode]
 
 
-CURVES = ("diag_head_cosine", "diag_function_distance", "diag_param_distance")
+CURVES = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_function_distance",
+          "diag_param_distance")
 
 
 def final_candidates(agent, params: dict, obs: np.ndarray, key: jax.Array, n: int) -> np.ndarray:
