@@ -18,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from experiments.cli_args import add_flags
+
 
 def _device_put_replicated(x: Any, devices: Sequence[jax.Device]) -> Any:
     # Same contract as the removed jax API: a new leading axis of len(devices), slice i on
