@@ -41,30 +41,74 @@ def manager(directory: str, max_to_keep: int = 3, with_replay: bool = True) -> _
                     with_replay)
 
 
+# State leaves are keyed by their tree path (jax.tree_util.keystr: ".seeds.agent.log_alpha"), so
+# adding a leaf renumbers nothing. Format 1 (keys "00000", ... by flat index) still loads where the
+# state's leaves match it one to one.
+STATE_FORMAT = 2
+# Leaf paths (keystr prefixes) that keep their freshly initialised value when a checkpoint predates
+# them, instead of refusing the restore. Only for leaves whose value changes nothing that training
+# computes; none does today, so a checkpoint lacking any leaf is refused by name.
+MAY_START_FRESH: tuple[str, ...] = ()
+_REPLAY = ".seeds.replay"
+
+
+def _named_leaves(state: Any, with_replay: bool = True) -> dict[str, Any]:
+    """{path: leaf} of the leaves a checkpoint holds: zero-size ones dropped (orbax refuses them;
+    MJX Data has some), and the replay buffer's too without it (it restores empty)."""
+    out = {}
+    for path, x in jax.tree_util.tree_flatten_with_path(state)[0]:
+        name = jax.tree_util.keystr(path)
+        if x.size == 0 or (not with_replay and _under(name, _REPLAY)):
+            continue
+        out[name] = x
+    return out
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith((prefix + ".", prefix + "["))
+
+
+def _legacy_leaves(state: Any, with_replay: bool = True) -> dict[str, Any]:
+    """Format 1: the same leaves keyed by their flat index among all leaves."""
+    kept = _named_leaves(state, with_replay)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(state)[0]]
+    return {f"{i:05d}": kept[n] for i, n in enumerate(paths) if n in kept}
+
+
 def _pack(state: Any, with_replay: bool = True) -> dict[str, Any]:
-    """Leaves by flat index, zero-size ones dropped (orbax refuses them; MJX Data has some).
-    Without the replay buffer its leaves are dropped too and restore as an empty buffer."""
-    skip = set()
-    if not with_replay:
-        skip = {id(x) for x in jax.tree_util.tree_leaves(state.seeds.replay)}
-    leaves = jax.tree_util.tree_leaves(state)
-    return {f"{i:05d}": x for i, x in enumerate(leaves) if x.size > 0 and id(x) not in skip}
+    return _named_leaves(state, with_replay)
 
 
-def _unpack(like: Any, packed: dict[str, Any]) -> Any:
-    leaves, treedef = jax.tree_util.tree_flatten(like)
-    return jax.tree_util.tree_unflatten(
-        treedef, [packed.get(f"{i:05d}", x) for i, x in enumerate(leaves)])
+def _unpack(like: Any, packed: dict[str, Any], legacy: bool = False) -> Any:
+    flat, treedef = jax.tree_util.tree_flatten_with_path(like)
+    names = [f"{i:05d}" if legacy else jax.tree_util.keystr(p) for i, (p, _) in enumerate(flat)]
+    return jax.tree_util.tree_unflatten(treedef, [packed.get(n, x) for n, (_, x) in zip(names, flat)])
 
 
-def save(m: _Manager, step: int, state: Any, meta: dict[str, Any], policy: Any) -> None:
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.ndarray, np.generic, jax.Array)):
+        return np.asarray(v).tolist()
+    return v if v is None or isinstance(v, (str, int, float, bool)) else str(v)
+
+
+def save(m: _Manager, step: int, state: Any, meta: dict[str, Any], policy: Any,
+         metrics: dict[str, Any] | None = None) -> None:
     """Atomic (orbax writes to a temporary directory and renames it); waits for completion so a
-    kill after this returns never leaves the newest checkpoint half written."""
+    kill after this returns never leaves the newest checkpoint half written. `metrics`, the host
+    metrics of the epoch just done, go into the JSON meta: a kill between this save and the
+    metrics.jsonl write then loses no row (the CLI rebuilds it on --resume)."""
     import orbax.checkpoint as ocp
+    extra = {"with_replay": m.with_replay, "state_format": STATE_FORMAT}
+    if metrics is not None:
+        extra["metrics"] = _jsonable(metrics)
     m.mgr.save(step, args=ocp.args.Composite(
         state=ocp.args.StandardSave(_pack(state, m.with_replay)),
         policy=ocp.args.StandardSave(policy),
-        meta=ocp.args.JsonSave({**meta, "with_replay": m.with_replay})))
+        meta=ocp.args.JsonSave({**meta, **extra})))
     m.mgr.wait_until_finished()
 
 
@@ -80,35 +124,125 @@ def _mismatch(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
     return out
 
 
-def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
-    """Latest readable checkpoint under `path` -> (state, epochs done). Refuses other configs."""
+def _listing(names: list[str], most: int = 6) -> str:
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def _expected(like: Any, saved: dict[str, Any], step: int, with_replay: bool
+              ) -> tuple[dict[str, Any], bool]:
+    """(the leaves of `like` to read, keyed as checkpoint `step` keys them; whether it is format 1).
+    ValueError, one line naming the leaves, where the checkpoint and the state disagree."""
+    legacy = bool(saved) and all(k.isdigit() for k in saved)
+    want = (_legacy_leaves if legacy else _named_leaves)(like, with_replay)
+    fresh = [n for n in want if n not in saved and any(_under(n, p) for p in MAY_START_FRESH)]
+    missing = [n for n in want if n not in saved and n not in fresh]
+    extra = [n for n in saved if n not in want]
+    shape = [n for n in want if n in saved and (tuple(saved[n].shape), np.dtype(saved[n].dtype))
+             != (tuple(want[n].shape), np.dtype(want[n].dtype))]
+    if legacy and (missing or extra or shape):
+        raise ValueError(f"checkpoint {step} keys its leaves by position (an older esac-mjx) and "
+                         "the train state has changed since, so it cannot be resumed; esac-eval "
+                         "still reads its policy")
+    if missing:
+        raise ValueError(f"checkpoint {step} lacks state leaves that the train state has now: "
+                         f"{_listing(missing)}; it cannot be resumed exactly (start a new run; "
+                         "esac-eval still reads its policy)")
+    if extra or shape:
+        what = (f"leaves the train state no longer has: {_listing(extra)}" if extra else
+                f"leaves of another shape or dtype: {_listing(shape)}")
+        raise ValueError(f"checkpoint {step} holds {what}; it cannot be resumed exactly")
+    if fresh:
+        print(f"[esac-mjx] checkpoint {step} predates {_listing(fresh)}: starting those fresh")
+    return {n: x for n, x in want.items() if n in saved}, legacy
+
+
+def _short(e: BaseException) -> str:
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return (text[:117] + "...") if len(text) > 120 else text
+
+
+def _move_aside(path: str, step: int) -> str:
+    """Rename checkpoint `step` to corrupt-<step>[-n] (kept for inspection, out of orbax's way, so
+    the epoch it held is saved again under its own number)."""
+    dest = os.path.join(path, f"corrupt-{step}")
+    n = 1
+    while os.path.exists(dest):
+        n += 1
+        dest = os.path.join(path, f"corrupt-{step}-{n}")
+    if jax.process_index() == 0:  # one shared directory: one process renames
+        os.rename(os.path.join(path, str(step)), dest)
+    return dest
+
+
+def _read_meta(mgr: Any, step: int) -> dict[str, Any]:
     import orbax.checkpoint as ocp
+    meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    if not isinstance(meta, dict) or "config" not in meta:
+        raise ValueError("its meta is not a run's")
+    return meta
+
+
+def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
+    """Latest readable checkpoint under `path` -> (state, epochs done). Refuses other configs
+    (ValueError naming the fields) and checkpoints whose leaves differ from `like` (naming the
+    leaves). An unreadable one is moved aside to corrupt-<step>/ with one line, and the one
+    before it is tried: then the next save writes the re-run epoch under its own number."""
+    import orbax.checkpoint as ocp
+    from etils import epath
+
+    from esac_mjx.rundir import quiet_failures
     mgr = manager(path).mgr
     steps = sorted(mgr.all_steps(), reverse=True)
     if not steps:
         raise FileNotFoundError(f"no checkpoint found under {path!r}")
-    errors = []
-    for step in steps:
-        try:
-            saved_meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        except Exception as e:  # corrupt or partial: report and fall back to the previous one
-            errors.append(f"step {step}: {e}")
-            continue
-        bad = _mismatch(saved_meta, meta)
-        if bad:
-            raise ValueError(f"checkpoint {path!r} is from a different run; mismatched: " + "; ".join(bad))
-        packed = _pack(like, saved_meta.get("with_replay", True))
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, packed)
-        try:
-            out = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-        except Exception as e:
-            errors.append(f"step {step}: {e}")
-            continue
-        if errors:
-            print(f"[esac-mjx] skipped unreadable checkpoints: {errors}")
+    try:
+        for step in steps:
+            try:
+                with quiet_failures():
+                    saved_meta = _read_meta(mgr, step)
+                    tree = ocp.StandardCheckpointHandler().metadata(
+                        epath.Path(os.path.abspath(os.path.join(path, str(step), "state"))))
+                    saved = dict(getattr(tree, "tree", tree))
+            except Exception as e:  # noqa: BLE001 - corrupt or partial
+                _report(path, step, e, steps)
+                continue
+            bad = _mismatch(saved_meta, meta)
+            if bad:
+                raise ValueError(f"checkpoint {path!r} is from a different run; mismatched: "
+                                 + "; ".join(bad))
+            want, legacy = _expected(like, saved, step, saved_meta.get("with_replay", True))
+            abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, want)
+            try:
+                with quiet_failures():
+                    out = mgr.restore(step, args=ocp.args.Composite(
+                        state=ocp.args.StandardRestore(abstract)))
+            except Exception as e:  # noqa: BLE001
+                _report(path, step, e, steps)
+                continue
+            return _unpack(like, out["state"], legacy), step
+    finally:
         mgr.close()
-        return _unpack(like, out["state"]), step
-    raise RuntimeError(f"no readable checkpoint under {path!r}: {errors}")
+    raise RuntimeError(f"no readable checkpoint under {path!r} (each one was moved aside to "
+                       "corrupt-<step>/)")
+
+
+def _report(path: str, step: int, e: BaseException, steps: list[int]) -> None:
+    dest = _move_aside(path, step)
+    older = [s for s in steps if s < step]
+    then = f"trying checkpoint {older[0]}" if older else "no older checkpoint is left"
+    print(f"[esac-mjx] checkpoint {step} is unreadable ({_short(e)}); moved it aside to "
+          f"{dest}; {then}", flush=True)
+
+
+def saved_metrics(path: str, step: int) -> dict[str, Any] | None:
+    """The epoch metrics checkpoint `step` under `path` was saved with (None: none, or
+    unreadable). Plain JSON: no orbax needed."""
+    try:
+        with open(os.path.join(path, str(step), "meta", "metadata")) as fh:
+            m = json.load(fh).get("metrics")
+        return m if isinstance(m, dict) else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def nonfinite_report(metrics: dict[str, Any]) -> list[str]:
@@ -148,32 +282,52 @@ def saved_steps(run_dir: str) -> list[int]:
     return sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
 
 
-def load_params(path: str, step: int | None = None, seed_index: int = 0
+def load_params(path: str, step: int | None = None, seed_index: int = 0,
+                report: Callable[[str], None] | None = print
                 ) -> tuple[ESACConfig, dict[str, Any], dict[str, Any]]:
     """(config, run meta, {"policy", "critic"} params of seed `seed_index`) of a checkpoint
-    directory, newest step unless `step`: no training state needed."""
+    directory, newest readable step unless `step`: no training state needed. Without `step`, an
+    unreadable checkpoint is skipped with one line to `report`; meta["step"] is the one read."""
     import orbax.checkpoint as ocp
 
+    from esac_mjx.rundir import quiet_failures
     mgr = manager(path).mgr
-    step = step if step is not None else mgr.latest_step()
-    if step is None:
+    steps = [step] if step is not None else sorted(mgr.all_steps(), reverse=True)
+    if not steps:
         raise FileNotFoundError(f"no checkpoint found under {path!r}")
-    meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    fields = {f.name for f in dataclasses.fields(ESACConfig)}
-    cfg = ESACConfig(**{k: tuple(v) if isinstance(v, list) else v
-                        for k, v in meta["config"].items() if k in fields})
-    params = mgr.restore(step, args=ocp.args.Composite(policy=ocp.args.StandardRestore()))["policy"]
-    mgr.close()
-    return cfg, meta, jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
+    try:
+        for s in steps:
+            try:
+                with quiet_failures():
+                    meta = _read_meta(mgr, s)
+                    fields = {f.name for f in dataclasses.fields(ESACConfig)}
+                    cfg = ESACConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                        for k, v in meta["config"].items() if k in fields})
+                    params = mgr.restore(s, args=ocp.args.Composite(
+                        policy=ocp.args.StandardRestore()))["policy"]
+                    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
+            except Exception as e:  # noqa: BLE001 - corrupt or partial
+                if step is not None:
+                    raise RuntimeError(f"checkpoint {s} under {path!r} is unreadable "
+                                       f"({_short(e)})") from None
+                if report is not None:
+                    report(f"skipping unreadable checkpoint {s} ({_short(e)})")
+                continue
+            return cfg, {**meta, "step": s}, params
+    finally:
+        mgr.close()
+    raise RuntimeError(f"no readable checkpoint under {path!r}")
 
 
-def load_policy(path: str, step: int | None = None, seed_index: int = 0
+def load_policy(path: str, step: int | None = None, seed_index: int = 0,
+                report: Callable[[str], None] | None = print
                 ) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
-    from the checkpoint's config and its policy/critic params alone: no training state needed."""
+    from the checkpoint's config and its policy/critic params alone: no training state needed.
+    `policy.step` is the checkpoint it came from (see load_params for unreadable ones)."""
     from esac_mjx.agent import Agent
 
-    cfg, meta, params = load_params(path, step, seed_index)
+    cfg, meta, params = load_params(path, step, seed_index, report)
     agent = Agent(cfg, meta["obs_dim"], meta["action_dim"], total_updates=1)
 
     @jax.jit
@@ -182,4 +336,5 @@ def load_policy(path: str, step: int | None = None, seed_index: int = 0
         a = agent.deterministic_action(params["policy"], params["critic"], o, key)
         return a[0] if obs.ndim == 1 else a
 
+    policy.step = meta["step"]
     return policy

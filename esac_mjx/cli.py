@@ -14,7 +14,7 @@ import time
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from esac_mjx import presets
-from esac_mjx.config import ESACConfig, field_docs
+from esac_mjx.config import EXECUTION_ONLY, ESACConfig, field_docs
 from esac_mjx.envs import default_episode_length, known_envs
 
 if TYPE_CHECKING:  # for annotations only
@@ -22,6 +22,9 @@ if TYPE_CHECKING:  # for annotations only
 
     from esac_mjx.envs import Env
 
+# Flags that change how a run is executed or reported, never what it computes: --resume may change them.
+EXECUTION_FLAGS = ("quiet", "no_render", "no_checkpoint", "distributed", "coordinator",
+                   "num_processes", "process_id")
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
             "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
 
@@ -45,7 +48,7 @@ def episode_length_of(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False,
         description="Train ESAC / SDAC / SAC on an MJX environment; with no flags, a short "
                     "CPU-friendly run of the 'quick' preset on the embedded point_mass task.")
     p.add_argument("--env", default=DEFAULTS["env"], help=f"environment, one of {known_envs()}")
@@ -59,7 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-evals", type=int, default=DEFAULTS["num_evals"], help="epochs (one eval after each)")
     p.add_argument("--num-eval-envs", type=int, default=DEFAULTS["num_eval_envs"], help="eval episodes per seed")
     p.add_argument("--logdir", default=None, help="run directory (default runs/<env>-<preset>-<time>)")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue the run saved in RUN_DIR (only execution flags may change)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete what --logdir holds first (a new run refuses a non-empty one)")
     p.add_argument("--no-checkpoint", action="store_true", help="do not write checkpoints")
     p.add_argument("--no-render", action="store_true", help="do not render a rollout of the final "
                    "policy into the run directory at the end (esac-render RUN_DIR does it later)")
@@ -98,28 +104,102 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    command = shlex.join(["esac-train", *argv])
-    args = build_parser().parse_args(argv)
+class UsageError(Exception):
+    """A refused invocation: one line for the user, exit code 2, nothing written."""
+
+
+def given_flags(argv: Sequence[str]) -> set[str]:
+    """The argparse dests named on the command line (not left at their defaults)."""
+    p = build_parser()
+    for a in p._actions:
+        a.default = argparse.SUPPRESS
+    return set(vars(p.parse_args(argv)))
+
+
+def _flag(dest: str) -> str:
+    return "--" + (dest[4:] if dest.startswith("cfg_") else dest).replace("_", "-")
+
+
+def _plain(v: Any) -> Any:
+    return json.loads(json.dumps(v))  # tuples as lists, as config.json holds them
+
+
+def resume_changes(args: argparse.Namespace, given: set[str], saved: dict[str, Any]
+                   ) -> dict[str, tuple[Any, Any]]:
+    """{dest: (run's value, new value)} of the flags given with --resume that change something;
+    UsageError listing every one that may not change (all but EXECUTION_FLAGS and the config's
+    EXECUTION_ONLY fields)."""
+    changed, refused = {}, []
+    for dest in sorted(given - {"resume"}):
+        new = getattr(args, dest)
+        if dest == "logdir":
+            if os.path.abspath(new) != os.path.abspath(args.resume):
+                refused.append(f"--logdir {new} (the run is {args.resume})")
+            continue
+        if dest == "overwrite":
+            refused.append("--overwrite (it would delete the run being resumed)")
+            continue
+        if dest.startswith("cfg_"):
+            old, ok = saved["config"].get(dest[4:]), dest[4:] in EXECUTION_ONLY
+        else:
+            old, ok = saved["cli"].get(dest), dest in EXECUTION_FLAGS
+        if _plain(new) == _plain(old) and (old is not None or not ok):
+            continue
+        if ok:
+            changed[dest] = (old, new)
+        else:
+            refused.append(f"{_flag(dest)} {_plain(new)} (the run has {_plain(old)})")
+    if refused:
+        why = ("; --num-timesteps cannot grow or shrink: the learning-rate decay (lr to lr_final "
+               "over all updates), the replay capacity and the epoch length follow from it, so "
+               "the steps already taken would not be those of the new length"
+               if "num_timesteps" in given and any(r.startswith("--num-timesteps") for r in refused)
+               else "")
+        allowed = ", ".join([_flag(d) for d in EXECUTION_FLAGS] + [_flag("cfg_" + f)
+                                                                   for f in EXECUTION_ONLY])
+        raise UsageError(f"--resume continues a run as it was started, and these flags differ from "
+                         f"it: {', '.join(refused)}{why}. Only {allowed} may change on resume; "
+                         f"start a new run for the others (another --logdir, or --overwrite)")
+    return changed
+
+
+def _describe(changed: dict[str, tuple[Any, Any]]) -> str:
+    return ", ".join(f"{_flag(d)} {_plain(o)} -> {_plain(n)}" if not isinstance(n, bool) or
+                     d.startswith("cfg_") else _flag(d) for d, (o, n) in changed.items()) or "none"
+
+
+def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfig, dict, dict, dict]:
+    """Everything checked before anything is written: (run dir, config, overrides, the saved
+    config.json of a resumed run or {}, the flags changed on resume). UsageError if refused."""
+    from esac_mjx import rundir
+    from esac_mjx.validation import check_train_args
+
+    saved: dict[str, Any] = {}
+    changed: dict[str, tuple[Any, Any]] = {}
     if args.resume:
-        if not os.path.isfile(os.path.join(args.resume, "config.json")):
-            print(f"esac-train: error: --resume {args.resume!r} is not a run directory "
-                  "(no config.json in it)", file=sys.stderr)
-            return 2
+        if args.overwrite:
+            raise UsageError("--overwrite and --resume exclude each other (--overwrite deletes the "
+                             "run that --resume continues)")
+        try:
+            with open(os.path.join(args.resume, "config.json")) as fh:
+                saved = json.load(fh)
+            saved["cli"], saved["config"], saved["overrides"]  # noqa: B018 - all three needed
+        except (OSError, ValueError, KeyError, TypeError):
+            raise UsageError(f"--resume {args.resume!r} is not a run directory (no readable "
+                             "config.json in it)") from None
         from esac_mjx.checkpoint import saved_steps
         if not saved_steps(args.resume):
-            print(f"esac-train: error: --resume {args.resume!r} has no checkpoint yet (it stopped before "
-                  "its first epoch finished, or ran with --no-checkpoint); start it again without "
-                  "--resume", file=sys.stderr)
-            return 2
-        with open(os.path.join(args.resume, "config.json")) as fh:
-            saved = json.load(fh)
-        cli = saved["cli"]
-        for k, v in cli.items():
+            raise UsageError(f"--resume {args.resume!r} has no checkpoint yet (it stopped before its "
+                             "first epoch finished, or ran with --no-checkpoint); start it again "
+                             f"with --logdir {args.resume} --overwrite")
+        changed = resume_changes(args, given_flags(argv), saved)
+        for k, v in saved["cli"].items():
             setattr(args, k, v)
+        for dest, (_, new) in changed.items():
+            setattr(args, dest, new)
+        overrides = {**saved["overrides"], **{d[4:]: n for d, (_, n) in changed.items()
+                                               if d.startswith("cfg_")}}
         run_dir = args.resume
-        overrides = saved["overrides"]
     else:
         overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -128,12 +208,54 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.episode_length = episode_length_of(args)
     try:
         cfg = presets.get(args.preset, **overrides)
-    except (ValueError, TypeError) as e:
+        check_train_args(environment=args.env, num_timesteps=args.num_timesteps,
+                         num_envs=args.num_envs, episode_length=args.episode_length,
+                         num_seeds=args.num_seeds, num_evals=args.num_evals,
+                         num_eval_envs=args.num_eval_envs, config=cfg)
+        if not args.resume:
+            rundir.check_new(run_dir, args.overwrite)
+    except (ValueError, TypeError, rundir.RunDirError) as e:
+        raise UsageError(str(e)) from None
+    return run_dir, cfg, overrides, saved, changed
+
+
+def _open_run_dir(run_dir: str, new: bool, overwrite: bool) -> Any:
+    """Create and lock the run directory (process 0); a new run's must still be empty once locked,
+    and --overwrite empties it then. -> the held lock."""
+    from esac_mjx import rundir
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        lock = rundir.Lock(run_dir).acquire()
+    except rundir.RunDirError as e:
+        raise UsageError(str(e)) from None
+    except OSError as e:
+        if rundir.disk_error(e) is not None:
+            raise
+        raise UsageError(f"--logdir {run_dir!r}: cannot create the run directory there "
+                         f"({e.strerror or e})") from None
+    if new and rundir.contents(run_dir):
+        if not overwrite:
+            lock.release()
+            raise UsageError(f"--logdir {run_dir!r} was filled by another process meanwhile")
+        rundir.clear(run_dir)
+    return lock
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """esac-train. Exit codes: 0 done, 1 failed while running (a full disk, non-finite values,
+    no readable checkpoint), 2 refused before anything ran (bad flags, a run directory that is
+    in use or not empty, a --resume that would change the run), 130 interrupted."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = shlex.join(["esac-train", *argv])
+    args = build_parser().parse_args(argv)
+    try:
+        run_dir, cfg, overrides, saved, changed = _plan(args, argv)
+    except UsageError as e:
         print(f"esac-train: error: {e}", file=sys.stderr)
         return 2
     import jax
 
-    from esac_mjx import hosts
+    from esac_mjx import checkpoint, hosts, rundir
     from esac_mjx.runlog import RunLog
     from esac_mjx.train import train
 
@@ -144,47 +266,101 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"esac-train: error: {e}", file=sys.stderr)
             return 2
     main_process = hosts.is_main()
-    os.makedirs(run_dir, exist_ok=True)
-    cli_args = {k: getattr(args, k) for k in ("env", "preset", "num_timesteps", "num_envs",
-                                              "episode_length", "num_seeds", "seed", "num_evals",
-                                              "num_eval_envs", "no_checkpoint")}
-    if not args.resume and main_process:
-        with open(os.path.join(run_dir, "config.json"), "w") as fh:
-            json.dump({"cli": cli_args, "overrides": overrides, "config": dataclasses.asdict(cfg),
-                       "versions": _versions(), "device": str(jax.devices()[0]),
-                       "started": datetime.datetime.now().isoformat(), "command": command}, fh, indent=1)
-    # Every process trains its share of the seeds; only process 0 writes logs, plots and summary.
-    log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed, num_timesteps=args.num_timesteps,
-                 command=command, quiet=args.quiet, resumed=bool(args.resume)) if main_process else None
+    rundir.quiet_orbax()
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    log = lock = None
+    try:
+        if main_process:
+            lock = _open_run_dir(run_dir, not args.resume, args.overwrite)
+            record = _config_record(args, cfg, overrides, saved, changed, command)
+            rundir.write_json(os.path.join(run_dir, "config.json"), record)
+            # Every process trains its share of the seeds; only process 0 writes logs and summary.
+            notes = [("Changed on resume", _describe(changed))] if args.resume else []
+            log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed,
+                         num_timesteps=args.num_timesteps, command=command, quiet=args.quiet,
+                         resumed=bool(args.resume), notes=notes, saved_metrics={
+                             s: checkpoint.saved_metrics(ckpt_dir, s)
+                             for s in checkpoint.saved_steps(run_dir)} if args.resume else None)
+    except UsageError as e:
+        print(f"esac-train: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        return _disk_failure(e, run_dir, None)
     if not args.quiet and main_process:
         print(f"[esac-train] {args.env} / {args.preset}: {args.num_timesteps} steps x {args.num_seeds} "
               f"seed(s) on {jax.devices()[0].platform}; outputs in {os.path.abspath(run_dir)}", flush=True)
-    status, rc = "finished", 0
+    status, rc, disk = "finished", 0, None
     try:
         train(args.env, args.num_timesteps, config=cfg, num_envs=args.num_envs,
               episode_length=args.episode_length, num_seeds=args.num_seeds, seed=args.seed,
               num_evals=args.num_evals, num_eval_envs=args.num_eval_envs,
               progress_fn=log.log if log is not None else None,
-              checkpoint_logdir=None if args.no_checkpoint else os.path.join(run_dir, "checkpoints"),
-              restore_checkpoint_path=os.path.join(run_dir, "checkpoints") if args.resume else None)
-    except (ValueError, FloatingPointError, MemoryError) as e:
-        print(f"esac-train: error: {e}", file=sys.stderr)
-        status, rc = f"stopped with an error: {type(e).__name__}: {e}", 1
+              checkpoint_logdir=None if args.no_checkpoint else ckpt_dir,
+              restore_checkpoint_path=ckpt_dir if args.resume else None)
+        if log is not None and not log.reconciled:  # restored at the end: nothing re-ran
+            log.reconcile(max(checkpoint.saved_steps(run_dir), default=0))
     except KeyboardInterrupt:
         status, rc = "interrupted", 130
-    except BaseException as e:  # still leave a summary, then fail as before
-        if log is not None:
-            log.finish(f"crashed: {type(e).__name__}: {e}")
-        raise
+    except Exception as e:  # noqa: BLE001 - every failure ends in one line and a summary
+        disk = rundir.disk_error(e)
+        if disk is None and not isinstance(e, (ValueError, FloatingPointError, MemoryError,
+                                                 RuntimeError, OSError)):
+            if log is not None:
+                log.finish(f"crashed: {type(e).__name__}: {e}")
+            raise
+        rc = 2 if isinstance(e, ValueError) and disk is None else 1
+        status = f"stopped with an error: {type(e).__name__}: {e}"
+        if disk is None:
+            print(f"esac-train: error: {e}", file=sys.stderr)
     if log is None:
-        return rc
-    summary = log.finish(status)
-    word = {0: "done", 1: "stopped by an error", 130: "interrupted"}[rc]
+        return _disk_failure(disk, run_dir, lock) if disk is not None else rc
+    try:
+        if args.resume:
+            record["resumes"][-1]["status"] = status
+            rundir.write_json(os.path.join(run_dir, "config.json"), record)
+        summary = log.finish(status)
+    except OSError as e:
+        disk = disk or rundir.disk_error(e) or e
+    if disk is not None:
+        return _disk_failure(disk, run_dir, lock)
+    word = {0: "done", 1: "stopped by an error", 2: "refused", 130: "interrupted"}[rc]
     print(f"[esac-train] {word} in {time.time() - log.t0:.1f} s; "
           f"summary: {os.path.abspath(summary)}", flush=True)
+    lock.release()
     if rc == 0 and not args.no_render and not args.no_checkpoint:
         _render_rollout(run_dir)
     return rc
+
+
+def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, saved: dict,
+                   changed: dict, command: str) -> dict[str, Any]:
+    """config.json: what this run is (a resumed run's, with what each resume changed)."""
+    import jax
+    now = datetime.datetime.now().isoformat()
+    cli_args = {k: getattr(args, k) for k in ("env", "preset", "num_timesteps", "num_envs",
+                                              "episode_length", "num_seeds", "seed", "num_evals",
+                                              "num_eval_envs", "no_checkpoint")}
+    base = saved or {"command": command, "started": now}
+    resumes = list(saved.get("resumes", []))
+    if saved:
+        resumes.append({"command": command, "started": now, "device": str(jax.devices()[0]),
+                        "changed": {_flag(d): [_plain(o), _plain(n)] for d, (o, n) in changed.items()},
+                        "status": "running"})
+    return {**base, "cli": cli_args, "overrides": overrides,
+            "config": dataclasses.asdict(cfg), "versions": _versions(),
+            "device": saved.get("device", str(jax.devices()[0])), "resumes": resumes}
+
+
+def _disk_failure(err: OSError, run_dir: str, lock: Any) -> int:
+    """The one line of a full or unwritable disk; what interrupted writes left is removed."""
+    from esac_mjx import checkpoint, rundir
+    rundir.remove_temp_files(run_dir)
+    steps = checkpoint.saved_steps(run_dir) if os.path.isdir(run_dir) else []
+    last = os.path.join(run_dir, "checkpoints", str(steps[-1])) if steps else None
+    print(f"esac-train: error: {rundir.disk_message(err, run_dir, last)}", file=sys.stderr)
+    if lock is not None:
+        lock.release()
+    return 1
 
 
 def _render_rollout(run_dir: str) -> None:
@@ -227,7 +403,7 @@ def rollout_returns(policy: Callable, env: "Env", episodes: int, episode_length:
 
 def build_eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="esac-eval", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        prog="esac-eval", formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False,
         description="Evaluate a run's saved policy (deterministic rule) on its environment.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="an esac-train run directory")
     p.add_argument("--episodes", type=int, default=10, help="episodes (run in parallel)")
@@ -255,13 +431,18 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
 
     from esac_mjx.envs import make_env
 
-    policy = load_policy(os.path.join(args.run_dir, "checkpoints"), step=args.step,
-                         seed_index=args.seed_index)
+    try:  # an unreadable checkpoint is skipped with one line (or, named by --step, refused)
+        policy = load_policy(os.path.join(args.run_dir, "checkpoints"), step=args.step,
+                             seed_index=args.seed_index,
+                             report=lambda msg: print(f"[esac-eval] {msg}", flush=True))
+    except RuntimeError as e:
+        print(f"esac-eval: error: {e}", file=sys.stderr)
+        return 1
     env = make_env(cli["env"])
     length = args.episode_length or cli["episode_length"]
     t0 = time.time()
     ret = np.asarray(rollout_returns(policy, env, args.episodes, length, jax.random.PRNGKey(args.seed)))
-    step = args.step if args.step is not None else steps[-1]
+    step = policy.step
     print(f"[esac-eval] {cli['env']} / {cli['preset']}, seed {cli['seed'] + args.seed_index} "
           f"(index {args.seed_index}), checkpoint {step}: {args.episodes} episode(s) of <= {length} "
           f"steps, deterministic: return {ret.mean():.2f} ± {ret.std():.2f} "

@@ -13,9 +13,11 @@ import os
 import sys
 import time
 import warnings
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
+
+from esac_mjx import rundir
 
 
 def _fmt_time(s: float) -> str:
@@ -47,6 +49,16 @@ def split_seeds(metrics: dict[str, Any], num_seeds: int) -> list[dict[str, Any]]
     return rows
 
 
+def _as_arrays(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Metrics read back from JSON: numeric lists become arrays again (leading seed axis)."""
+    out = {}
+    for k, v in metrics.items():
+        if isinstance(v, list) and v and np.asarray(v).dtype.kind in "fiub":
+            v = np.asarray(v)
+        out[k] = v
+    return out
+
+
 def _is_scalar(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -57,30 +69,44 @@ class RunLog:
 
     def __init__(self, run_dir: str, *, num_seeds: int, seed: int = 0, num_timesteps: int | None = None,
                  command: str = "", quiet: bool = False, tensorboard: bool = True, plots: bool = True,
-                 resumed: bool = False, prefix: str = "[esac-train]"):
+                 resumed: bool = False, prefix: str = "[esac-train]",
+                 saved_metrics: dict[int, dict[str, Any]] | None = None,
+                 notes: Sequence[tuple[str, str]] = ()):
+        """`saved_metrics` ({checkpoint step: the epoch metrics it was saved with}) lets a resumed
+        run rebuild rows that a kill cut off after their checkpoint; `notes` are extra
+        (name, value) rows of the summary table."""
         self.run_dir, self.num_seeds, self.seed = run_dir, num_seeds, seed
         self.num_timesteps, self.command, self.quiet, self.resumed = num_timesteps, command, quiet, resumed
-        self.prefix = prefix
+        self.prefix, self.saved_metrics, self.notes = prefix, saved_metrics or {}, list(notes)
         self.metrics_path = os.path.join(run_dir, "metrics.jsonl")
         self.plots_dir = os.path.join(run_dir, "plots")
         self.summary_path = os.path.join(run_dir, "summary.md")
         os.makedirs(run_dir, exist_ok=True)
-        # Earlier rows (a resumed run) so the curves and the summary cover the whole run.
+        # Earlier rows (a resumed run) so the curves and the summary cover the whole run; cut back
+        # to the restored checkpoint when this process logs its first epoch (`reconcile`).
         from esac_mjx.plots import load_rows
         self.rows: list[dict[str, Any]] = load_rows(run_dir) if resumed else []
+        self.reconciled = not resumed
         self.session_epochs: list[dict[str, Any]] = []  # this process's epochs: step, time, rate
         self.t0 = time.time()
         self._warned: set[str] = set()
         self.plots = plots
+        self._tensorboard_on = tensorboard
         self.writers: list[Any] | None = None
-        if tensorboard:
-            try:
-                from tensorboardX import SummaryWriter
-                self.writers = [SummaryWriter(os.path.join(run_dir, "tb", f"seed_{seed + i}"))
-                                for i in range(num_seeds)]
-            except Exception as e:  # noqa: BLE001 - never stop a run for its logs
-                self._warn("tensorboard", f"TensorBoard logging off: {e!r}")
         self.title = self._title()
+
+    def _open_writers(self, purge_step: int | None = None) -> None:
+        """TensorBoard writers, once. On resume, `purge_step` hides the events of the epochs
+        being re-run (TensorBoard drops earlier events at steps >= it)."""
+        if not self._tensorboard_on:
+            return
+        self._tensorboard_on = False
+        try:
+            from tensorboardX import SummaryWriter
+            self.writers = [SummaryWriter(os.path.join(self.run_dir, "tb", f"seed_{self.seed + i}"),
+                                          purge_step=purge_step) for i in range(self.num_seeds)]
+        except Exception as e:  # noqa: BLE001 - never stop a run for its logs
+            self._warn("tensorboard", f"TensorBoard logging off: {e!r}")
 
     # ---------------------------------------------------------------- helpers
     def _warn(self, what: str, msg: str) -> None:
@@ -106,20 +132,49 @@ class RunLog:
 
     # ---------------------------------------------------------------- per epoch
     def log(self, step: int, metrics: dict[str, Any]) -> None:
+        if not self.reconciled and isinstance(metrics.get("epoch"), (int, np.integer)):
+            self.reconcile(int(metrics["epoch"]))
+        self._open_writers()
         now = time.time()
-        rows = [{"seed": self.seed + i, **r} for i, r in enumerate(split_seeds(metrics, self.num_seeds))]
-        with open(self.metrics_path, "a") as fh:
-            for r in rows:
-                fh.write(json.dumps(r) + "\n")
-        self.rows.extend(rows)
+        self._append(int(step), metrics)
         rate = metrics.get("env_steps_per_s")
         self.session_epochs.append({"step": int(step), "time": now,
                                     "rate": float(rate) if rate is not None else float("nan")})
-        self._tensorboard(int(step), rows)
         if self.plots:
             self.redraw()
         if not self.quiet:
             print(self.progress_line(int(step), metrics, now), flush=True)
+
+    def _append(self, step: int, metrics: dict[str, Any]) -> None:
+        rows = [{"seed": self.seed + i, **r} for i, r in enumerate(split_seeds(metrics, self.num_seeds))]
+        with open(self.metrics_path, "a") as fh:
+            fh.write("".join(json.dumps(r) + "\n" for r in rows))
+        self.rows.extend(rows)
+        self._tensorboard(step, rows)
+
+    def reconcile(self, epochs_done: int) -> None:
+        """Make metrics.jsonl agree with the checkpoint of `epochs_done` epochs that the run
+        resumed from: rows of later epochs (written before a kill, now re-run) are cut, and the
+        rows of its last epoch, if a kill cut them off after the checkpoint was written, are
+        rebuilt from the metrics saved in that checkpoint."""
+        self.reconciled = True
+        kept = rundir.cut_rows(self.rows, epochs_done)
+        last = [r for r in kept if r["epoch"] == epochs_done - 1]
+        saved = self.saved_metrics.get(epochs_done)
+        rebuild = epochs_done >= 1 and len(last) < self.num_seeds and saved is not None
+        if rebuild:
+            kept = [r for r in kept if r["epoch"] != epochs_done - 1]
+        if rebuild or len(kept) != len(self.rows):
+            rundir.write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in kept))
+            print(f"{self.prefix} metrics.jsonl cut back to the {epochs_done} epoch(s) of the "
+                  f"checkpoint resumed from" + (" (its last epoch's rows rebuilt from it)"
+                                                 if rebuild else ""), flush=True)
+        self.rows = kept
+        steps = [r.get("env_steps") for r in kept] + [saved.get("env_steps") if rebuild else None]
+        steps = [int(s) for s in steps if isinstance(s, (int, float))]
+        self._open_writers(purge_step=max(steps) + 1 if steps else None)
+        if rebuild:
+            self._append(int(saved["env_steps"]), _as_arrays(saved))
 
     def _tensorboard(self, step: int, rows: list[dict[str, Any]]) -> None:
         if not self.writers:
@@ -192,6 +247,7 @@ class RunLog:
         elif rates:
             table.append(("Throughput", f"{rates[0]:.0f} env-steps/s per seed (one epoch, compilation "
                           "included)"))
+        table += self.notes
         if self.command:
             table.append(("Command", f"`{self.command}`"))
         first = self._config().get("command")
@@ -216,9 +272,5 @@ class RunLog:
                 except Exception:  # noqa: BLE001
                     pass
             self.writers = None
-        text = self.summary(status)
-        tmp = self.summary_path + ".tmp"
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, self.summary_path)
+        rundir.write_text(self.summary_path, self.summary(status))
         return self.summary_path
