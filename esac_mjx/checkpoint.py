@@ -82,7 +82,8 @@ def _pack(state: Any, with_replay: bool = True) -> dict[str, Any]:
 def _unpack(like: Any, packed: dict[str, Any], legacy: bool = False) -> Any:
     flat, treedef = jax.tree_util.tree_flatten_with_path(like)
     names = [f"{i:05d}" if legacy else jax.tree_util.keystr(p) for i, (p, _) in enumerate(flat)]
-    return jax.tree_util.tree_unflatten(treedef, [packed.get(n, x) for n, (_, x) in zip(names, flat)])
+    leaves = [packed.get(n, x) for n, (_, x) in zip(names, flat)]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def _jsonable(v: Any) -> Any:

@@ -14,7 +14,7 @@ import time
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from esac_mjx import presets
-from esac_mjx.config import EXECUTION_ONLY, ESACConfig, field_docs
+from esac_mjx.config import ESACConfig, field_docs
 from esac_mjx.envs import default_episode_length, known_envs
 
 if TYPE_CHECKING:  # for annotations only
@@ -22,9 +22,6 @@ if TYPE_CHECKING:  # for annotations only
 
     from esac_mjx.envs import Env
 
-# Flags that change how a run is executed or reported, never what it computes: --resume may change them.
-EXECUTION_FLAGS = ("quiet", "no_render", "no_checkpoint", "distributed", "coordinator",
-                   "num_processes", "process_id")
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
             "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
 
@@ -108,66 +105,6 @@ class UsageError(Exception):
     """A refused invocation: one line for the user, exit code 2, nothing written."""
 
 
-def given_flags(argv: Sequence[str]) -> set[str]:
-    """The argparse dests named on the command line (not left at their defaults)."""
-    p = build_parser()
-    for a in p._actions:
-        a.default = argparse.SUPPRESS
-    return set(vars(p.parse_args(argv)))
-
-
-def _flag(dest: str) -> str:
-    return "--" + (dest[4:] if dest.startswith("cfg_") else dest).replace("_", "-")
-
-
-def _plain(v: Any) -> Any:
-    return json.loads(json.dumps(v))  # tuples as lists, as config.json holds them
-
-
-def resume_changes(args: argparse.Namespace, given: set[str], saved: dict[str, Any]
-                   ) -> dict[str, tuple[Any, Any]]:
-    """{dest: (run's value, new value)} of the flags given with --resume that change something;
-    UsageError listing every one that may not change (all but EXECUTION_FLAGS and the config's
-    EXECUTION_ONLY fields)."""
-    changed, refused = {}, []
-    for dest in sorted(given - {"resume"}):
-        new = getattr(args, dest)
-        if dest == "logdir":
-            if os.path.abspath(new) != os.path.abspath(args.resume):
-                refused.append(f"--logdir {new} (the run is {args.resume})")
-            continue
-        if dest == "overwrite":
-            refused.append("--overwrite (it would delete the run being resumed)")
-            continue
-        if dest.startswith("cfg_"):
-            old, ok = saved["config"].get(dest[4:]), dest[4:] in EXECUTION_ONLY
-        else:
-            old, ok = saved["cli"].get(dest), dest in EXECUTION_FLAGS
-        if _plain(new) == _plain(old) and (old is not None or not ok):
-            continue
-        if ok:
-            changed[dest] = (old, new)
-        else:
-            refused.append(f"{_flag(dest)} {_plain(new)} (the run has {_plain(old)})")
-    if refused:
-        why = ("; --num-timesteps cannot grow or shrink: the learning-rate decay (lr to lr_final "
-               "over all updates), the replay capacity and the epoch length follow from it, so "
-               "the steps already taken would not be those of the new length"
-               if "num_timesteps" in given and any(r.startswith("--num-timesteps") for r in refused)
-               else "")
-        allowed = ", ".join([_flag(d) for d in EXECUTION_FLAGS] + [_flag("cfg_" + f)
-                                                                   for f in EXECUTION_ONLY])
-        raise UsageError(f"--resume continues a run as it was started, and these flags differ from "
-                         f"it: {', '.join(refused)}{why}. Only {allowed} may change on resume; "
-                         f"start a new run for the others (another --logdir, or --overwrite)")
-    return changed
-
-
-def _describe(changed: dict[str, tuple[Any, Any]]) -> str:
-    return ", ".join(f"{_flag(d)} {_plain(o)} -> {_plain(n)}" if not isinstance(n, bool) or
-                     d.startswith("cfg_") else _flag(d) for d, (o, n) in changed.items()) or "none"
-
-
 def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfig, dict, dict, dict]:
     """Everything checked before anything is written: (run dir, config, overrides, the saved
     config.json of a resumed run or {}, the flags changed on resume). UsageError if refused."""
@@ -189,10 +126,13 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfi
                              "config.json in it)") from None
         from esac_mjx.checkpoint import saved_steps
         if not saved_steps(args.resume):
-            raise UsageError(f"--resume {args.resume!r} has no checkpoint yet (it stopped before its "
-                             "first epoch finished, or ran with --no-checkpoint); start it again "
+            raise UsageError(f"--resume {args.resume!r} has no checkpoint yet (it stopped before "
+                             "its first epoch finished, or ran with --no-checkpoint); start it again "
                              f"with --logdir {args.resume} --overwrite")
-        changed = resume_changes(args, given_flags(argv), saved)
+        try:
+            changed = rundir.resume_changes(args, rundir.given_flags(build_parser(), argv), saved)
+        except rundir.RunDirError as e:
+            raise UsageError(str(e)) from None
         for k, v in saved["cli"].items():
             setattr(args, k, v)
         for dest, (_, new) in changed.items():
@@ -275,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             record = _config_record(args, cfg, overrides, saved, changed, command)
             rundir.write_json(os.path.join(run_dir, "config.json"), record)
             # Every process trains its share of the seeds; only process 0 writes logs and summary.
-            notes = [("Changed on resume", _describe(changed))] if args.resume else []
+            notes = [("Changed on resume", rundir.describe_changes(changed))] if args.resume else []
             log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed,
                          num_timesteps=args.num_timesteps, command=command, quiet=args.quiet,
                          resumed=bool(args.resume), notes=notes, saved_metrics={
@@ -336,6 +276,8 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
                    changed: dict, command: str) -> dict[str, Any]:
     """config.json: what this run is (a resumed run's, with what each resume changed)."""
     import jax
+
+    from esac_mjx import rundir
     now = datetime.datetime.now().isoformat()
     cli_args = {k: getattr(args, k) for k in ("env", "preset", "num_timesteps", "num_envs",
                                               "episode_length", "num_seeds", "seed", "num_evals",
@@ -344,7 +286,8 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
     resumes = list(saved.get("resumes", []))
     if saved:
         resumes.append({"command": command, "started": now, "device": str(jax.devices()[0]),
-                        "changed": {_flag(d): [_plain(o), _plain(n)] for d, (o, n) in changed.items()},
+                        "changed": {rundir.flag(d): [rundir.plain(o), rundir.plain(n)]
+                                    for d, (o, n) in changed.items()},
                         "status": "running"})
     return {**base, "cli": cli_args, "overrides": overrides,
             "config": dataclasses.asdict(cfg), "versions": _versions(),

@@ -146,7 +146,8 @@ class RunLog:
             print(self.progress_line(int(step), metrics, now), flush=True)
 
     def _append(self, step: int, metrics: dict[str, Any]) -> None:
-        rows = [{"seed": self.seed + i, **r} for i, r in enumerate(split_seeds(metrics, self.num_seeds))]
+        rows = [{"seed": self.seed + i, **r}
+                for i, r in enumerate(split_seeds(metrics, self.num_seeds))]
         with open(self.metrics_path, "a") as fh:
             fh.write("".join(json.dumps(r) + "\n" for r in rows))
         self.rows.extend(rows)

@@ -385,7 +385,7 @@ def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = N
                     f"{metrics['first_nonfinite_env_step']}); training stopped, the last good "
                     f"checkpoint (if any) is kept untouched")
             if manager is not None:
-                checkpoint.save(manager, ep + 1, ts, meta, params_of(trainer, ts))
+                checkpoint.save(manager, ep + 1, ts, meta, params_of(trainer, ts), metrics=metrics)
             if progress_fn is not None:
                 progress_fn(metrics["env_steps"], metrics)
     finally:

@@ -81,7 +81,15 @@ def test_execution_only_fields_may_change_on_resume():
     assert _mismatch(old, now) == [f"config.gamma: checkpoint 0.5 vs now {CFG.gamma!r}"]
 
 
-def test_corrupt_latest_falls_back(full_run, tmp_path, capsys):
+def _like_and_meta():
+    env = envs.make_env("point_mass")
+    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+    like = tr.init(seed_keys(0, 2))
+    meta = checkpoint.run_meta(CFG, "point_mass", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
+    return like, meta
+
+
+def test_corrupt_latest_is_moved_aside(full_run, tmp_path, capsys):
     d, _, _ = full_run
     shutil.copytree(d, tmp_path / "c")
     state_dir = tmp_path / "c" / "2" / "state"
@@ -89,12 +97,54 @@ def test_corrupt_latest_falls_back(full_run, tmp_path, capsys):
         for f in files:
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"garbage")
-    env = envs.make_env("point_mass")
-    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
-    like = tr.init(seed_keys(0, 2))
-    meta = checkpoint.run_meta(CFG, "point_mass", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
+    like, meta = _like_and_meta()
     _, step = checkpoint.restore(str(tmp_path / "c"), like, meta)
-    assert step == 1 and "skipped unreadable" in capsys.readouterr().out
+    out = capsys.readouterr()
+    assert step == 1 and out.out.count("\n") == 1 and "moved it aside" in out.out, out
+    assert sorted(os.listdir(tmp_path / "c")) == ["1", "corrupt-2"] and out.err == ""
+
+
+def _save_packed(path, step, packed, meta):
+    import orbax.checkpoint as ocp
+    m = checkpoint.manager(str(path))
+    m.mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(packed),
+                                             meta=ocp.args.JsonSave({**meta, "with_replay": True})))
+    m.close()
+
+
+def test_leaves_keyed_by_name_and_older_layouts(full_run, tmp_path, monkeypatch):
+    d, _, _ = full_run
+    import orbax.checkpoint as ocp
+    from etils import epath
+    saved = ocp.StandardCheckpointHandler().metadata(epath.Path(str(d / "2" / "state"))).tree
+    assert ".seeds.agent.log_alpha" in saved and ".env_steps" in saved and not any(
+        k.isdigit() for k in saved)
+    like, meta = _like_and_meta()
+    state, _ = checkpoint.restore(str(d), like, meta)
+    named = checkpoint._named_leaves(state)
+    # The layout before names (keys by flat index) still loads, to the same state.
+    _save_packed(tmp_path / "old", 2, checkpoint._legacy_leaves(state), meta)
+    old, step = checkpoint.restore(str(tmp_path / "old"), like, meta)
+    assert step == 2
+    for a, b in zip(_leaves(old), _leaves(state)):
+        np.testing.assert_array_equal(a, b)
+    # A checkpoint without a leaf the state has now (one saved before that leaf existed).
+    _save_packed(tmp_path / "missing", 1, {k: v for k, v in named.items() if k != ".seeds.key"}, meta)
+    with pytest.raises(ValueError, match=r"checkpoint 1 lacks state leaves .*: \.seeds\.key;"):
+        checkpoint.restore(str(tmp_path / "missing"), like, meta)
+    assert os.path.isdir(tmp_path / "missing" / "1")  # refused, not taken for corrupt
+    monkeypatch.setattr(checkpoint, "MAY_START_FRESH", (".seeds.key",))
+    fresh, _ = checkpoint.restore(str(tmp_path / "missing"), like, meta)
+    np.testing.assert_array_equal(fresh.seeds.key, like.seeds.key)
+    np.testing.assert_array_equal(fresh.seeds.agent.log_alpha, state.seeds.agent.log_alpha)
+    monkeypatch.setattr(checkpoint, "MAY_START_FRESH", ())
+    # Index-keyed, from a state with one leaf fewer: every index after it would shift.
+    shifted = checkpoint._legacy_leaves(state)
+    del shifted[min(shifted)]
+    shifted = {f"{i:05d}": v for i, v in enumerate(shifted.values())}
+    _save_packed(tmp_path / "shifted", 1, shifted, meta)
+    with pytest.raises(ValueError, match="keys its leaves by position"):
+        checkpoint.restore(str(tmp_path / "shifted"), like, meta)
 
 
 def test_load_policy_matches_make_policy(full_run):
