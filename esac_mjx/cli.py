@@ -3,6 +3,7 @@ tb/, plots/, checkpoints/, summary.md) and `esac-eval` (evaluate a run's saved p
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import datetime
 import json
@@ -117,18 +118,20 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfi
         if args.overwrite:
             raise UsageError("--overwrite and --resume exclude each other (--overwrite deletes the "
                              "run that --resume continues)")
-        try:
-            with open(os.path.join(args.resume, "config.json")) as fh:
-                saved = json.load(fh)
-            saved["cli"], saved["config"], saved["overrides"]  # noqa: B018 - all three needed
-        except (OSError, ValueError, KeyError, TypeError):
-            raise UsageError(f"--resume {args.resume!r} is not a run directory (no readable "
-                             "config.json in it)") from None
+        if not os.path.isfile(os.path.join(args.resume, "config.json")):
+            raise UsageError(f"--resume {args.resume!r} is not a run directory (no config.json "
+                             "in it)")
         from esac_mjx.checkpoint import saved_steps
         if not saved_steps(args.resume):
             raise UsageError(f"--resume {args.resume!r} has no checkpoint yet (it stopped before "
                              "its first epoch finished, or ran with --no-checkpoint); start it again "
                              f"with --logdir {args.resume} --overwrite")
+        try:
+            with open(os.path.join(args.resume, "config.json")) as fh:
+                saved = json.load(fh)
+            saved["cli"], saved["config"], saved["overrides"]  # all three are needed
+        except (OSError, ValueError, KeyError, TypeError):
+            raise UsageError(f"--resume {args.resume!r}: its config.json is unreadable") from None
         try:
             changed = rundir.resume_changes(args, rundir.given_flags(build_parser(), argv), saved)
         except rundir.RunDirError as e:
@@ -193,11 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as e:
         print(f"esac-train: error: {e}", file=sys.stderr)
         return 2
-    import jax
-
-    from esac_mjx import checkpoint, hosts, rundir
-    from esac_mjx.runlog import RunLog
-    from esac_mjx.train import train
+    from esac_mjx import hosts, rundir
 
     if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
         try:
@@ -205,13 +204,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ValueError as e:
             print(f"esac-train: error: {e}", file=sys.stderr)
             return 2
+    rundir.quiet_disk_noise()
+    lock: list[Any] = []  # the run directory's lock, once held (process 0)
+    try:
+        return _run(args, command, run_dir, cfg, overrides, saved, changed, lock)
+    finally:
+        for held in lock:
+            held.release()
+
+
+def _run(args: argparse.Namespace, command: str, run_dir: str, cfg: ESACConfig, overrides: dict,
+         saved: dict, changed: dict, lock: list[Any]) -> int:
+    import jax
+
+    from esac_mjx import checkpoint, hosts, rundir
+    from esac_mjx.runlog import RunLog
+    from esac_mjx.train import train
+
     main_process = hosts.is_main()
-    rundir.quiet_orbax()
     ckpt_dir = os.path.join(run_dir, "checkpoints")
-    log = lock = None
+    log = None
     try:
         if main_process:
-            lock = _open_run_dir(run_dir, not args.resume, args.overwrite)
+            lock.append(_open_run_dir(run_dir, not args.resume, args.overwrite))
             record = _config_record(args, cfg, overrides, saved, changed, command)
             rundir.write_json(os.path.join(run_dir, "config.json"), record)
             # Every process trains its share of the seeds; only process 0 writes logs and summary.
@@ -225,10 +240,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"esac-train: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        return _disk_failure(e, run_dir, None)
+        return _disk_failure(rundir.disk_error(e) or e, run_dir)
     if not args.quiet and main_process:
-        print(f"[esac-train] {args.env} / {args.preset}: {args.num_timesteps} steps x {args.num_seeds} "
-              f"seed(s) on {jax.devices()[0].platform}; outputs in {os.path.abspath(run_dir)}", flush=True)
+        print(f"[esac-train] {args.env} / {args.preset}: {args.num_timesteps} steps x "
+              f"{args.num_seeds} seed(s) on {jax.devices()[0].platform}; outputs in "
+              f"{os.path.abspath(run_dir)}", flush=True)
     status, rc, disk = "finished", 0, None
     try:
         train(args.env, args.num_timesteps, config=cfg, num_envs=args.num_envs,
@@ -241,19 +257,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.reconcile(max(checkpoint.saved_steps(run_dir), default=0))
     except KeyboardInterrupt:
         status, rc = "interrupted", 130
-    except Exception as e:  # noqa: BLE001 - every failure ends in one line and a summary
+    except Exception as e:
         disk = rundir.disk_error(e)
         if disk is None and not isinstance(e, (ValueError, FloatingPointError, MemoryError,
                                                  RuntimeError, OSError)):
-            if log is not None:
+            if log is not None:  # a bug: still leave a summary, then fail with its traceback
                 log.finish(f"crashed: {type(e).__name__}: {e}")
             raise
+        # ValueError: the trainer's refusal of its arguments or of the checkpoint to resume
         rc = 2 if isinstance(e, ValueError) and disk is None else 1
         status = f"stopped with an error: {type(e).__name__}: {e}"
         if disk is None:
             print(f"esac-train: error: {e}", file=sys.stderr)
     if log is None:
-        return _disk_failure(disk, run_dir, lock) if disk is not None else rc
+        return _disk_failure(disk, run_dir) if disk is not None else rc
     try:
         if args.resume:
             record["resumes"][-1]["status"] = status
@@ -262,11 +279,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         disk = disk or rundir.disk_error(e) or e
     if disk is not None:
-        return _disk_failure(disk, run_dir, lock)
+        return _disk_failure(disk, run_dir)
     word = {0: "done", 1: "stopped by an error", 2: "refused", 130: "interrupted"}[rc]
     print(f"[esac-train] {word} in {time.time() - log.t0:.1f} s; "
           f"summary: {os.path.abspath(summary)}", flush=True)
-    lock.release()
     if rc == 0 and not args.no_render and not args.no_checkpoint:
         _render_rollout(run_dir)
     return rc
@@ -294,15 +310,18 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
             "device": saved.get("device", str(jax.devices()[0])), "resumes": resumes}
 
 
-def _disk_failure(err: OSError, run_dir: str, lock: Any) -> int:
+def _disk_failure(err: OSError, run_dir: str) -> int:
     """The one line of a full or unwritable disk; what interrupted writes left is removed."""
     from esac_mjx import checkpoint, rundir
-    rundir.remove_temp_files(run_dir)
+    free = rundir.free_space(run_dir)
+    gone = rundir.remove_temp_files(run_dir)
+    if err.filename is None:  # name the checkpoint whose temporary directory was left
+        err = OSError(err.errno, err.strerror, next(
+            (p for p in gone if p.endswith(".orbax-checkpoint-tmp")), None))
+    atexit.register(rundir.remove_temp_files, run_dir, 1.0)  # after the writer threads stopped
     steps = checkpoint.saved_steps(run_dir) if os.path.isdir(run_dir) else []
-    last = os.path.join(run_dir, "checkpoints", str(steps[-1])) if steps else None
-    print(f"esac-train: error: {rundir.disk_message(err, run_dir, last)}", file=sys.stderr)
-    if lock is not None:
-        lock.release()
+    last = os.path.abspath(os.path.join(run_dir, "checkpoints", str(steps[-1]))) if steps else None
+    print(f"esac-train: error: {rundir.disk_message(err, run_dir, last, free)}", file=sys.stderr)
     return 1
 
 

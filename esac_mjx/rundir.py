@@ -7,6 +7,7 @@ ends (kill -9 included), so a stale lock file never blocks a later run."""
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import errno
 import fcntl
@@ -15,10 +16,12 @@ import io
 import json
 import logging
 import os
+import re
 import shutil
 import socket
 import sys
 import threading
+import time
 from typing import Any, Callable, Iterator, Sequence
 
 from esac_mjx.config import EXECUTION_ONLY
@@ -113,9 +116,11 @@ def write_text(path: str, text: str) -> None:
         with open(tmp, "w") as fh:
             fh.write(text)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             os.remove(tmp)
+        if isinstance(e, OSError) and e.filename in (None, tmp):
+            raise OSError(e.errno, e.strerror, path) from e
         raise
 
 
@@ -125,15 +130,23 @@ def cut_rows(rows: list[dict[str, Any]], epochs_done: int) -> list[dict[str, Any
     return [r for r in rows if isinstance(r.get("epoch"), int) and r["epoch"] < epochs_done]
 
 
-def remove_temp_files(run_dir: str) -> list[str]:
-    """Delete what interrupted writes left in `run_dir`; returns the paths removed."""
-    gone = []
-    for pat in TEMP_PATTERNS:
-        for p in glob.glob(os.path.join(glob.escape(run_dir), pat)):
+def remove_temp_files(run_dir: str, patience_s: float = 5.0) -> list[str]:
+    """Delete what interrupted writes left in `run_dir`; returns the paths removed. A failed
+    Orbax save's threads may still be creating files in its temporary directory for a moment:
+    retried until none is left (at most `patience_s`)."""
+    gone: list[str] = []
+    deadline = time.monotonic() + patience_s
+    while True:
+        found = [p for pat in TEMP_PATTERNS
+                 for p in glob.glob(os.path.join(glob.escape(run_dir), pat))]
+        for p in found:
             with contextlib.suppress(OSError):
                 shutil.rmtree(p) if os.path.isdir(p) else os.remove(p)
+            if p not in gone:
                 gone.append(p)
-    return gone
+        if not found or time.monotonic() > deadline:
+            return gone
+        time.sleep(0.1)
 
 
 def disk_error(e: BaseException) -> OSError | None:
@@ -145,8 +158,11 @@ def disk_error(e: BaseException) -> OSError | None:
         if isinstance(e, OSError) and e.errno in _DISK_ERRNOS:
             return e
         text = str(e)
-        if "No space left on device" in text or "errno=28" in text.replace(" ", ""):
-            return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if "No space left on device" in text or "os_error_code='28'" in text:
+            # a TensorStore error: its text names the file it failed on
+            m = re.search(r'Failed writing: "([^"]+)"|local file "([^"]+)"', text)
+            return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC),
+                           (m.group(1) or m.group(2)) if m else None)
         if isinstance(e, BaseExceptionGroup):  # noqa: F821 - py3.11 builtin
             for sub in e.exceptions:
                 found = disk_error(sub)
@@ -156,16 +172,24 @@ def disk_error(e: BaseException) -> OSError | None:
     return None
 
 
-def disk_message(err: OSError, run_dir: str, last_checkpoint: str | None) -> str:
-    """One line: what could not be written, the free space there, the last good checkpoint."""
-    path = err.filename or run_dir
+def free_space(run_dir: str) -> str:
     try:
-        free = f"{shutil.disk_usage(run_dir).free / 2**20:.1f} MiB free"
+        return f"{shutil.disk_usage(run_dir).free / 2**20:.1f} MiB free"
     except OSError:
-        free = "free space unknown"
+        return "free space unknown"
+
+
+def disk_message(err: OSError, run_dir: str, last_checkpoint: str | None,
+                 free: str | None = None) -> str:
+    """One line: what could not be written, the free space there (`free`, measured before the
+    temporary files went), the last good checkpoint."""
+    # a checkpoint's file inside orbax's temporary directory: name the checkpoint
+    path = re.sub(r"(\d+)[.]orbax-checkpoint-tmp.*$", r"\1", str(err.filename or ""))
+    where = f"cannot write {path!r}" if path else f"cannot write to {run_dir!r}"
+    free = free or free_space(run_dir)
     last = (f"the last good checkpoint is {last_checkpoint}; free some space, then "
             f"esac-train --resume {run_dir}") if last_checkpoint else "no checkpoint was saved"
-    return f"cannot write {path!r}: {err.strerror or err} ({free}); {last}"
+    return f"{where}: {err.strerror or err} ({free}); {last}"
 
 
 # ---------------------------------------------------------------- --resume with other flags
@@ -235,13 +259,92 @@ class _DropOrbax(logging.Filter):
         return "orbax" not in record.pathname and "tensorstore" not in record.pathname
 
 
+class _DropDiskErrors(logging.Filter):
+    """asyncio's 'Future exception was never retrieved' of a write that hit a full disk."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return exc is None or disk_error(exc) is None
+
+
 _FILTER = _DropOrbax()
+_NOISE = ("RuntimeError: Event loop is closed", "No space left on device", "[Errno 28]")
+
+
+class NoiseFilter(io.TextIOBase):
+    """sys.stderr, less the tracebacks that TensorStore's threads print on their own after a
+    failed write (their futures call back into an event loop Orbax has closed: 'RuntimeError:
+    Event loop is closed', or the OSError of the full disk). Every other line passes at once; a
+    traceback passes whole once its last line shows it is not one of those."""
+
+    def __init__(self, stream: Any):
+        self.stream, self._line, self._block = stream, "", []
+
+    def write(self, s: str) -> int:
+        self._line += s
+        *lines, self._line = self._line.split("\n")
+        for line in lines:
+            self._feed(line + "\n")
+        return len(s)
+
+    def _feed(self, line: str) -> None:
+        head = line.startswith(("Traceback (most recent call last)", "Exception ignored"))
+        if not self._block and not head:
+            self.stream.write(line)
+            return
+        self._block.append(line)
+        if head or line[:1] in (" ", "\t", "\n") or line.startswith(("During handling",
+                                                                      "The above exception")):
+            return
+        block, self._block = "".join(self._block), []  # its exception line: the block is whole
+        if not any(n in line for n in _NOISE):
+            self.stream.write(block)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def close_block(self) -> None:
+        if self._block or self._line:
+            self.stream.write("".join(self._block) + self._line)
+            self._block, self._line = [], ""
+            self.stream.flush()
+
+    def fileno(self) -> int:
+        return self.stream.fileno()
+
+    def isatty(self) -> bool:
+        return self.stream.isatty()
+
+    @property
+    def encoding(self) -> str:  # type: ignore[override]
+        return getattr(self.stream, "encoding", "utf-8")
 
 
 def quiet_orbax() -> None:
     """Orbax reports a failed write or read through absl logging (a traceback per array) before
     raising; the caller turns the exception into one line, so those records are dropped."""
     logging.getLogger("absl").addFilter(_FILTER)
+
+
+def quiet_disk_noise() -> None:
+    """For a command line process: besides Orbax's records, drop what the threads of a write
+    that hit a full disk print on their own (TensorStore's callbacks, asyncio's unretrieved
+    futures, a writer thread's traceback), here and at exit; the command reports it in one line."""
+    quiet_orbax()
+    if getattr(threading.excepthook, "_esac_quiet", False):
+        return
+    logging.getLogger("asyncio").addFilter(_DropDiskErrors())
+    if not isinstance(sys.stderr, NoiseFilter):
+        sys.stderr = NoiseFilter(sys.stderr)
+        atexit.register(sys.stderr.close_block)
+    previous = threading.excepthook
+
+    def hook(args: Any) -> None:
+        if disk_error(args.exc_value) is None:
+            previous(args)
+
+    hook._esac_quiet = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
 
 
 @contextlib.contextmanager

@@ -148,8 +148,11 @@ class RunLog:
     def _append(self, step: int, metrics: dict[str, Any]) -> None:
         rows = [{"seed": self.seed + i, **r}
                 for i, r in enumerate(split_seeds(metrics, self.num_seeds))]
-        with open(self.metrics_path, "a") as fh:
-            fh.write("".join(json.dumps(r) + "\n" for r in rows))
+        try:
+            with open(self.metrics_path, "a") as fh:
+                fh.write("".join(json.dumps(r) + "\n" for r in rows))
+        except OSError as e:  # name the file (a failed write() does not)
+            raise OSError(e.errno, e.strerror, self.metrics_path) from e
         self.rows.extend(rows)
         self._tensorboard(step, rows)
 
@@ -159,6 +162,7 @@ class RunLog:
         rows of its last epoch, if a kill cut them off after the checkpoint was written, are
         rebuilt from the metrics saved in that checkpoint."""
         self.reconciled = True
+        self.notes.insert(0, ("Resumed from", f"checkpoint {epochs_done} (the epochs after it re-ran)"))
         kept = rundir.cut_rows(self.rows, epochs_done)
         last = [r for r in kept if r["epoch"] == epochs_done - 1]
         saved = self.saved_metrics.get(epochs_done)

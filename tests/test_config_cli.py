@@ -88,3 +88,15 @@ def test_cli_tiny_run_writes_outputs(tiny_run):
     assert os.path.isdir(d / "checkpoints")
     # the final policy's rollout, rendered at the end (video, GIF, or the HTML fallback without GL)
     assert any(f.startswith("rollout.") for f in os.listdir(d)), os.listdir(d)
+
+def test_cli_refuses_abbreviations_and_leaves_no_stub(capsys, tmp_path):
+    for main, argv in ((cli.main, ["--num-timestep", "64"]),
+                       (cli.eval_main, [str(tmp_path), "--episode", "3"])):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2 and "unrecognized arguments" in capsys.readouterr().err
+    stub = tmp_path / "stub"  # checked by the trainer's own argument checks, before any disk write
+    assert cli.main(["--num-envs", "0", "--logdir", str(stub)]) == 2
+    assert "num_envs=0" in capsys.readouterr().err and not stub.exists()
+    assert cli.main(["--num-evals", "99", "--num-timesteps", "8", "--logdir", str(stub)]) == 2
+    assert "num_evals=99" in capsys.readouterr().err and not stub.exists()

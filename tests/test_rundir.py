@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -222,9 +223,9 @@ def test_full_disk_is_one_line_and_leaves_no_temp_files(small_disk, tmp_path):
     assert "checkpoint" in lines[0]
     left = [str(p) for p in run.rglob("*") if p.name.endswith(".tmp") or "orbax-checkpoint-tmp" in p.name]
     assert left == []
-    if "last good checkpoint is" in lines[0]:
-        step = lines[0].split("checkpoints" + os.sep)[1].split(";")[0]
-        assert (run / "checkpoints" / step / "commit_success.txt").exists()
+    last = re.search(r"last good checkpoint is (\S+);", lines[0])
+    if last:  # it is whole
+        assert (Path(last.group(1)) / "commit_success.txt").exists(), lines[0]
 
 
 def test_unit_lock_changes_and_rows(tiny_run, tmp_path):
