@@ -27,6 +27,8 @@ from typing import Any, Callable, Iterator, Sequence
 from esac_mjx.config import EXECUTION_ONLY
 
 LOCK_NAME = ".lock"
+RUN_ENTRIES = ("config.json", "metrics.jsonl", "summary.md", "tb", "plots", "checkpoints",
+               "MUJOCO_LOG.TXT")
 # Flags that change how a run is executed or reported, never what it computes: --resume may change
 # them (with the config's EXECUTION_ONLY fields).
 EXECUTION_FLAGS = ("quiet", "no_render", "no_checkpoint", "distributed", "coordinator",
@@ -54,6 +56,10 @@ def check_new(run_dir: str, overwrite: bool) -> None:
     if os.path.exists(run_dir) and not os.path.isdir(run_dir):
         raise RunDirError(f"--logdir {run_dir!r} exists and is not a directory")
     found = contents(run_dir)
+    foreign = [e for e in found if not _run_entry(e)]
+    if overwrite and foreign:  # --logdir ~ --overwrite must not empty a home directory
+        raise RunDirError(f"--overwrite deletes only what a run writes, and --logdir {run_dir!r} "
+                          f"holds other files too ({', '.join(foreign[:4])}); pick another --logdir")
     if found and not overwrite:
         shown = ", ".join(found[:4]) + (", ..." if len(found) > 4 else "")
         raise RunDirError(f"--logdir {run_dir!r} is not empty ({shown}); continue that run with "
@@ -63,6 +69,11 @@ def check_new(run_dir: str, overwrite: bool) -> None:
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
         raise RunDirError(f"--logdir {run_dir!r}: {parent!r} is not a writable directory")
+
+
+def _run_entry(name: str) -> bool:
+    """Whether `name` is something esac-train writes into a run directory."""
+    return name in RUN_ENTRIES or name.startswith("rollout.") or name.endswith(".tmp")
 
 
 class Lock:
@@ -96,8 +107,8 @@ class Lock:
 
 
 def clear(run_dir: str) -> None:
-    """Delete everything in `run_dir` but the lock file (--overwrite, lock held)."""
-    for e in contents(run_dir):
+    """Delete what a run wrote into `run_dir`, but the lock file (--overwrite, lock held)."""
+    for e in filter(_run_entry, contents(run_dir)):
         p = os.path.join(run_dir, e)
         if os.path.isdir(p) and not os.path.islink(p):
             shutil.rmtree(p)

@@ -236,6 +236,13 @@ def test_unit_lock_changes_and_rows(tiny_run, tmp_path):
         rundir.Lock(str(tmp_path)).acquire()
     lock.release()
     rundir.Lock(str(tmp_path)).acquire().release()
+    mixed = tmp_path / "mixed"  # --overwrite deletes only what a run writes
+    mixed.mkdir()
+    (mixed / "config.json").write_text("{}")
+    rundir.check_new(str(mixed), overwrite=True)
+    (mixed / "thesis.tex").write_text("")
+    with pytest.raises(rundir.RunDirError, match="thesis.tex"):
+        rundir.check_new(str(mixed), overwrite=True)
 
     argv = ["--resume", str(tiny_run), "--chain-unroll", "2", "--quiet", "--seed", "0"]
     args = cli.build_parser().parse_args(argv)
