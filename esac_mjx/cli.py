@@ -3,7 +3,6 @@ tb/, plots/, checkpoints/, summary.md) and `esac-eval` (evaluate a run's saved p
 from __future__ import annotations
 
 import argparse
-import atexit
 import dataclasses
 import datetime
 import json
@@ -14,7 +13,7 @@ import sys
 import time
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
-from esac_mjx import presets
+from esac_mjx import presets, resume, rundir
 from esac_mjx.config import ESACConfig, field_docs
 from esac_mjx.envs import default_episode_length, known_envs
 
@@ -46,7 +45,8 @@ def episode_length_of(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False,
+        prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        allow_abbrev=False,
         description="Train ESAC / SDAC / SAC on an MJX environment; with no flags, a short "
                     "CPU-friendly run of the 'quick' preset on the embedded point_mass task.")
     p.add_argument("--env", default=DEFAULTS["env"], help=f"environment, one of {known_envs()}")
@@ -106,10 +106,10 @@ class UsageError(Exception):
     """A refused invocation: one line for the user, exit code 2, nothing written."""
 
 
-def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfig, dict, dict, dict]:
+def _plan(args: argparse.Namespace, argv: Sequence[str]
+          ) -> tuple[str, ESACConfig, dict, dict, dict]:
     """Everything checked before anything is written: (run dir, config, overrides, the saved
     config.json of a resumed run or {}, the flags changed on resume). UsageError if refused."""
-    from esac_mjx import rundir
     from esac_mjx.validation import check_train_args
 
     saved: dict[str, Any] = {}
@@ -124,8 +124,8 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfi
         from esac_mjx.checkpoint import saved_steps
         if not saved_steps(args.resume):
             raise UsageError(f"--resume {args.resume!r} has no checkpoint yet (it stopped before "
-                             "its first epoch finished, or ran with --no-checkpoint); start it again "
-                             f"with --logdir {args.resume} --overwrite")
+                             "its first epoch finished, or ran with --no-checkpoint); start it "
+                             f"again with --logdir {args.resume} --overwrite")
         try:
             with open(os.path.join(args.resume, "config.json")) as fh:
                 saved = json.load(fh)
@@ -133,8 +133,8 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfi
         except (OSError, ValueError, KeyError, TypeError):
             raise UsageError(f"--resume {args.resume!r}: its config.json is unreadable") from None
         try:
-            changed = rundir.resume_changes(args, rundir.given_flags(build_parser(), argv), saved)
-        except rundir.RunDirError as e:
+            changed = resume.resume_changes(args, resume.given_flags(build_parser(), argv), saved)
+        except resume.ResumeError as e:
             raise UsageError(str(e)) from None
         for k, v in saved["cli"].items():
             setattr(args, k, v)
@@ -162,28 +162,6 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]) -> tuple[str, ESACConfi
     return run_dir, cfg, overrides, saved, changed
 
 
-def _open_run_dir(run_dir: str, new: bool, overwrite: bool) -> Any:
-    """Create and lock the run directory (process 0); a new run's must still be empty once locked,
-    and --overwrite empties it then. -> the held lock."""
-    from esac_mjx import rundir
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-        lock = rundir.Lock(run_dir).acquire()
-    except rundir.RunDirError as e:
-        raise UsageError(str(e)) from None
-    except OSError as e:
-        if rundir.disk_error(e) is not None:
-            raise
-        raise UsageError(f"--logdir {run_dir!r}: cannot create the run directory there "
-                         f"({e.strerror or e})") from None
-    if new and rundir.contents(run_dir):
-        if not overwrite:
-            lock.release()
-            raise UsageError(f"--logdir {run_dir!r} was filled by another process meanwhile")
-        rundir.clear(run_dir)
-    return lock
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """esac-train. Exit codes: 0 done, 1 failed while running (a full disk, non-finite values,
     no readable checkpoint), 2 refused before anything ran (bad flags, a run directory that is
@@ -196,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as e:
         print(f"esac-train: error: {e}", file=sys.stderr)
         return 2
-    from esac_mjx import hosts, rundir
+    from esac_mjx import hosts
 
     if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
         try:
@@ -217,7 +195,7 @@ def _run(args: argparse.Namespace, command: str, run_dir: str, cfg: ESACConfig, 
          saved: dict, changed: dict, lock: list[Any]) -> int:
     import jax
 
-    from esac_mjx import checkpoint, hosts, rundir
+    from esac_mjx import checkpoint, hosts
     from esac_mjx.runlog import RunLog
     from esac_mjx.train import train
 
@@ -226,17 +204,17 @@ def _run(args: argparse.Namespace, command: str, run_dir: str, cfg: ESACConfig, 
     log = None
     try:
         if main_process:
-            lock.append(_open_run_dir(run_dir, not args.resume, args.overwrite))
+            lock.append(rundir.open_run_dir(run_dir, not args.resume, args.overwrite))
             record = _config_record(args, cfg, overrides, saved, changed, command)
             rundir.write_json(os.path.join(run_dir, "config.json"), record)
             # Every process trains its share of the seeds; only process 0 writes logs and summary.
-            notes = [("Changed on resume", rundir.describe_changes(changed))] if args.resume else []
+            notes = [("Changed on resume", resume.describe_changes(changed))] if args.resume else []
             log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed,
                          num_timesteps=args.num_timesteps, command=command, quiet=args.quiet,
                          resumed=bool(args.resume), notes=notes, saved_metrics={
                              s: checkpoint.saved_metrics(ckpt_dir, s)
                              for s in checkpoint.saved_steps(run_dir)} if args.resume else None)
-    except UsageError as e:
+    except rundir.RunDirError as e:
         print(f"esac-train: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
@@ -293,7 +271,6 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
     """config.json: what this run is (a resumed run's, with what each resume changed)."""
     import jax
 
-    from esac_mjx import rundir
     now = datetime.datetime.now().isoformat()
     cli_args = {k: getattr(args, k) for k in ("env", "preset", "num_timesteps", "num_envs",
                                               "episode_length", "num_seeds", "seed", "num_evals",
@@ -302,7 +279,7 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
     resumes = list(saved.get("resumes", []))
     if saved:
         resumes.append({"command": command, "started": now, "device": str(jax.devices()[0]),
-                        "changed": {rundir.flag(d): [rundir.plain(o), rundir.plain(n)]
+                        "changed": {resume.flag(d): [resume.plain(o), resume.plain(n)]
                                     for d, (o, n) in changed.items()},
                         "status": "running"})
     return {**base, "cli": cli_args, "overrides": overrides,
@@ -311,17 +288,7 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
 
 
 def _disk_failure(err: OSError, run_dir: str) -> int:
-    """The one line of a full or unwritable disk; what interrupted writes left is removed."""
-    from esac_mjx import checkpoint, rundir
-    free = rundir.free_space(run_dir)
-    gone = rundir.remove_temp_files(run_dir)
-    if err.filename is None:  # name the checkpoint whose temporary directory was left
-        err = OSError(err.errno, err.strerror, next(
-            (p for p in gone if p.endswith(".orbax-checkpoint-tmp")), None))
-    atexit.register(rundir.remove_temp_files, run_dir, 1.0)  # after the writer threads stopped
-    steps = checkpoint.saved_steps(run_dir) if os.path.isdir(run_dir) else []
-    last = os.path.abspath(os.path.join(run_dir, "checkpoints", str(steps[-1]))) if steps else None
-    print(f"esac-train: error: {rundir.disk_message(err, run_dir, last, free)}", file=sys.stderr)
+    print(f"esac-train: error: {rundir.disk_failure(err, run_dir)}", file=sys.stderr)
     return 1
 
 
@@ -365,7 +332,8 @@ def rollout_returns(policy: Callable, env: "Env", episodes: int, episode_length:
 
 def build_eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="esac-eval", formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False,
+        prog="esac-eval", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        allow_abbrev=False,
         description="Evaluate a run's saved policy (deterministic rule) on its environment.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="an esac-train run directory")
     p.add_argument("--episodes", type=int, default=10, help="episodes (run in parallel)")

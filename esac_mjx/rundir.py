@@ -6,7 +6,6 @@ The lock is `fcntl.flock` on RUN_DIR/.lock: the kernel drops it when the process
 ends (kill -9 included), so a stale lock file never blocks a later run."""
 from __future__ import annotations
 
-import argparse
 import atexit
 import contextlib
 import errno
@@ -22,17 +21,11 @@ import socket
 import sys
 import threading
 import time
-from typing import Any, Callable, Iterator, Sequence
-
-from esac_mjx.config import EXECUTION_ONLY
+from typing import Any, Callable, Iterator
 
 LOCK_NAME = ".lock"
 RUN_ENTRIES = ("config.json", "metrics.jsonl", "summary.md", "tb", "plots", "checkpoints",
                "MUJOCO_LOG.TXT")
-# Flags that change how a run is executed or reported, never what it computes: --resume may change
-# them (with the config's EXECUTION_ONLY fields).
-EXECUTION_FLAGS = ("quiet", "no_render", "no_checkpoint", "distributed", "coordinator",
-                   "num_processes", "process_id")
 # Left behind by a write that a kill or a full disk cut short.
 TEMP_PATTERNS = ("*.tmp", "checkpoints/*.orbax-checkpoint-tmp*",
                  "checkpoints/*/*.orbax-checkpoint-tmp*")
@@ -59,7 +52,8 @@ def check_new(run_dir: str, overwrite: bool) -> None:
     foreign = [e for e in found if not _run_entry(e)]
     if overwrite and foreign:  # --logdir ~ --overwrite must not empty a home directory
         raise RunDirError(f"--overwrite deletes only what a run writes, and --logdir {run_dir!r} "
-                          f"holds other files too ({', '.join(foreign[:4])}); pick another --logdir")
+                          f"holds other files too ({', '.join(foreign[:4])}); pick another "
+                          "--logdir")
     if found and not overwrite:
         shown = ", ".join(found[:4]) + (", ..." if len(found) > 4 else "")
         raise RunDirError(f"--logdir {run_dir!r} is not empty ({shown}); continue that run with "
@@ -114,6 +108,26 @@ def clear(run_dir: str) -> None:
             shutil.rmtree(p)
         else:
             os.remove(p)
+
+
+def open_run_dir(run_dir: str, new: bool, overwrite: bool) -> Lock:
+    """Create and lock the run directory (process 0): -> the held lock. A new run's must still
+    be empty once locked, and --overwrite empties it then. RunDirError where it cannot be used;
+    the OSError itself where the disk is full or read-only."""
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        lock = Lock(run_dir).acquire()
+    except OSError as e:
+        if disk_error(e) is not None and e.errno != errno.EACCES:
+            raise
+        raise RunDirError(f"--logdir {run_dir!r}: cannot create the run directory there "
+                          f"({e.strerror or e})") from None
+    if new and contents(run_dir):
+        if not overwrite:
+            lock.release()
+            raise RunDirError(f"--logdir {run_dir!r} was filled by another process meanwhile")
+        clear(run_dir)
+    return lock
 
 
 def write_json(path: str, obj: Any) -> None:
@@ -203,65 +217,19 @@ def disk_message(err: OSError, run_dir: str, last_checkpoint: str | None,
     return f"{where}: {err.strerror or err} ({free}); {last}"
 
 
-# ---------------------------------------------------------------- --resume with other flags
-def given_flags(p: argparse.ArgumentParser, argv: Sequence[str]) -> set[str]:
-    """The dests that `argv` names (not left at their defaults); `p` is changed for it."""
-    for a in p._actions:
-        a.default = argparse.SUPPRESS
-    return set(vars(p.parse_args(argv)))
-
-
-def flag(dest: str) -> str:
-    return "--" + (dest[4:] if dest.startswith("cfg_") else dest).replace("_", "-")
-
-
-def plain(v: Any) -> Any:
-    return json.loads(json.dumps(v))  # tuples as lists, as config.json holds them
-
-
-def resume_changes(args: argparse.Namespace, given: set[str], saved: dict[str, Any]
-                   ) -> dict[str, tuple[Any, Any]]:
-    """{dest: (run's value, new value)} of the flags given with --resume that change something;
-    RunDirError listing every one that may not change (all but EXECUTION_FLAGS and the config's
-    EXECUTION_ONLY fields)."""
-    changed, refused = {}, []
-    for dest in sorted(given - {"resume"}):
-        new = getattr(args, dest)
-        if dest == "logdir":
-            if os.path.abspath(new) != os.path.abspath(args.resume):
-                refused.append(f"--logdir {new} (the run is {args.resume})")
-            continue
-        if dest == "overwrite":
-            refused.append("--overwrite (it would delete the run being resumed)")
-            continue
-        if dest.startswith("cfg_"):
-            old, ok = saved["config"].get(dest[4:]), dest[4:] in EXECUTION_ONLY
-        else:
-            old, ok = saved["cli"].get(dest), dest in EXECUTION_FLAGS
-        if plain(new) == plain(old) and (old is not None or not ok):
-            continue
-        if ok:
-            changed[dest] = (old, new)
-        else:
-            refused.append(f"{flag(dest)} {plain(new)} (the run has {plain(old)})")
-    if refused:
-        why = ("; --num-timesteps cannot grow or shrink: the learning-rate decay (lr to lr_final "
-               "over all updates), the replay capacity and the epoch length follow from it, so "
-               "the steps already taken would not be those of the new length"
-               if "num_timesteps" in given and any(r.startswith("--num-timesteps") for r in refused)
-               else "")
-        allowed = ", ".join([flag(d) for d in EXECUTION_FLAGS] + [flag("cfg_" + f)
-                                                                   for f in EXECUTION_ONLY])
-        raise RunDirError(f"--resume continues a run as it was started, and these flags differ "
-                          f"from it: {', '.join(refused)}{why}. Only {allowed} may change on "
-                          "resume; start a new run for the others (another --logdir, or "
-                          "--overwrite)")
-    return changed
-
-
-def describe_changes(changed: dict[str, tuple[Any, Any]]) -> str:
-    return ", ".join(f"{flag(d)} {plain(o)} -> {plain(n)}" if not isinstance(n, bool) or
-                     d.startswith("cfg_") else flag(d) for d, (o, n) in changed.items()) or "none"
+def disk_failure(err: OSError, run_dir: str) -> str:
+    """disk_message for a run that `err` stopped, once what its interrupted writes left is
+    removed (now, and again at exit, after the writer threads stopped)."""
+    free = free_space(run_dir)
+    gone = remove_temp_files(run_dir)
+    if err.filename is None:  # name the checkpoint whose temporary directory was left
+        err = OSError(err.errno, err.strerror, next(
+            (p for p in gone if p.endswith(".orbax-checkpoint-tmp")), None))
+    atexit.register(remove_temp_files, run_dir, 1.0)
+    ckpt = os.path.join(run_dir, "checkpoints")
+    steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
+    last = os.path.abspath(os.path.join(ckpt, str(steps[-1]))) if steps else None
+    return disk_message(err, run_dir, last, free)
 
 
 # ---------------------------------------------------------------- noise of failed I/O

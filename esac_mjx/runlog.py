@@ -162,7 +162,8 @@ class RunLog:
         rows of its last epoch, if a kill cut them off after the checkpoint was written, are
         rebuilt from the metrics saved in that checkpoint."""
         self.reconciled = True
-        self.notes.insert(0, ("Resumed from", f"checkpoint {epochs_done} (the epochs after it re-ran)"))
+        self.notes.insert(0, ("Resumed from",
+                              f"checkpoint {epochs_done} (the epochs after it re-ran)"))
         kept = rundir.cut_rows(self.rows, epochs_done)
         last = [r for r in kept if r["epoch"] == epochs_done - 1]
         saved = self.saved_metrics.get(epochs_done)

@@ -129,7 +129,8 @@ def test_leaves_keyed_by_name_and_older_layouts(full_run, tmp_path, monkeypatch)
     for a, b in zip(_leaves(old), _leaves(state)):
         np.testing.assert_array_equal(a, b)
     # A checkpoint without a leaf the state has now (one saved before that leaf existed).
-    _save_packed(tmp_path / "missing", 1, {k: v for k, v in named.items() if k != ".seeds.key"}, meta)
+    without_key = {k: v for k, v in named.items() if k != ".seeds.key"}
+    _save_packed(tmp_path / "missing", 1, without_key, meta)
     with pytest.raises(ValueError, match=r"checkpoint 1 lacks state leaves .*: \.seeds\.key;"):
         checkpoint.restore(str(tmp_path / "missing"), like, meta)
     assert os.path.isdir(tmp_path / "missing" / "1")  # refused, not taken for corrupt

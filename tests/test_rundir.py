@@ -24,7 +24,8 @@ LIMIT = 900  # seconds any one subprocess may take (a cold compile on a busy 2-c
 
 
 def _env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    return {**os.environ, "PYTHONPATH": path}
 
 
 def _start(*args: str, cwd: Path, module: str = "esac_mjx.cli") -> subprocess.Popen:
@@ -111,7 +112,8 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path):
                 pass
             time.sleep(0.2)
         assert first.poll() is None, "the first run ended before it could be observed"
-        rc, _, err = _run("--logdir", str(run), "--overwrite", "--no-render", *TINY_RUN, cwd=tmp_path)
+        rc, _, err = _run("--logdir", str(run), "--overwrite", "--no-render", *TINY_RUN,
+                          cwd=tmp_path)
         assert rc == 2 and f"pid {first.pid}" in _errors(err)[0], err[-2000:]
         assert json.loads((run / "config.json").read_text())["cli"]["seed"] == 1  # not cleared
     finally:
@@ -119,8 +121,8 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path):
         first.wait(timeout=60)
     # The killed process's lock file is still there, but its flock died with it.
     assert (run / rundir.LOCK_NAME).exists()
-    rc, out, err = _run("--logdir", str(run), "--overwrite", "--seed", "1", "--no-render", "--quiet",
-                        *TINY_RUN, cwd=tmp_path)
+    rc, _, err = _run("--logdir", str(run), "--overwrite", "--seed", "1", "--no-render",
+                      "--quiet", *TINY_RUN, cwd=tmp_path)
     assert rc == 0, err[-3000:]
     rows = _rows(run)  # only the new run's rows, all of its checkpoints saved
     assert sorted((r["epoch"], r["seed"]) for r in rows) == [(0, 1), (0, 2), (1, 1), (1, 2)]
@@ -165,7 +167,8 @@ def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path):
     assert "rebuilt" in out_l
     for d in (corrupt, lost):  # no duplicate, no gap, and the numbers of the uninterrupted run
         rows = _rows(d)
-        assert [(r["epoch"], r["seed"]) for r in rows] == [(r["epoch"], r["seed"]) for r in ref_rows]
+        key = [(r["epoch"], r["seed"]) for r in rows]
+        assert key == [(r["epoch"], r["seed"]) for r in ref_rows], (d.name, key)
         for a, b in zip(rows, ref_rows):
             for k in ("env_steps", "eval_return_mean", "critic_loss", "alpha"):
                 assert a[k] == b[k], (d.name, k)
@@ -221,7 +224,8 @@ def test_full_disk_is_one_line_and_leaves_no_temp_files(small_disk, tmp_path):
     lines = _errors(err)
     assert len(lines) == 1 and "MiB free" in lines[0] and str(small_disk) in lines[0], lines
     assert "checkpoint" in lines[0]
-    left = [str(p) for p in run.rglob("*") if p.name.endswith(".tmp") or "orbax-checkpoint-tmp" in p.name]
+    left = [str(p) for p in run.rglob("*")
+            if p.name.endswith(".tmp") or "orbax-checkpoint-tmp" in p.name]
     assert left == []
     last = re.search(r"last good checkpoint is (\S+);", lines[0])
     if last:  # it is whole
