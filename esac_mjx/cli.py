@@ -48,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         allow_abbrev=False,
         description="Train ESAC / SDAC / SAC on an MJX environment; with no flags, a short "
-                    "CPU-friendly run of the 'quick' preset on the embedded point_mass task.")
+                    "CPU-friendly run of the 'quick' preset on the embedded point_mass task. The method, "
+                    "its equations and each departure from the paper, with the config field that "
+                    "controls it: docs/algorithm.md.")
     p.add_argument("--env", default=DEFAULTS["env"], help=f"environment, one of {known_envs()}")
     p.add_argument("--preset", default=DEFAULTS["preset"], help=f"named config, one of {presets.names()}")
     p.add_argument("--num-timesteps", type=int, default=DEFAULTS["num_timesteps"], help="env steps per seed")
@@ -230,7 +232,7 @@ def _run(args: argparse.Namespace, command: str, run_dir: str, cfg: ESACConfig, 
               num_evals=args.num_evals, num_eval_envs=args.num_eval_envs,
               progress_fn=log.log if log is not None else None,
               checkpoint_logdir=None if args.no_checkpoint else ckpt_dir,
-              restore_checkpoint_path=ckpt_dir if args.resume else None)
+              restore_checkpoint_path=ckpt_dir if args.resume else None, native_metrics=True)
         if log is not None and not log.reconciled:  # restored at the end: nothing re-ran
             log.reconcile(max(checkpoint.saved_steps(run_dir), default=0))
     except KeyboardInterrupt:
