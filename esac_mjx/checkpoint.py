@@ -11,6 +11,7 @@ import jax
 import numpy as np
 
 from esac_mjx.config import EXECUTION_ONLY, ESACConfig
+from esac_mjx.diagnostics import nonfinite_report  # noqa: F401  (moved to diagnostics)
 
 
 def run_meta(cfg: ESACConfig, environment: Any, num_envs: int, episode_length: int, num_seeds: int,
@@ -109,16 +110,6 @@ def restore(path: str, like: Any, meta: dict[str, Any]) -> tuple[Any, int]:
         mgr.close()
         return _unpack(like, out["state"]), step
     raise RuntimeError(f"no readable checkpoint under {path!r}: {errors}")
-
-
-def nonfinite_report(metrics: dict[str, Any]) -> list[str]:
-    """Names of logged float quantities (losses, Q values, alpha, returns) holding NaN/inf."""
-    bad = []
-    for k, v in metrics.items():
-        a = np.asarray(v)
-        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            bad.append(k)
-    return bad
 
 
 def check_run_dir(run_dir: str, seed_index: int = 0,

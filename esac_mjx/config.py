@@ -12,6 +12,7 @@ POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
 PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
+EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
@@ -100,6 +101,10 @@ class ESACConfig:
     log_std_max: float = _f(2.0, "Gaussian actor: upper clip of log std")
     # --- evaluation
     eval_candidates: int = _f(32, "candidates per head in deterministic evaluation")
+    eval_reduce: str = _f("auto", f"how deterministic evaluation scores the pooled candidates, one "
+                          f"of {EVAL_REDUCES}: mean or min over the critics' Q; auto = min of the "
+                          "twin critics at K = 1 (SDAC's rule), mean over the K critics at K >= 2 "
+                          "(ESAC's rule); the Gaussian actor evaluates its mean action instead")
 
     def replace(self, **changes: Any) -> "ESACConfig":
         return dataclasses.replace(self, **changes)
@@ -125,7 +130,7 @@ class ESACConfig:
         enums = {
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS, "activation": ACTIVATIONS,
-            "precision": PRECISIONS,
+            "precision": PRECISIONS, "eval_reduce": EVAL_REDUCES,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)

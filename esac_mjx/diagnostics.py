@@ -153,3 +153,13 @@ def probe_diagnostics(agent: "Agent", agent_state: "AgentState", probe_obs: jax.
         out["diag_delta_0"] = delta0
         out["diag_delta_ratio"] = delta / jnp.maximum(delta0, _EPS)
     return out
+
+
+def nonfinite_report(metrics: dict[str, Any]) -> list[str]:
+    """Names of logged float quantities (losses, Q values, alpha, returns) holding NaN/inf."""
+    bad = []
+    for k, v in metrics.items():
+        a = np.asarray(v)
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            bad.append(k)
+    return bad

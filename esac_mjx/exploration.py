@@ -1,18 +1,21 @@
-"""Acting rules over pooled candidates: best-of-N, Thompson, UCB and TIDE (trajectory-integrated
-disagreement with its running-correlation gate), plus the deterministic evaluation rule."""
+"""Acting rules over pooled candidates: best-of-N, Thompson, UCB, TIDE (trajectory-integrated
+disagreement with its running-correlation gate) and one policy draw, as a table (`RULES`) from
+the config's `exploration` name to a scoring function; plus the exploration noise, the state the
+rules carry between steps (`ExploreState`) and the deterministic evaluation rule."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Callable, NamedTuple
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 
 from esac_mjx.backbones import Trajectory
-from esac_mjx.losses import pair_min_q
+from esac_mjx.config import ESACConfig
+from esac_mjx.critics import all_q, own_pair_score
 from esac_mjx.networks import CriticNet, PolicyNet, policy_forward
+from esac_mjx.types import Params
 
-Params = Any
 NUM_STATS = 6  # n, sum x, sum y, sum xx, sum yy, sum xy
 
 
@@ -75,19 +78,6 @@ def pick(cands: jax.Array, score: jax.Array) -> jax.Array:
     return jnp.take_along_axis(flat, best[:, None, None], axis=1)[:, 0]
 
 
-def all_q(critic_net: CriticNet, critic_params: Params, s: jax.Array, cands: jax.Array) -> jax.Array:
-    """Every critic on every candidate: s (E, obs), cands (K, E, N, d) -> (C, K, E, N)."""
-    sb = jnp.broadcast_to(s[None, :, None], cands.shape[:-1] + s.shape[-1:])
-    return jax.vmap(critic_net.apply, in_axes=(0, None, None))(critic_params, sb, cands)
-
-
-def own_pair_score(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,
-                   cands: jax.Array) -> jax.Array:
-    """Each candidate scored by its own head's pair-min q_k: (K, E, N)."""
-    sb = jnp.broadcast_to(s[None, :, None], cands.shape[:-1] + s.shape[-1:])
-    return pair_min_q(critic_net, critic_params, pairs, sb, cands)
-
-
 def ucb_score(q: jax.Array, beta: float) -> jax.Array:
     return q.mean(0) + beta * q.std(0)
 
@@ -125,3 +115,132 @@ def tide_score(q: jax.Array, preds: jax.Array, ring: TideRing, beta0: float
     info = {"tide_rho": rho, "tide_beta": beta, "delta_traj": delta.mean(),
             "delta_ratio": delta.mean() / jnp.maximum(delta0.mean(), 1e-12)}
     return score, ring, info
+
+
+# ---------------------------------------------------------------- the acting rules' table
+@flax.struct.dataclass
+class ExploreState:
+    """What the acting rules carry from one env step to the next, per seed."""
+    ring: TideRing
+    head: jax.Array  # (E,) Thompson head of each env, redrawn at episode start
+
+    @staticmethod
+    def create(cfg: ESACConfig, key: jax.Array, num_envs: int) -> "ExploreState":
+        """An empty TIDE ring (rho = 0: no bonus until decisions accumulate) and a uniform head
+        per env."""
+        return ExploreState(TideRing.create(cfg.tide_window),
+                            jax.random.randint(key, (num_envs,), 0, cfg.num_heads))
+
+    def redraw_heads(self, done: jax.Array, key: jax.Array, num_heads: int) -> "ExploreState":
+        """A fresh uniform Thompson head for each env whose episode ended (done > 0)."""
+        heads = jax.random.randint(key, done.shape, 0, num_heads)
+        return self.replace(head=jnp.where(done > 0, heads, self.head))
+
+
+def exploration_noise(a: jax.Array, log_alpha: jax.Array, noise_scale: float,
+                      key: jax.Array) -> jax.Array:
+    """clip(a + noise_scale * alpha * z, -1, 1), z ~ N(0, I): the generative actors' Gaussian
+    exploration noise, whose entropy the temperature tracks (losses.noise_entropy)."""
+    std = noise_scale * jnp.exp(log_alpha)
+    return jnp.clip(a + std * jax.random.normal(key, a.shape), -1.0, 1.0)
+
+
+class Scorer(NamedTuple):
+    """The static side of scoring: config and networks."""
+    cfg: ESACConfig
+    policy_net: PolicyNet
+    critic_net: CriticNet
+    pairs: jax.Array  # (K, 2) head k's critic pair (critics.critic_pairs)
+
+
+class Candidates(NamedTuple):
+    """What a rule scores: every head's candidates at every env's observation."""
+    obs: jax.Array      # (E, obs)
+    actions: jax.Array  # (K, E, N, d)
+    traj: Trajectory    # the chains' inputs and predictions at the TIDE points
+    policy: Params      # the K heads that drew them
+    critic: Params      # the C critics
+
+
+# (scorer, candidates, state, key) -> (score (K, E, N), new state, info); `pick` then takes each
+# env's argmax over its pooled K x N candidates. `key` is the rule's own: it shares no stream
+# with the chains that drew the candidates or with the exploration noise.
+ScoreFn = Callable[[Scorer, Candidates, ExploreState, jax.Array],
+                   tuple[jax.Array, ExploreState, dict[str, jax.Array]]]
+
+
+class ActingRule(NamedTuple):
+    score: ScoreFn
+    num_candidates: Callable[[ESACConfig], int]  # N per head and env
+    doc: str
+
+
+def _own_head_only(score: jax.Array, head: jax.Array) -> jax.Array:
+    """score (K, E, N) kept where k is env e's head, -inf elsewhere: the pooled argmax is then
+    the best of that head's own candidates."""
+    mine = jnp.arange(score.shape[0])[:, None, None] == head[None, :, None]
+    return jnp.where(mine, score, -jnp.inf)
+
+
+def _best_of_n(sc: Scorer, c: Candidates, ex: ExploreState, key: jax.Array):
+    return own_pair_score(sc.critic_net, c.critic, sc.pairs, c.obs, c.actions), ex, {}
+
+
+def _ucb(sc: Scorer, c: Candidates, ex: ExploreState, key: jax.Array):
+    q = all_q(sc.critic_net, c.critic, c.obs, c.actions)                   # (C, K, E, N)
+    return ucb_score(q, sc.cfg.ucb_beta), ex, {}
+
+
+def _tide(sc: Scorer, c: Candidates, ex: ExploreState, key: jax.Array):
+    q = all_q(sc.critic_net, c.critic, c.obs, c.actions)
+    preds = cross_head_predictions(sc.policy_net, c.policy, c.traj, c.obs)
+    score, ring, info = tide_score(q, preds, ex.ring, sc.cfg.tide_beta0)
+    return score, ex.replace(ring=ring), info
+
+
+def _thompson(sc: Scorer, c: Candidates, ex: ExploreState, key: jax.Array):
+    # Every head's chains ran on every env, and each env keeps its own head's: K x the acting
+    # FLOPs in large batched matmuls, where gathering one parameter copy per env would hold E
+    # copies of the policy (2.4 GB at 4096 envs) and run E tiny matmuls.
+    own = own_pair_score(sc.critic_net, c.critic, sc.pairs, c.obs, c.actions)
+    return _own_head_only(own, ex.head), ex, {}
+
+
+def _sample(sc: Scorer, c: Candidates, ex: ExploreState, key: jax.Array):
+    K, E = c.actions.shape[:2]
+    head = jax.random.randint(key, (E,), 0, K)
+    return _own_head_only(jnp.zeros(c.actions.shape[:-1]), head), ex, {}
+
+
+RULES: dict[str, ActingRule] = {
+    "tide": ActingRule(_tide, lambda cfg: cfg.num_particles,
+                       "argmax of mean_k Q_k + beta_t Delta_traj over all heads' candidates"),
+    "ucb": ActingRule(_ucb, lambda cfg: cfg.num_particles,
+                      "argmax of mean_k Q_k + ucb_beta std_k Q_k over all heads' candidates"),
+    "thompson": ActingRule(_thompson, lambda cfg: cfg.num_particles,
+                           "each env's episode head: the best of its N by its pair-min Q"),
+    "best_of_n": ActingRule(_best_of_n, lambda cfg: cfg.num_particles,
+                            "argmax over all heads' candidates, each by its head's pair-min Q"),
+    "sample": ActingRule(_sample, lambda cfg: 1,
+                         "one draw of a head chosen uniformly per env and step"),
+}
+
+
+# ---------------------------------------------------------------- evaluation
+EVAL_REDUCTIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "mean": lambda q: q.mean(0),
+    "min": lambda q: q.min(0),
+}
+
+
+def eval_reduction(cfg: ESACConfig) -> str:
+    """cfg.eval_reduce with 'auto' resolved: 'min' at K = 1 (SDAC's rule: the min of its twin
+    critics), 'mean' over the K critics at K >= 2 (ESAC's rule)."""
+    if cfg.eval_reduce != "auto":
+        return cfg.eval_reduce
+    return "min" if cfg.num_heads == 1 else "mean"
+
+
+def eval_score(cfg: ESACConfig, q: jax.Array) -> jax.Array:
+    """The deterministic rule's score of pooled candidates: q (C, K, E, N) -> (K, E, N)."""
+    return EVAL_REDUCTIONS[eval_reduction(cfg)](q)

@@ -1,49 +1,18 @@
-"""Pure loss functions: REDQ TD target, circular twin-Q pairing, Q-weighted generative policy loss
-(both candidate modes), bootstrap masks, temperature, and the Gaussian SAC losses."""
+"""Pure loss functions: REDQ TD target, Q-weighted generative policy loss (both candidate
+modes), bootstrap masks, temperature, and the Gaussian SAC losses. The critic read-outs they
+use (pairs, pair-min Q) live beside the critics, in `critics`."""
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from esac_mjx.backbones import Generative, sample_heads
-from esac_mjx.backbones import gaussian
+from esac_mjx.backbones import Generative, gaussian, sample_heads
 from esac_mjx.config import ESACConfig
+from esac_mjx.critics import apply_all, critic_pairs, pair_min_q, take_heads
 from esac_mjx.networks import CriticNet
-
-Params = Any
-
-
-def circular_pairs(num_heads: int) -> jax.Array:
-    """Row k = (k, (k + 1) % K): head k's pessimistic pair. K = 1 pairs SDAC's twin critics (0, 1)."""
-    if num_heads < 1:
-        raise ValueError(f"num_heads={num_heads} must be >= 1")
-    if num_heads == 1:
-        return jnp.asarray([[0, 1]], dtype=jnp.int32)
-    k = np.arange(num_heads)
-    return jnp.asarray(np.stack([k, (k + 1) % num_heads], axis=1), dtype=jnp.int32)
-
-
-def critic_pairs(cfg: ESACConfig) -> jax.Array:
-    """Pairs used for importance weights: circular, or (0, 1) for every head when critic_mode='shared'."""
-    if cfg.critic_mode == "shared":
-        return jnp.zeros((cfg.num_heads, 2), jnp.int32).at[:, 1].set(1)
-    return circular_pairs(cfg.num_heads)
-
-
-def take_heads(params: Params, idx: jax.Array) -> Params:
-    return jax.tree_util.tree_map(lambda p: p[idx], params)
-
-
-def pair_min_q(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,
-               a: jax.Array) -> jax.Array:
-    """q_k = min(Q_{pairs[k,0]}, Q_{pairs[k,1]})(s[k], a[k]); s, a carry a leading K axis -> (K, ...)."""
-    def one(col):
-        return jax.vmap(critic_net.apply)(take_heads(critic_params, pairs[:, col]), s, a)
-    return jnp.minimum(one(0), one(1))
+from esac_mjx.types import Params
 
 
 def importance_weights(q: jax.Array, alpha: jax.Array, c: float) -> jax.Array:
@@ -53,7 +22,8 @@ def importance_weights(q: jax.Array, alpha: jax.Array, c: float) -> jax.Array:
 
 def redq_target(q_next: jax.Array, subset: jax.Array, reward: jax.Array, terminal: jax.Array,
                 reward_scale: float, gamma: float) -> jax.Array:
-    """y = reward_scale r + gamma (1 - terminal) min_{i in subset} Qbar_i(s', a'). q_next: (C, B)."""
+    """y = reward_scale r + gamma (1 - terminal) min_{i in subset} Qbar_i(s', a');
+    q_next: (C, B)."""
     return reward_scale * reward + gamma * (1.0 - terminal) * jnp.min(q_next[subset], axis=0)
 
 
@@ -82,25 +52,17 @@ def alpha_loss(log_alpha: jax.Array, entropy: jax.Array, target_entropy: float) 
     return -log_alpha * jax.lax.stop_gradient(target_entropy - entropy)
 
 
-def best_of_n(critic_net: CriticNet, critic_params: Params, pair: jax.Array, s: jax.Array,
-              cands: jax.Array) -> jax.Array:
-    """Per state, the candidate with the highest min(Q_pair0, Q_pair1). s (B, obs), cands (B, N, d)."""
-    sb = jnp.broadcast_to(s[:, None, :], cands.shape[:-1] + s.shape[-1:])
-    q = pair_min_q(critic_net, critic_params, pair[None], sb[None], cands[None])[0]
-    return jnp.take_along_axis(cands, jnp.argmax(q, axis=-1)[:, None, None], axis=1)[:, 0]
-
-
 def critic_loss(critic_params: Params, critic_net: CriticNet, s: jax.Array, a: jax.Array,
                 y: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Sum over critics of each critic's MSE to the shared target y; also returns Q (C, B)."""
-    q = jax.vmap(critic_net.apply, in_axes=(0, None, None))(critic_params, s, a)
+    q = apply_all(critic_net, critic_params, s, a)
     return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1)), q
 
 
 def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Generative, policy_net,
                            critic_net, critic_params: Params, s: jax.Array, alpha: jax.Array,
                            key: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Q-weighted denoising / flow-matching loss, averaged over batch and heads (SPEC 'Policy update').
+    """Q-weighted denoising / flow-matching loss, averaged over batch and heads.
     Candidates come from the (stop-gradient) online heads, weights from each head's critic pair."""
     K, B, M = cfg.num_heads, s.shape[0], cfg.num_mc
     pairs = critic_pairs(cfg)
@@ -111,16 +73,16 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     eps = jax.random.normal(k_eps, (K, B, M, policy_net.action_dim))
 
     if cfg.policy_candidates == "policy":
-        cands, _ = sample_heads(gen, policy_net, frozen, jnp.broadcast_to(s[:, None], (B, M, s.shape[-1])),
-                                k_cand, (B, M, policy_net.action_dim))
+        s_m = jnp.broadcast_to(s[:, None], (B, M, s.shape[-1]))
+        cands, _ = sample_heads(gen, policy_net, frozen, s_m, k_cand, (B, M, policy_net.action_dim))
         x = gen.noise(cands, time[..., None], eps)                       # (K, B, M, d)
         target = gen.target(cands, eps)
         x_time = jnp.broadcast_to(time[..., None], (K, B, M))
         s_in = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
     else:  # "reverse": one noised point per state from head k's best-of-N action
         N = cfg.num_particles
-        pool, _ = sample_heads(gen, policy_net, frozen, jnp.broadcast_to(s[:, None], (B, N, s.shape[-1])),
-                               k_cand, (B, N, policy_net.action_dim))
+        s_n = jnp.broadcast_to(s[:, None], (B, N, s.shape[-1]))
+        pool, _ = sample_heads(gen, policy_net, frozen, s_n, k_cand, (B, N, policy_net.action_dim))
         s_pool = jnp.broadcast_to(s[None, :, None], (K, B, N, s.shape[-1]))
         q_pool = pair_min_q(critic_net, critic_params, pairs, s_pool, pool)
         best = jnp.take_along_axis(pool, jnp.argmax(q_pool, -1)[..., None, None], axis=2)[:, :, 0]
@@ -149,5 +111,5 @@ def sac_actor_loss(policy_params: Params, *, policy_net, critic_net, critic_para
     policy_params is stacked with a single head."""
     mean, log_std = jax.vmap(policy_net.apply, in_axes=(0, None))(policy_params, s)
     a, logp = gaussian.sample(mean[0], log_std[0], key)
-    q = jax.vmap(critic_net.apply, in_axes=(0, None, None))(take_heads(critic_params, jnp.arange(2)), s, a)
+    q = apply_all(critic_net, take_heads(critic_params, jnp.arange(2)), s, a)
     return jnp.mean(alpha * logp - jnp.min(q, axis=0)), logp

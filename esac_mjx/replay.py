@@ -5,7 +5,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from esac_mjx.agent import Batch
+from esac_mjx.types import Batch
 
 
 @flax.struct.dataclass

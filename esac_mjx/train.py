@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import flax.struct
 import jax
@@ -35,9 +35,33 @@ class TrainState:
     grad_steps: jax.Array  # update schedule stays a real branch, not a both-sides select
 
 
-def _acc_add(acc: dict, name: str, value: jax.Array, weight: jax.Array) -> None:
-    s, c = acc.get(name, (0.0, 0.0))
-    acc[name] = (s + value * weight, c + weight)
+class Mean(NamedTuple):
+    """A logged quantity as (weighted sum, total weight): sums add up over updates, iterations
+    and the epoch, and the epoch's mean is total / count."""
+    total: jax.Array
+    count: jax.Array
+
+
+def weighted(values: dict[str, jax.Array], weight: Any) -> dict[str, Mean]:
+    w = jnp.asarray(weight, jnp.float32)
+    return {k: Mean(v * w, w) for k, v in values.items()}
+
+
+def merge(*parts: dict[str, Mean]) -> dict[str, Mean]:
+    out: dict[str, Mean] = {}
+    for p in parts:
+        assert not out.keys() & p.keys(), f"metric logged twice: {out.keys() & p.keys()}"
+        out.update(p)
+    return out
+
+
+def cond_or_zeros(pred: jax.Array, fn: Callable[[Any], tuple[Any, Any]], carry: Any
+                  ) -> tuple[Any, Any]:
+    """fn(carry) -> (carry, out) where pred holds, else (carry, zeros shaped like out), as one
+    lax.cond (jax.eval_shape gives the skip branch fn's output structure)."""
+    _, shape = jax.eval_shape(fn, carry)
+    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+    return jax.lax.cond(pred, fn, lambda c: (c, zeros), carry)
 
 
 class Trainer:
@@ -46,12 +70,14 @@ class Trainer:
     def __init__(self, cfg: ESACConfig, env, *, num_envs: int, episode_length: int,
                  num_timesteps: int, num_eval_envs: int, eval_env=None):
         self.cfg, self.env, self.eval_env = cfg, env, eval_env if eval_env is not None else env
-        self.num_envs, self.episode_length, self.num_eval_envs = num_envs, episode_length, num_eval_envs
+        self.num_envs, self.episode_length = num_envs, episode_length
+        self.num_eval_envs = num_eval_envs
         self.obs_dim, self.action_dim = envs.env_dims(env)
         self.num_iterations = math.ceil(num_timesteps / num_envs)
         warm_iters = math.ceil(cfg.warmup_steps / num_envs)
         self.total_updates = max(self.num_iterations - warm_iters, 1) * cfg.updates_per_step
-        self.capacity = int(min(cfg.buffer_size, max(self.num_iterations * num_envs, cfg.batch_size)))
+        self.capacity = int(min(cfg.buffer_size,
+                                max(self.num_iterations * num_envs, cfg.batch_size)))
         self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
         self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one, in_axes=(0, 0, 0)))
@@ -59,13 +85,13 @@ class Trainer:
 
     # ---------------------------------------------------------------- init
     def init_seed(self, key: jax.Array) -> SeedState:
-        k_agent, k_ex, k_env, k_run = jax.random.split(key, 4)
+        k_agent, k_ex, k_env, k_run, k_reset = jax.random.split(key, 5)
         return SeedState(
             agent=self.agent.init(k_agent),
             explore=self.agent.init_explore(k_ex, self.num_envs),
             replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
             env=envs.reset(self.env, k_env, self.num_envs),
-            key=k_run, reset_key=jax.random.fold_in(k_env, 1))
+            key=k_run, reset_key=k_reset)
 
     def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
@@ -76,116 +102,7 @@ class Trainer:
         zero = jnp.zeros((), jnp.int32)
         return _placed(TrainState(seeds, zero, jnp.copy(zero)), sharding)
 
-    # ---------------------------------------------------------------- one iteration
-    def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
-        ag = self.agent
-        obs = ss.env.state.obs
-
-        def random_act(_):
-            a = jax.random.uniform(key, (self.num_envs, self.action_dim), minval=-1.0, maxval=1.0)
-            _, _, info = jax.eval_shape(ag.act, ss.agent, ss.explore, obs, key)
-            return a, ss.explore, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), info)
-
-        return jax.lax.cond(warm, random_act, lambda _: ag.act(ss.agent, ss.explore, obs, key), None)
-
-    def _update(self, ss: SeedState, key: jax.Array, g: jax.Array, acc: dict):
-        """One gradient step (critic; policy + targets every policy_delay; alpha every alpha_delay)."""
-        ag, cfg = self.agent, self.cfg
-        k_b, k_c, k_p, k_a = jax.random.split(key, 4)
-        batch = replay.sample(ss.replay, k_b, cfg.batch_size)
-        st, m = ag.critic_step(ss.agent, batch, k_c)
-        for k, v in m.items():
-            _acc_add(acc, k, v, 1.0)
-
-        def gated(fn, every, st, k):
-            if every == 1:  # no lax.cond: on a GPU each one reads its predicate back to the host
-                (st, m), weight = fn(st, batch, k), 1.0
-            else:
-                _, shape = jax.eval_shape(fn, st, batch, k)
-                zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
-                on = (g % every) == 0
-                st, m = jax.lax.cond(on, lambda s: fn(s, batch, k), lambda s: (s, zeros), st)
-                weight = on.astype(jnp.float32)
-            for name, v in m.items():
-                _acc_add(acc, name, v, weight)
-            return st
-
-        st = gated(ag.policy_step, cfg.policy_delay, st, k_p)
-        st = gated(ag.alpha_step, cfg.alpha_delay, st, k_a)
-        return ss.replace(agent=st)
-
-    def _iteration(self, ts: TrainState, pool: Any):
-        cfg = self.cfg
-        warm = ts.env_steps < cfg.warmup_steps
-
-        def per_seed(ss: SeedState, pool: Any):
-            acc: dict = {}
-            key, k_act, k_env, k_head, k_upd = jax.random.split(ss.key, 5)
-            action, explore, info = self._act(ss, warm, k_act)
-            for k, v in info.items():
-                _acc_add(acc, k, v, 1.0 - warm.astype(jnp.float32))
-            env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env, self.episode_length,
-                                                 pool=pool)
-            heads = jax.random.randint(k_head, done.shape, 0, cfg.num_heads)
-            explore = explore.replace(head=jnp.where(done > 0, heads, explore.head))
-            rb = replay.insert(ss.replay, tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal,
-                               tr.truncation)
-            _acc_add(acc, "train_episode_return", finished.sum() / jnp.maximum(done.sum(), 1.0), done.sum())
-            ss = ss.replace(env=env_c, explore=explore, replay=rb, key=key)
-            return ss, acc, k_upd
-
-        seeds, acc, k_upd = jax.vmap(per_seed)(ts.seeds, pool)
-        env_steps = ts.env_steps + self.num_envs
-        learn = env_steps >= cfg.warmup_steps
-
-        def updates(carry):
-            seeds, g = carry
-
-            def one(c, _):
-                seeds, g, = c
-                def per_seed(ss, key):
-                    a: dict = {}
-                    ss = self._update(ss, jax.random.fold_in(key, g), g, a)
-                    return ss, a
-                seeds, a = jax.vmap(per_seed)(seeds, k_upd)
-                return (seeds, g + 1), a
-
-            (seeds, g), a = jax.lax.scan(one, (seeds, g), None, length=cfg.updates_per_step)
-            return (seeds, g), jax.tree_util.tree_map(lambda x: x.sum(0), a)
-
-        _, a_shape = jax.eval_shape(updates, (seeds, ts.grad_steps))
-        skip = lambda c: (c, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), a_shape))
-        (seeds, g), upd_acc = jax.lax.cond(learn, updates, skip, (seeds, ts.grad_steps))
-        acc.update(upd_acc)
-        return TrainState(seeds, env_steps, g), acc
-
-    def _reset_pool(self, ts: TrainState) -> Any:
-        """Each seed's restart pool (cfg.reset_pool_size states), or None (then envs.step draws a
-        fresh reset, or the env's own auto_reset pool, every step). The same states all run long:
-        they come from the seed's fixed reset_key, recomputed (one batched reset) at each epoch's
-        start rather than stored, so how the run is split into epochs changes nothing."""
-        P = self.cfg.reset_pool_size
-        if P == 0 or hasattr(self.env, "auto_reset"):
-            return None
-        return jax.vmap(lambda k: envs.reset_pool(self.env, k, P))(ts.seeds.reset_key)
-
-    def _epoch_impl(self, ts: TrainState, length: int):
-        pool = self._reset_pool(ts)
-        ts, acc = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None, length=length)
-        # NaN guard: the first iteration (any seed) whose logged losses / Q values went non-finite.
-        bad = sum(~jnp.isfinite(s).reshape(length, -1).all(1) for s, _ in acc.values())
-        first_bad = jnp.min(jnp.where(bad > 0, jnp.arange(length), length))
-        acc = jax.tree_util.tree_map(lambda x: x.sum(0), acc)
-        # Means over the epoch; a quantity with no sample this epoch (e.g. losses in warm-up) reads 0.
-        metrics = {k: s / jnp.maximum(c, 1.0) for k, (s, c) in acc.items()}
-        metrics["alpha"] = jnp.exp(ts.seeds.agent.log_alpha)
-        metrics["buffer_size"] = ts.seeds.replay.size
-        metrics["train_episodes"] = acc["train_episode_return"][1]
-        metrics["first_nonfinite_iter"] = first_bad
-        params = (ts.seeds.agent.policy, ts.seeds.agent.critic, ts.seeds.agent.log_alpha)
-        metrics["params_finite"] = jnp.all(jnp.stack([jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(params)]))
-        return ts, metrics
-
+    # ---------------------------------------------------------------- one epoch
     def compile_epoch(self, ts: TrainState, length: int) -> None:
         """Compile epoch(ts, length)'s program now (it is then cached, so the call itself does not
         compile): lets benchmarks compile several programs at once, in threads, before timing."""
@@ -197,6 +114,109 @@ class Trainer:
         if len(sharding.device_set) > 1:
             ts = _placed(ts, sharding)
         return ts, m
+
+    def _epoch_impl(self, ts: TrainState, length: int):
+        pool = self._reset_pool(ts)
+        ts, per_iter = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None,
+                                    length=length)
+        # NaN guard: the first iteration (any seed) whose logged losses / Q values went non-finite.
+        bad = sum(~jnp.isfinite(m.total).reshape(length, -1).all(1) for m in per_iter.values())
+        first_bad = jnp.min(jnp.where(bad > 0, jnp.arange(length), length))
+        acc = jax.tree_util.tree_map(lambda x: x.sum(0), per_iter)
+        # Means over the epoch; a quantity with no sample this epoch (e.g. losses in warm-up) reads 0.
+        metrics = {k: m.total / jnp.maximum(m.count, 1.0) for k, m in acc.items()}
+        agent = ts.seeds.agent
+        metrics["alpha"] = jnp.exp(agent.log_alpha)
+        metrics["buffer_size"] = ts.seeds.replay.size
+        metrics["train_episodes"] = acc["train_episode_return"].count
+        metrics["first_nonfinite_iter"] = first_bad
+        params = (agent.policy, agent.critic, agent.log_alpha)
+        metrics["params_finite"] = jnp.all(jnp.stack(
+            [jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(params)]))
+        return ts, metrics
+
+    def _reset_pool(self, ts: TrainState) -> Any:
+        """Each seed's restart pool (cfg.reset_pool_size states), or None (then envs.step draws a
+        fresh reset, or the env's own auto_reset pool, every step). The same states all run long:
+        they come from the seed's fixed reset_key, recomputed (one batched reset) at each epoch's
+        start rather than stored, so how the run is split into epochs changes nothing."""
+        P = self.cfg.reset_pool_size
+        if P == 0 or hasattr(self.env, "auto_reset"):
+            return None
+        return jax.vmap(lambda k: envs.reset_pool(self.env, k, P))(ts.seeds.reset_key)
+
+    # ---------------------------------------------------------------- one iteration
+    def _iteration(self, ts: TrainState, pool: Any) -> tuple[TrainState, dict[str, Mean]]:
+        """Every seed acts and steps its envs once, then (after warm-up) learns."""
+        warm = ts.env_steps < self.cfg.warmup_steps
+        collect = lambda ss, p: self._collect(ss, warm, p)
+        seeds, collected, k_learn = jax.vmap(collect)(ts.seeds, pool)
+        env_steps = ts.env_steps + self.num_envs
+        learn = lambda carry: self._learn(*carry, k_learn)
+        (seeds, g), learned = cond_or_zeros(env_steps >= self.cfg.warmup_steps, learn,
+                                            (seeds, ts.grad_steps))
+        return TrainState(seeds, env_steps, g), merge(collected, learned)
+
+    def _collect(self, ss: SeedState, warm: jax.Array, pool: Any):
+        """One seed: act, step the envs, insert the transitions. Returns the seed's state, its
+        metrics and the key of this iteration's updates."""
+        key, k_act, k_env, k_head, k_learn = jax.random.split(ss.key, 5)
+        action, explore, info = self._act(ss, warm, k_act)
+        env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env,
+                                              self.episode_length, pool=pool)
+        explore = explore.redraw_heads(done, k_head, self.cfg.num_heads)
+        rb = replay.insert(ss.replay, tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal,
+                           tr.truncation)
+        n_done = done.sum()
+        ended = {"train_episode_return": Mean(finished.sum() / jnp.maximum(n_done, 1.0) * n_done,
+                                              n_done)}
+        metrics = merge(weighted(info, 1.0 - warm.astype(jnp.float32)), ended)
+        return ss.replace(env=env_c, explore=explore, replay=rb, key=key), metrics, k_learn
+
+    def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
+        """Uniform random actions during warm-up, the agent's acting rule after it."""
+        uniform = jax.random.uniform(key, (self.num_envs, self.action_dim), minval=-1.0,
+                                     maxval=1.0)
+
+        def policy_act(carry):
+            _, ex = carry
+            a, ex, info = self.agent.act(ss.agent, ex, ss.env.state.obs, key)
+            return (a, ex), info
+
+        (action, explore), info = cond_or_zeros(~warm, policy_act, (uniform, ss.explore))
+        return action, explore, info
+
+    def _learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array):
+        """cfg.updates_per_step gradient steps of every seed; metrics summed over them."""
+        def update_all(carry, _):
+            seeds, g = carry
+            one = lambda ss, key: self._update(ss, jax.random.fold_in(key, g), g)
+            seeds, m = jax.vmap(one)(seeds, keys)
+            return (seeds, g + 1), m
+
+        (seeds, g), m = jax.lax.scan(update_all, (seeds, g), None,
+                                     length=self.cfg.updates_per_step)
+        return (seeds, g), jax.tree_util.tree_map(lambda x: x.sum(0), m)
+
+    def _update(self, ss: SeedState, key: jax.Array, g: jax.Array):
+        """One gradient step (critic; policy + targets every policy_delay; alpha every
+        alpha_delay) of one seed."""
+        ag, cfg = self.agent, self.cfg
+        k_batch, k_critic, k_policy, k_alpha = jax.random.split(key, 4)
+        batch = replay.sample(ss.replay, k_batch, cfg.batch_size)
+        st, m_critic = ag.critic_step(ss.agent, batch, k_critic)
+
+        def every(n: int, step: Callable, st: AgentState, k: jax.Array):
+            if n == 1:  # no lax.cond: on a GPU each one reads its predicate back to the host
+                st, m = step(st, batch, k)
+                return st, weighted(m, 1.0)
+            on = (g % n) == 0
+            st, m = cond_or_zeros(on, lambda s: step(s, batch, k), st)
+            return st, weighted(m, on)
+
+        st, m_policy = every(cfg.policy_delay, ag.policy_step, st, k_policy)
+        st, m_alpha = every(cfg.alpha_delay, ag.alpha_step, st, k_alpha)
+        return ss.replace(agent=st), merge(weighted(m_critic, 1.0), m_policy, m_alpha)
 
     # ---------------------------------------------------------------- evaluation
     def _evaluate_one(self, policy, critic, key: jax.Array) -> jax.Array:
@@ -280,21 +300,56 @@ def _eval_keys(seed: int, num_seeds: int, epoch: int) -> jax.Array:
 
 
 def params_of(trainer: Trainer, ts: TrainState) -> dict[str, Any]:
-    ag = ts.seeds.agent
-    return {"policy": trainer.agent.acting_policy(ag), "critic": ag.critic, "log_alpha": ag.log_alpha}
+    return trainer.agent.policy_params(ts.seeds.agent)
+
+
+def seed_slice(params: dict[str, Any], i: int) -> dict[str, Any]:
+    """Seed i's slice of params with a leading seed axis (what `train` returns), for
+    `make_policy`: `make_policy(seed_slice(params, i))`."""
+    n = np.shape(params["log_alpha"])
+    if len(n) != 1:
+        raise ValueError(f"params have no seed axis (log_alpha has shape {n}); they are already "
+                         "one seed's")
+    if not -n[0] <= i < n[0]:
+        raise ValueError(f"seed index {i} is out of range for {n[0]} seed(s)")
+    return jax.tree_util.tree_map(lambda x: x[i], params)
+
+
+def _one_seed(params: dict[str, Any]) -> dict[str, Any]:
+    """params of one seed: as given, or the only slice of a seed axis of 1."""
+    n = np.shape(params["log_alpha"])
+    if len(n) == 0:
+        return params
+    if n != (1,):
+        raise ValueError(f"params hold {n[0]} seeds; pick one with "
+                         f"esac_mjx.seed_slice(params, i), 0 <= i < {n[0]}")
+    return seed_slice(params, 0)
 
 
 def policy_factory(trainer: Trainer) -> Callable:
     agent = trainer.agent
 
-    def make_policy(params: dict[str, Any], deterministic: bool = True):
-        """One seed's slice of `params` -> policy(obs, key) -> (action, extras)."""
+    def make_policy(params: dict[str, Any], deterministic: bool = False):
+        """policy(obs, key) -> (action, extras) of one seed's params: those `train` returned for
+        num_seeds=1 as they are, or `seed_slice(params, i)` of several seeds. obs is (obs,) or
+        (E, obs).
+
+        deterministic=True: the evaluation rule (Agent.deterministic_action). deterministic=False
+        (Brax's default): training's acting rule with its exploration noise, all drawn from `key`
+        (Agent.explore_action). A policy keeps no state between calls, so every call acts as
+        training does with a fresh exploration state: TIDE's Pearson ring is empty (rho = 0: no
+        disagreement bonus, candidates scored by mean_k Q_k), Thompson draws each observation's
+        head anew. The Gaussian actor samples its tanh-Gaussian either way but for
+        deterministic=True, which takes its mean."""
+        p = _one_seed(params)
+
         def policy(obs: jax.Array, key: jax.Array):
             single = obs.ndim == 1
             o = obs[None] if single else obs
-            a = agent.deterministic_action(params["policy"], params["critic"], o, key)
-            if not deterministic:
-                a = agent._noise(a, params["log_alpha"], jax.random.fold_in(key, 1))
+            if deterministic:
+                a = agent.deterministic_action(p["policy"], p["critic"], o, key)
+            else:
+                a = agent.explore_action(p, o, key)
             return (a[0] if single else a), {}
         return policy
 
@@ -377,8 +432,6 @@ def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds:
 def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int, num_seeds: int,
                t_start: float) -> tuple[Metrics, TrainState]:
     """One compiled epoch, then evaluation and host-side metrics."""
-    from esac_mjx import checkpoint
-
     t0 = time.time()
     g0 = int(ts.grad_steps)
     ts, m = trainer.epoch(ts, length)
@@ -391,7 +444,7 @@ def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int
         "env_steps_per_s": length * trainer.num_envs / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
         "epoch_time_s": dt, "wall_time_s": time.time() - t_start,
     })
-    bad = checkpoint.nonfinite_report(metrics)
+    bad = diagnostics.nonfinite_report(metrics)
     if not bool(np.all(metrics.pop("params_finite"))):
         bad.append("params")
     metrics["nonfinite"] = bad

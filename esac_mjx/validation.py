@@ -1,13 +1,19 @@
-"""Argument checks that run before anything is compiled; each error names the value and what is allowed."""
+"""Argument checks that run before anything is compiled; each error names the value and what is
+allowed."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from esac_mjx import envs
 from esac_mjx.config import ESACConfig
 
-if TYPE_CHECKING:  # train imports this module
-    from esac_mjx.train import Trainer
+
+class Sized(Protocol):
+    """What the memory estimate reads of a trainer (train.Trainer has it all)."""
+    agent: Any      # with init(key) -> AgentState
+    capacity: int   # replay slots per seed
+    obs_dim: int
+    action_dim: int
 
 
 def _int_at_least(name: str, value: Any, low: int) -> None:
@@ -32,7 +38,7 @@ def check_train_args(*, environment: Any, num_timesteps: int, num_envs: int, epi
                          f"(min(buffer_size={config.buffer_size}, num_timesteps={num_timesteps}))")
 
 
-def estimate_bytes(trainer: "Trainer") -> dict[str, int]:
+def estimate_bytes(trainer: Sized) -> dict[str, int]:
     """Per-seed device bytes of the replay buffer and of params + targets + Adam moments."""
     import jax
 
@@ -44,7 +50,7 @@ def estimate_bytes(trainer: "Trainer") -> dict[str, int]:
             "agent": int(state)}
 
 
-def check_memory(trainer: "Trainer", num_seeds: int, free_bytes: int | None = None) -> None:
+def check_memory(trainer: Sized, num_seeds: int, free_bytes: int | None = None) -> None:
     """Fail before allocating when buffer + params + optimizer states exceed the device's free memory
     (where JAX reports it), suggesting a smaller buffer_size or fewer seeds."""
     import jax

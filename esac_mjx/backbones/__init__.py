@@ -1,59 +1,25 @@
-"""Generative backbones share one interface (`Generative`); the Gaussian SAC actor stands apart."""
+"""Generative backbones share one interface (`Generative`, in `base`); the Gaussian SAC actor's
+tanh-Gaussian stands apart (`gaussian`). Members import `base`, never this package's namespace."""
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable
 
-import jax
-
+from esac_mjx.backbones import diffusion, flow, gaussian
+from esac_mjx.backbones.base import (Generative, PredictFn, Trajectory, sample_heads,
+                                     tide_indices)
 from esac_mjx.config import ESACConfig
-from esac_mjx.networks import PolicyNet, policy_forward
 
-# f(x, time, s) -> prediction, already bound to one head's params.
-PredictFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+__all__ = ["Generative", "PredictFn", "Trajectory", "gaussian", "make_generative", "sample_heads",
+           "tide_indices"]
 
-
-class Trajectory(NamedTuple):
-    """Network inputs and own prediction at the TIDE points; leading axis P (one per point)."""
-    x: jax.Array     # (P, ..., d) input of the call
-    time: jax.Array  # (P,) time value fed to the network
-    pred: jax.Array  # (P, ..., d) the chain's own prediction there
-
-
-class Generative(NamedTuple):
-    """Pure functions of one generative backbone, with its schedule closed over."""
-    sample: Callable[[PredictFn, jax.Array, jax.Array, tuple[int, ...]], tuple[jax.Array, Trajectory]]
-    noise: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]   # (a0, time, eps) -> x
-    target: Callable[[jax.Array, jax.Array], jax.Array]             # (a0, eps) -> regression target
-    draw_time: Callable[[jax.Array, tuple[int, ...]], jax.Array]    # (key, shape) -> time
-    invert: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (x_t, time, eps) -> a0 estimate
+GENERATIVE: dict[str, Callable[[ESACConfig], Generative]] = {
+    "diffusion": diffusion.make,
+    "flow": flow.make,
+}
 
 
 def make_generative(cfg: ESACConfig) -> Generative:
-    if cfg.backbone == "diffusion":
-        from esac_mjx.backbones.diffusion import make
-    elif cfg.backbone == "flow":
-        from esac_mjx.backbones.flow import make
-    else:
-        raise ValueError(f"backbone={cfg.backbone!r} is not generative; allowed: 'diffusion', 'flow'")
-    return make(cfg)
-
-
-def tide_indices(cfg: ESACConfig) -> jax.Array:
-    """Positions in the chain's call order (n = T-1 first) of the TIDE points n in cfg.tide_points."""
-    import jax.numpy as jnp
-    T = cfg.denoise_steps
-    return jnp.asarray([T - 1 - n for n in cfg.tide_points], dtype=jnp.int32)
-
-
-def sample_heads(gen: Generative, net: PolicyNet, params: dict, s: jax.Array, key: jax.Array,
-                 shape: tuple[int, ...]) -> tuple[jax.Array, Trajectory]:
-    """Run every head's chain in one vmapped call. `params` has a leading head axis K; `s` is
-    shared by all heads (shape[:-1] + (obs,)).
-    Returns actions (K, *shape) and a Trajectory with leading axes (K, P, ...)."""
-    K = jax.tree_util.tree_leaves(params)[0].shape[0]
-    keys = jax.random.split(key, K)
-
-    def one(p, k):
-        return gen.sample(lambda x, t, ss: policy_forward(net, p, x, t, ss), s, k, shape)
-
-    return jax.vmap(one)(params, keys)
+    if cfg.backbone not in GENERATIVE:
+        raise ValueError(f"backbone={cfg.backbone!r} is not generative; allowed: "
+                         f"{list(GENERATIVE)}")
+    return GENERATIVE[cfg.backbone](cfg)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx.backbones import Generative, PredictFn, Trajectory, tide_indices
+from esac_mjx.backbones.base import Generative, PredictFn, Trajectory, tide_indices
 from esac_mjx.config import ESACConfig
 
 
