@@ -1,6 +1,9 @@
 """Acting rules and update steps of the agent on random inputs (no environment)."""
 from __future__ import annotations
 
+import contextlib
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +22,7 @@ TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_partic
 def make(**over):
     cfg = presets.get("quick", **{**TINY, **over})
     ag = Agent(cfg, OBS, ACT, total_updates=100)
-    st = ag.init(jax.random.PRNGKey(0))
+    st = jax.jit(ag.init)(jax.random.PRNGKey(0))  # one compile, where eager init runs dozens
     return cfg, ag, st
 
 
@@ -88,7 +91,8 @@ def test_thompson_acts_with_each_envs_own_head():
     key = jax.random.PRNGKey(5)
     a = np.asarray(ag.act(st, ex, obs, key)[0])
     s = jnp.broadcast_to(obs[:, None], (E, cfg.num_particles, OBS))
-    cands, _ = sample_heads(ag.gen, ag.policy_net, st.policy_target, s, jax.random.split(key)[0],
+    k_chain = jax.random.split(key, 3)[0]  # act: chains, noise, rule = split(key, 3)
+    cands, _ = sample_heads(ag.gen, ag.policy_net, st.policy_target, s, k_chain,
                             (E, cfg.num_particles, ACT))
     for e, h in enumerate(np.asarray(ex.head)):
         q = [np.asarray(jax.vmap(ag.critic_net.apply, in_axes=(0, None, None))(
@@ -111,13 +115,163 @@ def test_sac_act_and_update():
 
 def test_shared_critic_gives_identical_weights_independent_differs():
     """Theorem 1's premise: with critic_mode='shared' every head's importance weights coincide."""
-    from esac_mjx import losses
+    from esac_mjx import critics, losses
     for mode, same in (("shared", True), ("independent", False)):
         cfg, ag, st = make(num_heads=3, critic_mode=mode)
         s = jax.random.normal(jax.random.PRNGKey(1), (6, OBS))
         cands = jax.random.uniform(jax.random.PRNGKey(2), (6, 8, ACT), minval=-1, maxval=1)
         K = cfg.num_heads
         sK = jnp.broadcast_to(s[None, :, None], (K, 6, 8, OBS))
-        q = losses.pair_min_q(ag.critic_net, st.critic, ag.pairs, sK, jnp.broadcast_to(cands, (K, 6, 8, ACT)))
+        q = critics.pair_min_q(ag.critic_net, st.critic, ag.pairs, sK,
+                               jnp.broadcast_to(cands, (K, 6, 8, ACT)))
         w = np.asarray(losses.importance_weights(q, 1.0, 5.0))
         assert np.allclose(w[0], w[1]) and np.allclose(w[1], w[2]) if same else not np.allclose(w[0], w[1])
+
+
+def test_eval_reduce_auto_is_min_at_one_head_and_mean_above():
+    """Deterministic evaluation: the pooled candidates' argmax of min_c Q_c (SDAC's rule, 'auto'
+    at K = 1) or mean_c Q_c ('auto' at K >= 2), against a numpy reference on the same draws."""
+    E2, n = 16, 8
+    obs = jax.random.normal(jax.random.PRNGKey(4), (E2, OBS))
+    key = jax.random.PRNGKey(1)
+    for over, auto in ((dict(num_heads=1, backbone="diffusion", exploration="best_of_n"), "min"),
+                       (dict(num_heads=3), "mean")):
+        cfg, ag, st = make(eval_candidates=n, **over)
+        s = jnp.broadcast_to(obs[:, None], (E2, n, OBS))
+        cands, _ = sample_heads(ag.gen, ag.policy_net, st.policy_target, s, key, (E2, n, ACT))
+        sK = jnp.broadcast_to(s, cands.shape[:-1] + (OBS,))
+        q = np.stack([np.asarray(ag.critic_net.apply(
+            jax.tree_util.tree_map(lambda p: p[c], st.critic), sK, cands), np.float64)
+            for c in range(cfg.num_critics)])                                 # (C, K, E, n)
+        cands = np.asarray(cands)                                             # (K, E, n, d)
+        flat = cands.transpose(1, 0, 2, 3).reshape(E2, -1, ACT)
+        want = {}
+        for name, red in (("mean", q.mean(0)), ("min", q.min(0))):
+            best = red.transpose(1, 0, 2).reshape(E2, -1).argmax(-1)
+            want[name] = flat[np.arange(E2), best]
+        assert not np.allclose(want["mean"], want["min"])  # the two rules pick differently here
+        for rule in ("auto", "mean", "min"):
+            a = Agent(cfg.replace(eval_reduce=rule), OBS, ACT, 100)
+            got = jax.jit(a.deterministic_action)(st.policy_target, st.critic, obs, key)
+            np.testing.assert_allclose(np.asarray(got), want[auto if rule == "auto" else rule],
+                                       rtol=1e-5, atol=1e-6, err_msg=f"{over} {rule}")
+
+
+@contextlib.contextmanager
+def recorded_keys():
+    """Every key that esac_mjx code passes to a jax.random function while tracing, as
+    (key identity, function, extra args). A traced key is known by its tracer object (kept alive
+    so no id is reused), a concrete one by its value."""
+    uses, alive = [], []
+    names = ("split", "fold_in", "normal", "uniform", "randint", "bernoulli", "permutation")
+    originals = {n: getattr(jax.random, n) for n in names}
+
+    def wrap(name, fn):
+        def recording(key, *args, **kw):
+            if sys._getframe(1).f_globals.get("__name__", "").startswith("esac_mjx"):
+                traced = isinstance(key, jax.core.Tracer)
+                alive.append(key)
+                uses.append((id(key) if traced else np.asarray(key).tobytes(), name, repr(args)))
+            return fn(key, *args, **kw)
+        return recording
+
+    for n, fn in originals.items():
+        setattr(jax.random, n, wrap(n, fn))
+    try:
+        yield uses
+    finally:
+        for n, fn in originals.items():
+            setattr(jax.random, n, fn)
+
+
+def assert_each_key_used_once(uses):
+    """A key feeds one consumer; several fold_ins of distinct data are the one exception. With
+    partitionable threefry split(k, n)[i] == fold_in(k, i), so a key both split and folded (or
+    sampled from) gives two consumers the same stream."""
+    by_key: dict = {}
+    for key, name, args in uses:
+        by_key.setdefault(key, []).append((name, args))
+    for calls in by_key.values():
+        folds = [c for c in calls if c[0] == "fold_in"]
+        ok = len(calls) == 1 or (len(folds) == len(calls) and len(set(folds)) == len(folds))
+        assert ok, f"one key used by {calls}"
+
+
+class KeyEnv:
+    """A stand-in env without physics whose state keeps the key that reset it."""
+    action_size = ACT
+
+    def reset(self, rng):
+        from brax.envs.base import State
+        z = jnp.zeros(())
+        return State(None, jax.random.normal(rng, (OBS,)), z, z, {}, {"reset_rng": rng})
+
+
+def test_each_key_feeds_one_consumer():
+    """The stochastic policy (its chains, noise, rule and fresh exploration state), the 'sample'
+    rule's head draw and a seed's init (envs, restart pool) each draw from keys of their own;
+    checked on the traced programs (jax.make_jaxpr: no compile). The restart pool's key and its
+    states' keys are no env's first reset key (reset_key once equalled env 1's)."""
+    from esac_mjx import envs
+    from esac_mjx.train import make_train, policy_factory
+    obs = jax.random.normal(jax.random.PRNGKey(4), (E, OBS))
+    cfg, _, st = make()
+    for rule in ("tide", "thompson", "sample"):
+        ag = Agent(cfg.replace(exploration=rule), OBS, ACT, 100)
+
+        def act(st, k_ex, k_act):
+            return ag.act(st, ag.init_explore(k_ex, E), obs, k_act)
+
+        with recorded_keys() as uses:
+            jax.make_jaxpr(ag.explore_action)(ag.policy_params(st), obs, jax.random.PRNGKey(5))
+            jax.make_jaxpr(act)(st, jax.random.PRNGKey(3), jax.random.PRNGKey(6))
+        assert len(uses) >= 8, uses
+        assert_each_key_used_once(uses)
+
+    env = KeyEnv()
+    tr = make_train(cfg, env, num_envs=E, episode_length=10, num_timesteps=100, num_eval_envs=2)
+
+    def seed_and_pool(key):
+        ss = tr.init_seed(key)
+        return ss, envs.reset_pool(env, ss.reset_key, 8)
+
+    def seed_then_act(key):
+        ss, pool = seed_and_pool(key)
+        policy = policy_factory(tr)(tr.agent.policy_params(ss.agent))
+        return pool, policy(ss.env.state.obs, ss.key)
+
+    with recorded_keys() as uses:
+        jax.make_jaxpr(seed_then_act)(jax.random.PRNGKey(0))
+    assert_each_key_used_once(uses)
+    ss, pool = jax.jit(seed_and_pool)(jax.random.PRNGKey(0))
+    firsts = {np.asarray(k).tobytes() for k in ss.env.state.info["reset_rng"]}
+    assert len(firsts) == E and np.asarray(ss.reset_key).tobytes() not in firsts
+    assert not firsts & {np.asarray(k).tobytes() for k in pool.info["reset_rng"]}
+
+
+def test_stochastic_policy_noise_is_independent_of_the_chains():
+    """make_policy(deterministic=False): with zero policy nets a flow head's draw is its clipped
+    initial latent, so the noise z = (a_noisy - a_clean) / std must not repeat the latents of the
+    chosen candidate (it did when the noise key was head 1's chain key)."""
+    from esac_mjx import envs
+    from esac_mjx.train import make_train, policy_factory
+    n_env, scale = 256, 1e-3
+    over = dict(TINY, num_heads=2, exploration="best_of_n", num_particles=1, eval_candidates=1,
+                init_alpha=1.0)
+    out = []
+    for noise in (0.0, scale):
+        tr = make_train(presets.get("quick", **over, noise_scale=noise),
+                        envs.make_env("point_mass"), num_envs=2, episode_length=10,
+                        num_timesteps=100, num_eval_envs=2)
+        st = tr.agent.init(jax.random.PRNGKey(0))
+        params = {"policy": jax.tree_util.tree_map(jnp.zeros_like, st.policy_target),
+                  "critic": st.critic, "log_alpha": st.log_alpha}
+        policy = jax.jit(policy_factory(tr)(params, deterministic=False))
+        obs = jax.random.normal(jax.random.PRNGKey(1), (n_env, tr.obs_dim))
+        out.append(np.asarray(policy(obs, jax.random.PRNGKey(2))[0]))
+    clean, noisy = out
+    inside = np.abs(clean) < 0.99          # neither the latent nor the noisy action was clipped
+    z = ((noisy - clean) / scale)[inside]
+    assert inside.mean() > 0.5 and 0.7 < z.std() < 1.3
+    assert np.mean(np.isclose(z, clean[inside], atol=1e-2)) < 0.05
+    assert abs(np.corrcoef(z, clean[inside])[0, 1]) < 0.2

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from esac_mjx import exploration, losses, networks, replay
+from esac_mjx import critics, exploration, losses, networks, replay
 from esac_mjx.backbones import gaussian
 from esac_mjx.config import ESACConfig
 from numpy_reference import (ATOL, RTOL, critic_setup, f32, init_stacked, np64, np_critic, np_softmax, rng, tree_rel_diff)
@@ -23,21 +23,21 @@ from numpy_reference import (ATOL, RTOL, critic_setup, f32, init_stacked, np64, 
 # ----------------------------------------------------------------------------- 1. pairing
 @pytest.mark.parametrize("K", [2, 3, 4, 5, 6])
 def test_circular_pairs(K):
-    got = np.asarray(losses.circular_pairs(K))
+    got = np.asarray(critics.circular_pairs(K))
     want = np.array([[k, (k + 1) % K] for k in range(K)])
     np.testing.assert_array_equal(got, want)
 
 
 def test_circular_pairs_single_head_is_twin_critics():
-    np.testing.assert_array_equal(np.asarray(losses.circular_pairs(1)), [[0, 1]])
+    np.testing.assert_array_equal(np.asarray(critics.circular_pairs(1)), [[0, 1]])
 
 
 @pytest.mark.parametrize("K", [1, 2, 5])
 def test_critic_pairs_modes(K):
-    shared = np.asarray(losses.critic_pairs(ESACConfig(num_heads=K, critic_mode="shared")))
+    shared = np.asarray(critics.critic_pairs(ESACConfig(num_heads=K, critic_mode="shared")))
     np.testing.assert_array_equal(shared, np.tile([[0, 1]], (K, 1)))
-    indep = np.asarray(losses.critic_pairs(ESACConfig(num_heads=K)))
-    np.testing.assert_array_equal(indep, np.asarray(losses.circular_pairs(K)))
+    indep = np.asarray(critics.critic_pairs(ESACConfig(num_heads=K)))
+    np.testing.assert_array_equal(indep, np.asarray(critics.circular_pairs(K)))
 
 
 # ----------------------------------------------------------------------------- 2. REDQ target
@@ -87,7 +87,7 @@ def test_pair_min_q_real_critic(pairs):
     r = rng(4)
     s = r.normal(size=(K, 5, obs))
     a = r.uniform(-1, 1, size=(K, 5, d))
-    got = np.asarray(losses.pair_min_q(net, params, jnp.asarray(pairs, jnp.int32), f32(s), f32(a)))
+    got = np.asarray(critics.pair_min_q(net, params, jnp.asarray(pairs, jnp.int32), f32(s), f32(a)))
     want = np.stack([np.minimum(np_critic(params, i, s[k], a[k]), np_critic(params, j, s[k], a[k]))
                      for k, (i, j) in enumerate(pairs)])
     assert got.shape == (K, 5)

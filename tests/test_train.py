@@ -215,3 +215,30 @@ def test_trainer_restarts_from_the_seeds_fixed_reset_pool():
     assert len(firsts) == 4 and np.isfinite(float(m["critic_loss"][0]))
     for o in firsts:
         assert np.isclose(pool_obs, o, atol=1e-6).all(1).any(), (o, pool_obs)
+
+
+def test_make_policy_takes_trains_params_and_seed_slices(trainer):
+    """make_policy takes `train`'s params of one seed as they are (seed axis of 1) and
+    seed_slice(params, i) of several; deterministic=True is the evaluation rule, the default
+    (False) adds training's exploration."""
+    from esac_mjx.train import policy_factory
+    make_policy = policy_factory(trainer)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (3, trainer.obs_dim))
+    key = jax.random.PRNGKey(1)
+    two = jax.device_get(params_of(trainer, trainer.init(seed_keys(0, 2))))
+    one = jax.tree_util.tree_map(lambda x: x[:1], two)
+    p0 = esac_mjx.seed_slice(two, 0)
+    want = trainer.agent.deterministic_action(p0["policy"], p0["critic"], obs, key)
+    for params in (one, p0):
+        det = make_policy(params, deterministic=True)
+        np.testing.assert_allclose(np.asarray(det(obs, key)[0]), np.asarray(want), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(det(obs[0], key)[0]), np.asarray(want[0]),
+                                   rtol=1e-6)
+    a = np.asarray(make_policy(one)(obs, key)[0])
+    assert a.shape == want.shape and np.all(np.abs(a) <= 1) and not np.allclose(a, want)
+    p1 = esac_mjx.seed_slice(two, 1)
+    assert not np.allclose(leaves(p1["policy"])[0], leaves(p0["policy"])[0])
+    with pytest.raises(ValueError, match=r"2 seeds; pick one with esac_mjx.seed_slice"):
+        make_policy(two)
+    with pytest.raises(ValueError, match="seed index 2 is out of range for 2"):
+        esac_mjx.seed_slice(two, 2)
