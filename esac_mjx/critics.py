@@ -12,7 +12,8 @@ from esac_mjx.types import Params
 
 
 def circular_pairs(num_heads: int) -> jax.Array:
-    """Row k = (k, (k + 1) % K): head k's pessimistic pair. K = 1 pairs SDAC's twin critics (0, 1)."""
+    """Row k = (k, (k + 1) % K): head k's pessimistic pair. K = 1 pairs SDAC's twin critics
+    (0, 1)."""
     if num_heads < 1:
         raise ValueError(f"num_heads={num_heads} must be >= 1")
     if num_heads == 1:

@@ -35,7 +35,8 @@ def decision_stats(x: jax.Array, y: jax.Array) -> jax.Array:
     x = x.reshape(x.shape[0], -1)
     y = y.reshape(y.shape[0], -1)
     n = jnp.full((x.shape[0],), x.shape[1], x.dtype)
-    return jnp.stack([n, x.sum(1), y.sum(1), (x * x).sum(1), (y * y).sum(1), (x * y).sum(1)], axis=1)
+    return jnp.stack([n, x.sum(1), y.sum(1), (x * x).sum(1), (y * y).sum(1), (x * y).sum(1)],
+                     axis=1)
 
 
 def pearson_from_totals(t: jax.Array) -> jax.Array:
@@ -84,7 +85,8 @@ def ucb_score(q: jax.Array, beta: float) -> jax.Array:
 
 def cross_head_predictions(policy_net: PolicyNet, policy_params: Params, traj: Trajectory,
                            s: jax.Array) -> jax.Array:
-    """All K heads' predictions on every candidate's saved chain inputs: (K_eval, K_cand, P, E, N, d).
+    """All K heads' predictions on every candidate's saved chain inputs:
+    (K_eval, K_cand, P, E, N, d).
     The diagonal (a head on its own chain) is re-used from the chain; only the K(K-1) off-diagonal
     blocks are computed, in one batched call."""
     K = traj.x.shape[0]
@@ -95,15 +97,16 @@ def cross_head_predictions(policy_net: PolicyNet, policy_params: Params, traj: T
     sb = jnp.broadcast_to(s[None, None, :, None], x_off.shape[1:-1] + s.shape[-1:])
     fwd = lambda p, x, t, s: policy_forward(policy_net, p, x, t, s)
     off = jax.vmap(fwd, in_axes=(0, 0, None, None))(policy_params, x_off, t, sb)
-    ext = jnp.concatenate([traj.pred[:, None], off], axis=1)            # ext[h, j]: head h on cand (h+j)%K
-    idx = (jnp.arange(K)[None, :] - jnp.arange(K)[:, None]) % K         # full[h, c] = ext[h, (c-h)%K]
+    # ext[h, j]: head h on candidate (h + j) % K
+    ext = jnp.concatenate([traj.pred[:, None], off], axis=1)
+    idx = (jnp.arange(K)[None, :] - jnp.arange(K)[:, None]) % K  # full[h, c] = ext[h, (c-h)%K]
     return ext[jnp.arange(K)[:, None], idx]
 
 
 def tide_score(q: jax.Array, preds: jax.Array, ring: TideRing, beta0: float
                ) -> tuple[jax.Array, TideRing, dict[str, jax.Array]]:
-    """Score = Qbar + beta_t Delta_traj with beta_t = beta0 max(0, rho_t); rho_t from the ring before
-    this step's decisions are pushed. Returns (score, new ring, info)."""
+    """Score = Qbar + beta_t Delta_traj with beta_t = beta0 max(0, rho_t); rho_t from the ring
+    before this step's decisions are pushed. Returns (score, new ring, info)."""
     delta = trajectory_disagreement(jnp.moveaxis(preds, 2, 1))          # (K_cand, E, N)
     sigma_q = q.std(0)
     rho = ring.rho()

@@ -123,7 +123,7 @@ class Trainer:
         bad = sum(~jnp.isfinite(m.total).reshape(length, -1).all(1) for m in per_iter.values())
         first_bad = jnp.min(jnp.where(bad > 0, jnp.arange(length), length))
         acc = jax.tree_util.tree_map(lambda x: x.sum(0), per_iter)
-        # Means over the epoch; a quantity with no sample this epoch (e.g. losses in warm-up) reads 0.
+        # Means over the epoch; a quantity with no sample this epoch (losses in warm-up) reads 0.
         metrics = {k: m.total / jnp.maximum(m.count, 1.0) for k, m in acc.items()}
         agent = ts.seeds.agent
         metrics["alpha"] = jnp.exp(agent.log_alpha)
@@ -220,7 +220,8 @@ class Trainer:
 
     # ---------------------------------------------------------------- evaluation
     def _evaluate_one(self, policy, critic, key: jax.Array) -> jax.Array:
-        """Return of the first episode of each of num_eval_envs envs under the deterministic rule."""
+        """Return of the first episode of each of num_eval_envs envs under the deterministic
+        rule."""
         env, n = self.eval_env, self.num_eval_envs
         k_reset, k_run = jax.random.split(key)
         st = jax.vmap(env.reset)(jax.random.split(k_reset, n))

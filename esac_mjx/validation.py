@@ -22,7 +22,8 @@ def _int_at_least(name: str, value: Any, low: int) -> None:
 
 
 def check_train_args(*, environment: Any, num_timesteps: int, num_envs: int, episode_length: int,
-                     num_seeds: int, num_evals: int, num_eval_envs: int, config: ESACConfig) -> None:
+                     num_seeds: int, num_evals: int, num_eval_envs: int,
+                     config: ESACConfig) -> None:
     if isinstance(environment, str):
         envs.check_name(environment)
     for name, value in (("num_timesteps", num_timesteps), ("num_envs", num_envs),
@@ -51,8 +52,8 @@ def estimate_bytes(trainer: Sized) -> dict[str, int]:
 
 
 def check_memory(trainer: Sized, num_seeds: int, free_bytes: int | None = None) -> None:
-    """Fail before allocating when buffer + params + optimizer states exceed the device's free memory
-    (where JAX reports it), suggesting a smaller buffer_size or fewer seeds."""
+    """Fail before allocating when buffer + params + optimizer states exceed the device's free
+    memory (where JAX reports it), suggesting a smaller buffer_size or fewer seeds."""
     import jax
 
     if free_bytes is None:
@@ -67,8 +68,10 @@ def check_memory(trainer: Sized, num_seeds: int, free_bytes: int | None = None) 
     need = num_seeds * sum(per_seed.values())
     if need > free_bytes:
         cap = trainer.capacity
-        fit = max(0, int(free_bytes / num_seeds - per_seed["agent"]) * cap // max(per_seed["replay"], 1))
+        fit = max(0, int(free_bytes / num_seeds - per_seed["agent"]) * cap
+                  // max(per_seed["replay"], 1))
         raise MemoryError(
-            f"this run needs about {need / 2**30:.2f} GiB on each device ({num_seeds} seed(s) per device x "
-            f"(replay {per_seed['replay'] / 2**30:.2f} GiB + agent {per_seed['agent'] / 2**30:.3f} GiB)) "
-            f"but only {free_bytes / 2**30:.2f} GiB is free; use buffer_size <= {fit} or fewer seeds")
+            f"this run needs about {need / 2**30:.2f} GiB on each device ({num_seeds} seed(s) "
+            f"per device x (replay {per_seed['replay'] / 2**30:.2f} GiB + agent "
+            f"{per_seed['agent'] / 2**30:.3f} GiB)) but only {free_bytes / 2**30:.2f} GiB is "
+            f"free; use buffer_size <= {fit} or fewer seeds")

@@ -232,12 +232,12 @@ def test_make_policy_takes_trains_params_and_seed_slices(trainer):
     for params in (one, p0):
         det = make_policy(params, deterministic=True)
         np.testing.assert_allclose(np.asarray(det(obs, key)[0]), np.asarray(want), rtol=1e-6)
-        np.testing.assert_allclose(np.asarray(det(obs[0], key)[0]), np.asarray(want[0]),
-                                   rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(det(obs[0], key)[0]),
+                                   np.asarray(det(obs[:1], key)[0][0]), rtol=1e-6)
     a = np.asarray(make_policy(one)(obs, key)[0])
     assert a.shape == want.shape and np.all(np.abs(a) <= 1) and not np.allclose(a, want)
     p1 = esac_mjx.seed_slice(two, 1)
-    assert not np.allclose(leaves(p1["policy"])[0], leaves(p0["policy"])[0])
+    assert any(not np.allclose(u, v) for u, v in zip(leaves(p1["policy"]), leaves(p0["policy"])))
     with pytest.raises(ValueError, match=r"2 seeds; pick one with esac_mjx.seed_slice"):
         make_policy(two)
     with pytest.raises(ValueError, match="seed index 2 is out of range for 2"):

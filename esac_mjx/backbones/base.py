@@ -27,11 +27,12 @@ class Generative(NamedTuple):
     noise: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]   # (a0, time, eps) -> x
     target: Callable[[jax.Array, jax.Array], jax.Array]             # (a0, eps) -> regression target
     draw_time: Callable[[jax.Array, tuple[int, ...]], jax.Array]    # (key, shape) -> time
-    invert: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (x_t, time, eps) -> a0 estimate
+    invert: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (x_t, time, eps) -> a0
 
 
 def tide_indices(cfg: ESACConfig) -> jax.Array:
-    """Positions in the chain's call order (n = T-1 first) of the TIDE points n in cfg.tide_points."""
+    """Positions in the chain's call order (n = T-1 first) of the TIDE points n in
+    cfg.tide_points."""
     T = cfg.denoise_steps
     return jnp.asarray([T - 1 - n for n in cfg.tide_points], dtype=jnp.int32)
 
