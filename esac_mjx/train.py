@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import flax.struct
 import jax
@@ -14,6 +14,11 @@ import numpy as np
 from esac_mjx import diagnostics, envs, hosts, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
+from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
+from esac_mjx.policy import policy_factory, seed_slice
+
+__all__ = ["Trainer", "make_train", "params_of", "policy_factory", "seed_keys", "seed_slice",
+           "train"]
 
 Metrics = dict[str, Any]
 
@@ -33,35 +38,6 @@ class TrainState:
     seeds: SeedState       # every leaf has a leading seed axis
     env_steps: jax.Array   # shared by all seeds (they run in lockstep); kept unbatched so the
     grad_steps: jax.Array  # update schedule stays a real branch, not a both-sides select
-
-
-class Mean(NamedTuple):
-    """A logged quantity as (weighted sum, total weight): sums add up over updates, iterations
-    and the epoch, and the epoch's mean is total / count."""
-    total: jax.Array
-    count: jax.Array
-
-
-def weighted(values: dict[str, jax.Array], weight: Any) -> dict[str, Mean]:
-    w = jnp.asarray(weight, jnp.float32)
-    return {k: Mean(v * w, w) for k, v in values.items()}
-
-
-def merge(*parts: dict[str, Mean]) -> dict[str, Mean]:
-    out: dict[str, Mean] = {}
-    for p in parts:
-        assert not out.keys() & p.keys(), f"metric logged twice: {out.keys() & p.keys()}"
-        out.update(p)
-    return out
-
-
-def cond_or_zeros(pred: jax.Array, fn: Callable[[Any], tuple[Any, Any]], carry: Any
-                  ) -> tuple[Any, Any]:
-    """fn(carry) -> (carry, out) where pred holds, else (carry, zeros shaped like out), as one
-    lax.cond (jax.eval_shape gives the skip branch fn's output structure)."""
-    _, shape = jax.eval_shape(fn, carry)
-    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
-    return jax.lax.cond(pred, fn, lambda c: (c, zeros), carry)
 
 
 class Trainer:
@@ -174,7 +150,8 @@ class Trainer:
         return ss.replace(env=env_c, explore=explore, replay=rb, key=key), metrics, k_learn
 
     def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
-        """Uniform random actions during warm-up, the agent's acting rule after it."""
+        """Uniform random actions during warm-up, the agent's acting rule after it. Both draw
+        from `key`: exactly one of the two actions is used."""
         uniform = jax.random.uniform(key, (self.num_envs, self.action_dim), minval=-1.0,
                                      maxval=1.0)
 
@@ -302,59 +279,6 @@ def _eval_keys(seed: int, num_seeds: int, epoch: int) -> jax.Array:
 
 def params_of(trainer: Trainer, ts: TrainState) -> dict[str, Any]:
     return trainer.agent.policy_params(ts.seeds.agent)
-
-
-def seed_slice(params: dict[str, Any], i: int) -> dict[str, Any]:
-    """Seed i's slice of params with a leading seed axis (what `train` returns), for
-    `make_policy`: `make_policy(seed_slice(params, i))`."""
-    n = np.shape(params["log_alpha"])
-    if len(n) != 1:
-        raise ValueError(f"params have no seed axis (log_alpha has shape {n}); they are already "
-                         "one seed's")
-    if not -n[0] <= i < n[0]:
-        raise ValueError(f"seed index {i} is out of range for {n[0]} seed(s)")
-    return jax.tree_util.tree_map(lambda x: x[i], params)
-
-
-def _one_seed(params: dict[str, Any]) -> dict[str, Any]:
-    """params of one seed: as given, or the only slice of a seed axis of 1."""
-    n = np.shape(params["log_alpha"])
-    if len(n) == 0:
-        return params
-    if n != (1,):
-        raise ValueError(f"params hold {n[0]} seeds; pick one with "
-                         f"esac_mjx.seed_slice(params, i), 0 <= i < {n[0]}")
-    return seed_slice(params, 0)
-
-
-def policy_factory(trainer: Trainer) -> Callable:
-    agent = trainer.agent
-
-    def make_policy(params: dict[str, Any], deterministic: bool = False):
-        """policy(obs, key) -> (action, extras) of one seed's params: those `train` returned for
-        num_seeds=1 as they are, or `seed_slice(params, i)` of several seeds. obs is (obs,) or
-        (E, obs).
-
-        deterministic=True: the evaluation rule (Agent.deterministic_action). deterministic=False
-        (Brax's default): training's acting rule with its exploration noise, all drawn from `key`
-        (Agent.explore_action). A policy keeps no state between calls, so every call acts as
-        training does with a fresh exploration state: TIDE's Pearson ring is empty (rho = 0: no
-        disagreement bonus, candidates scored by mean_k Q_k), Thompson draws each observation's
-        head anew. The Gaussian actor samples its tanh-Gaussian either way but for
-        deterministic=True, which takes its mean."""
-        p = _one_seed(params)
-
-        def policy(obs: jax.Array, key: jax.Array):
-            single = obs.ndim == 1
-            o = obs[None] if single else obs
-            if deterministic:
-                a = agent.deterministic_action(p["policy"], p["critic"], o, key)
-            else:
-                a = agent.explore_action(p, o, key)
-            return (a[0] if single else a), {}
-        return policy
-
-    return make_policy
 
 
 def train(environment: Any, num_timesteps: int, *, config: ESACConfig | None = None,
