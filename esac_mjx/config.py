@@ -13,6 +13,7 @@ BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
 PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
 POLICY_SHARINGS = ("independent", "backbone")
+EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
@@ -111,6 +112,10 @@ class ESACConfig:
     prior_scale: float = _f(0.0, "randomized prior functions (Osband et al. 2018): each head's "
                             "output plus prior_scale x a fixed, never-trained copy of its network "
                             "with its own init; 0 = off; generative backbones only")
+    eval_reduce: str = _f("auto", f"how deterministic evaluation scores the pooled candidates, one "
+                          f"of {EVAL_REDUCES}: mean or min over the critics' Q; auto = min of the "
+                          "twin critics at K = 1 (SDAC's rule), mean over the K critics at K >= 2 "
+                          "(ESAC's rule); the Gaussian actor evaluates its mean action instead")
 
     def replace(self, **changes: Any) -> "ESACConfig":
         return dataclasses.replace(self, **changes)
@@ -137,6 +142,7 @@ class ESACConfig:
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS, "activation": ACTIVATIONS,
             "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
+            "eval_reduce": EVAL_REDUCES,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)
