@@ -13,7 +13,7 @@ import sys
 import time
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
-from esac_mjx import presets, resume, rundir
+from esac_mjx import cli_flags, presets, resume, rundir
 from esac_mjx.config import ESACConfig, field_docs
 from esac_mjx.envs import default_episode_length, known_envs
 
@@ -24,18 +24,11 @@ if TYPE_CHECKING:  # for annotations only
 
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
             "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
+WANDB_MODES = ("offline", "online", "disabled")
 
 
 def _parse_tuple(text: str) -> tuple[int, ...]:
     return tuple(int(x) for x in text.replace("x", ",").split(",") if x.strip())
-
-
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean (use true/false)")
 
 
 def episode_length_of(args: argparse.Namespace) -> int:
@@ -45,14 +38,18 @@ def episode_length_of(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="esac-train", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        allow_abbrev=False,
+        prog="esac-train", formatter_class=cli_flags.HelpFormatter, allow_abbrev=False,
         description="Train ESAC / SDAC / SAC on an MJX environment; with no flags, a short "
                     "CPU-friendly run of the 'quick' preset on the embedded point_mass task. The method, "
                     "its equations and each departure from the paper, with the config field that "
                     "controls it: docs/algorithm.md.")
     p.add_argument("--env", default=DEFAULTS["env"], help=f"environment, one of {known_envs()}")
     p.add_argument("--preset", default=DEFAULTS["preset"], help=f"named config, one of {presets.names()}")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="start a new run from a saved config.json (or the run directory holding "
+                        "it): its env, preset, sizes, seeds and full config; flags given beside it "
+                        "override its values (--preset: that preset with the saved run's own "
+                        "overrides). Not a resume: it writes a new run directory")
     p.add_argument("--num-timesteps", type=int, default=DEFAULTS["num_timesteps"], help="env steps per seed")
     p.add_argument("--num-envs", type=int, default=DEFAULTS["num_envs"], help="parallel envs per seed")
     p.add_argument("--episode-length", type=int, default=None,
@@ -61,35 +58,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="first seed (seeds are seed..seed+n-1)")
     p.add_argument("--num-evals", type=int, default=DEFAULTS["num_evals"], help="epochs (one eval after each)")
     p.add_argument("--num-eval-envs", type=int, default=DEFAULTS["num_eval_envs"], help="eval episodes per seed")
-    p.add_argument("--logdir", default=None, help="run directory (default runs/<env>-<preset>-<time>)")
+    p.add_argument("--logdir", default=None, help="run directory (default: runs/<env>-<preset>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the run saved in RUN_DIR (only execution flags may change)")
-    p.add_argument("--overwrite", action="store_true",
+    p.add_argument("--overwrite", action=argparse.BooleanOptionalAction, default=False,
                    help="delete what --logdir holds first (a new run refuses a non-empty one)")
-    p.add_argument("--no-checkpoint", action="store_true", help="do not write checkpoints")
-    p.add_argument("--no-render", action="store_true", help="do not render a rollout of the final "
-                   "policy into the run directory at the end (esac-render RUN_DIR does it later)")
-    p.add_argument("--quiet", action="store_true", help="no per-epoch progress lines (the summary path "
-                   "is still printed)")
+    # Stored as no_checkpoint / no_render: the names config.json and the --resume rules use.
+    p.add_argument("--checkpoint", dest="no_checkpoint", action=cli_flags.NegatedFlag,
+                   default=False, help="write a checkpoint after each epoch (--resume needs one)")
+    p.add_argument("--render", dest="no_render", action=cli_flags.NegatedFlag, default=False,
+                   help="render a rollout of the final policy into the run directory at the end "
+                        "(esac-render RUN_DIR does it later)")
+    p.add_argument("--quiet", action=argparse.BooleanOptionalAction, default=False,
+                   help="no per-epoch progress lines (the summary path is still printed)")
+    w = p.add_argument_group("Weights & Biases (pip install 'esac-mjx[wandb]')")
+    w.add_argument("--wandb", action=argparse.BooleanOptionalAction, default=False,
+                   help="also log each epoch's scalars to W&B, with the keys and steps of "
+                        "metrics.jsonl and TensorBoard: one W&B run per seed, grouped by the run "
+                        "directory's name, files under RUN_DIR/wandb/")
+    w.add_argument("--wandb-project", default=None, help="W&B project (default: esac-mjx)")
+    w.add_argument("--wandb-mode", default=None, choices=WANDB_MODES,
+                   help="W&B mode (default: $WANDB_MODE, else offline: nothing leaves the machine until "
+                        "`wandb sync RUN_DIR/wandb/offline-run-*`)")
     h = p.add_argument_group("multi-host (one process per host; see esac_mjx.hosts)")
-    h.add_argument("--distributed", action="store_true",
+    h.add_argument("--distributed", action=argparse.BooleanOptionalAction, default=False,
                    help="jax.distributed.initialize() with cluster auto-detection (SLURM, Open MPI, TPU)")
     h.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (explicit launch)")
     h.add_argument("--num-processes", type=int, default=None, help="processes in the run (explicit launch)")
     h.add_argument("--process-id", type=int, default=None, help="this process's index (explicit launch)")
-    g = p.add_argument_group("config fields (override the preset)")
-    docs = field_docs()
+    g = p.add_argument_group("config fields (override the preset; each shows ESACConfig's default, "
+                             "then the presets that set another value)")
+    helps = cli_flags.field_help(field_docs())
     for f in dataclasses.fields(ESACConfig):
         flag = "--" + f.name.replace("_", "-")
         d = f.default
+        kind: dict[str, Any]
         if isinstance(d, bool):
-            typ: Any = _parse_bool
-        elif isinstance(d, tuple):
-            typ = _parse_tuple
+            kind = {"action": argparse.BooleanOptionalAction}
         else:
-            typ = type(d)
-        g.add_argument(flag, dest="cfg_" + f.name, type=typ, default=None,
-                       help=f"{docs[f.name]} (default: {d!r} or the preset's)")
+            kind = {"type": _parse_tuple if isinstance(d, tuple) else type(d),
+                    "metavar": f.name.upper()}
+        # default None: not given, so the preset's (or --config's) value stands
+        g.add_argument(flag, dest="cfg_" + f.name, default=None, help=helps[f.name], **kind)
     return p
 
 
@@ -116,6 +126,14 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
 
     saved: dict[str, Any] = {}
     changed: dict[str, tuple[Any, Any]] = {}
+    if args.resume and args.config:
+        raise UsageError("--config starts a new run and --resume continues one: give one of them")
+    try:
+        cli_flags.check_wandb(args)
+        from_file = (cli_flags.apply_config_file(args, resume.given_flags(build_parser(), argv))
+                     if args.config else {})  # the saved run's values where argv gives none
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     if args.resume:
         if args.overwrite:
             raise UsageError("--overwrite and --resume exclude each other (--overwrite deletes the "
@@ -146,7 +164,8 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
                                                if d.startswith("cfg_")}}
         run_dir = args.resume
     else:
-        overrides = {k[4:]: v for k, v in vars(args).items() if k.startswith("cfg_") and v is not None}
+        overrides = {**from_file, **{k[4:]: v for k, v in vars(args).items()
+                                     if k.startswith("cfg_") and v is not None}}
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         # ':' of playground:<Name> is not a portable file name
         run_dir = args.logdir or os.path.join("runs", f"{args.env.replace(':', '_')}-{args.preset}-{stamp}")
@@ -213,7 +232,8 @@ def _run(args: argparse.Namespace, command: str, run_dir: str, cfg: ESACConfig, 
             notes = [("Changed on resume", resume.describe_changes(changed))] if args.resume else []
             log = RunLog(run_dir, num_seeds=args.num_seeds, seed=args.seed,
                          num_timesteps=args.num_timesteps, command=command, quiet=args.quiet,
-                         resumed=bool(args.resume), notes=notes, saved_metrics={
+                         resumed=bool(args.resume), notes=notes, wandb=cli_flags.wandb_init(args),
+                         saved_metrics={
                              s: checkpoint.saved_metrics(ckpt_dir, s)
                              for s in checkpoint.saved_steps(run_dir)} if args.resume else None)
     except rundir.RunDirError as e:
@@ -274,10 +294,10 @@ def _config_record(args: argparse.Namespace, cfg: ESACConfig, overrides: dict, s
     import jax
 
     now = datetime.datetime.now().isoformat()
-    cli_args = {k: getattr(args, k) for k in ("env", "preset", "num_timesteps", "num_envs",
-                                              "episode_length", "num_seeds", "seed", "num_evals",
-                                              "num_eval_envs", "no_checkpoint")}
+    cli_args = {k: getattr(args, k) for k in cli_flags.CLI_RECORD}
     base = saved or {"command": command, "started": now}
+    if args.config and not saved:
+        base["from_config"] = os.path.abspath(args.config)
     resumes = list(saved.get("resumes", []))
     if saved:
         resumes.append({"command": command, "started": now, "device": str(jax.devices()[0]),
@@ -334,14 +354,13 @@ def rollout_returns(policy: Callable, env: "Env", episodes: int, episode_length:
 
 def build_eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="esac-eval", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-        allow_abbrev=False,
+        prog="esac-eval", formatter_class=cli_flags.HelpFormatter, allow_abbrev=False,
         description="Evaluate a run's saved policy (deterministic rule) on its environment.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="an esac-train run directory")
     p.add_argument("--episodes", type=int, default=10, help="episodes (run in parallel)")
     p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (0-based)")
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (epoch); default latest")
-    p.add_argument("--episode-length", type=int, default=None, help="default: the run's")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (epoch) (default: the latest)")
+    p.add_argument("--episode-length", type=int, default=None, help="time limit (default: the run's)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes' initial states")
     return p
 

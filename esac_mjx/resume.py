@@ -10,8 +10,8 @@ from typing import Any, Sequence
 
 from esac_mjx.config import EXECUTION_ONLY
 
-EXECUTION_FLAGS = ("quiet", "no_render", "no_checkpoint", "distributed", "coordinator",
-                   "num_processes", "process_id")
+EXECUTION_FLAGS = ("quiet", "no_render", "no_checkpoint", "wandb", "wandb_project", "wandb_mode",
+                   "distributed", "coordinator", "num_processes", "process_id")
 
 
 class ResumeError(ValueError):
@@ -46,7 +46,8 @@ def resume_changes(args: argparse.Namespace, given: set[str], saved: dict[str, A
                 refused.append(f"--logdir {new} (the run is {args.resume})")
             continue
         if dest == "overwrite":
-            refused.append("--overwrite (it would delete the run being resumed)")
+            if new:
+                refused.append("--overwrite (it would delete the run being resumed)")
             continue
         if dest.startswith("cfg_"):
             old, ok = saved["config"].get(dest[4:]), dest[4:] in EXECUTION_ONLY
@@ -73,6 +74,15 @@ def resume_changes(args: argparse.Namespace, given: set[str], saved: dict[str, A
     return changed
 
 
+def switch(dest: str, on: bool) -> str:
+    """How the command line spells a --x/--no-x flag set to `on` (no_x dests: --no-x is True)."""
+    name = flag(dest)[2:]
+    if name.startswith("no-"):
+        name, on = name[3:], not on
+    return f"--{name}" if on else f"--no-{name}"
+
+
 def describe_changes(changed: dict[str, tuple[Any, Any]]) -> str:
     return ", ".join(f"{flag(d)} {plain(o)} -> {plain(n)}" if not isinstance(n, bool) or
-                     d.startswith("cfg_") else flag(d) for d, (o, n) in changed.items()) or "none"
+                     d.startswith("cfg_") else switch(d, n) for d, (o, n) in changed.items()
+                     ) or "none"

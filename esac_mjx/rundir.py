@@ -25,7 +25,7 @@ from typing import Any, Callable, Iterator
 
 LOCK_NAME = ".lock"
 RUN_ENTRIES = ("config.json", "metrics.jsonl", "summary.md", "tb", "plots", "checkpoints",
-               "MUJOCO_LOG.TXT")
+               "wandb", "MUJOCO_LOG.TXT")
 # Left behind by a write that a kill or a full disk cut short.
 TEMP_PATTERNS = ("*.tmp", "checkpoints/*.orbax-checkpoint-tmp*",
                  "checkpoints/*/*.orbax-checkpoint-tmp*")

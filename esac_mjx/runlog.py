@@ -1,10 +1,11 @@
 """A CLI run's outputs beside config.json and checkpoints/: metrics.jsonl (one row per epoch per
-seed), TensorBoard event files (tb/seed_<n>/, step = env steps), plots/*.png redrawn after each
+seed), TensorBoard event files (tb/seed_<n>/, step = env steps), optionally Weights & Biases runs
+(one per seed, the same keys and steps, files under wandb/), plots/*.png redrawn after each
 evaluation, a progress line per epoch, and summary.md at the end.
 
 Everything here works on the host-side metrics that `train` hands to `progress_fn` (numpy arrays
 with a leading seed axis, or scalars): it never touches a device array, so it adds no host sync.
-TensorBoard and plotting failures are reported as warnings and never stop training."""
+TensorBoard, W&B and plotting failures are reported as warnings and never stop training."""
 from __future__ import annotations
 
 import json
@@ -73,10 +74,12 @@ class RunLog:
                  command: str = "", quiet: bool = False, tensorboard: bool = True, plots: bool = True,
                  resumed: bool = False, prefix: str = "[esac-train]",
                  saved_metrics: dict[int, dict[str, Any]] | None = None,
-                 notes: Sequence[tuple[str, str]] = ()):
+                 notes: Sequence[tuple[str, str]] = (), wandb: dict[str, Any] | None = None):
         """`saved_metrics` ({checkpoint step: the epoch metrics it was saved with}) lets a resumed
         run rebuild rows that a kill cut off after their checkpoint; `notes` are extra
-        (name, value) rows of the summary table."""
+        (name, value) rows of the summary table; `wandb`, keywords of `wandb.init` (e.g.
+        project, mode), turns on W&B logging: one run per seed, its config the config.json's
+        config and cli (with that seed), grouped by the run directory's name."""
         self.run_dir, self.num_seeds, self.seed = run_dir, num_seeds, seed
         self.num_timesteps, self.command, self.quiet, self.resumed = num_timesteps, command, quiet, resumed
         self.prefix, self.saved_metrics, self.notes = prefix, saved_metrics or {}, list(notes)
@@ -95,6 +98,8 @@ class RunLog:
         self.plots = plots
         self._tensorboard_on = tensorboard
         self.writers: list[Any] | None = None
+        self._wandb_init = wandb
+        self.wandb_runs: list[Any] = []
         self.title = self._title()
 
     def _open_writers(self, purge_step: int | None = None) -> None:
@@ -109,6 +114,27 @@ class RunLog:
                                           purge_step=purge_step) for i in range(self.num_seeds)]
         except Exception as e:  # noqa: BLE001 - never stop a run for its logs
             self._warn("tensorboard", f"TensorBoard logging off: {e!r}")
+
+    def _open_wandb(self) -> None:
+        if self._wandb_init is None:
+            return
+        kw, self._wandb_init = self._wandb_init, None
+        try:
+            import wandb
+            record = self._config()
+            base = {**record.get("config", {}), **record.get("cli", {}),
+                    "run_dir": os.path.abspath(self.run_dir)}
+            group = os.path.basename(os.path.abspath(self.run_dir))
+            for i in range(self.num_seeds):
+                s = self.seed + i
+                # create_new: several live runs (one per seed), and a W&B run the caller may
+                # hold in this process is neither finished nor taken over
+                self.wandb_runs.append(wandb.init(**{
+                    "dir": self.run_dir, "group": group, "config": {**base, "seed": s},
+                    "name": group if self.num_seeds == 1 else f"{group}-seed_{s}",
+                    "reinit": "create_new", **kw}))
+        except Exception as e:  # noqa: BLE001
+            self._warn("wandb", f"W&B logging off: {e!r}")
 
     # ---------------------------------------------------------------- helpers
     def _warn(self, what: str, msg: str) -> None:
@@ -157,6 +183,7 @@ class RunLog:
             raise OSError(e.errno, e.strerror, self.metrics_path) from e
         self.rows.extend(rows)
         self._tensorboard(step, rows)
+        self._wandb(step, rows)
 
     def reconcile(self, epochs_done: int) -> None:
         """Make metrics.jsonl agree with the checkpoint of `epochs_done` epochs that the run
@@ -195,6 +222,14 @@ class RunLog:
                 w.flush()
         except Exception as e:  # noqa: BLE001
             self._warn("tensorboard", f"TensorBoard write failed: {e!r}")
+
+    def _wandb(self, step: int, rows: list[dict[str, Any]]) -> None:
+        self._open_wandb()
+        try:
+            for run, r in zip(self.wandb_runs, rows):
+                run.log({k: v for k, v in r.items() if k != "seed" and _is_scalar(v)}, step=step)
+        except Exception as e:  # noqa: BLE001
+            self._warn("wandb", f"W&B log failed: {e!r}")
 
     def redraw(self) -> list[str]:
         """plots/returns.png, diagnostics.png, throughput.png from every row so far."""
@@ -272,7 +307,7 @@ class RunLog:
         return "\n".join(lines) + "\n"
 
     def finish(self, status: str = "finished") -> str:
-        """Write summary.md (also after an error: `status` says so); close TensorBoard."""
+        """Write summary.md (also after an error: `status` says so); close TensorBoard and W&B."""
         if self.writers:
             for w in self.writers:
                 try:
@@ -280,5 +315,11 @@ class RunLog:
                 except Exception:  # noqa: BLE001
                     pass
             self.writers = None
+        for run in self.wandb_runs:
+            try:
+                run.finish(exit_code=0 if status == "finished" else 1)
+            except Exception as e:  # noqa: BLE001
+                self._warn("wandb", f"W&B finish failed: {e!r}")
+        self.wandb_runs = []
         rundir.write_text(self.summary_path, self.summary(status))
         return self.summary_path
