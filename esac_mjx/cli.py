@@ -11,10 +11,11 @@ import platform
 import shlex
 import sys
 import time
-from typing import TYPE_CHECKING, Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 from esac_mjx import cli_flags, presets, resume, rundir
-from esac_mjx.config import ESACConfig, field_docs
+from esac_mjx.config import ESACConfig
 from esac_mjx.envs import default_episode_length, known_envs
 
 if TYPE_CHECKING:  # for annotations only
@@ -24,41 +25,44 @@ if TYPE_CHECKING:  # for annotations only
 
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
             "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
-WANDB_MODES = ("offline", "online", "disabled")
-
-
-def _parse_tuple(text: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in text.replace("x", ",").split(",") if x.strip())
 
 
 def episode_length_of(args: argparse.Namespace) -> int:
     """--episode-length, else the env's default (100 on the embedded toy task, else 1000)."""
-    return args.episode_length if args.episode_length is not None else default_episode_length(args.env)
+    if args.episode_length is not None:
+        return args.episode_length
+    return default_episode_length(args.env)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="esac-train", formatter_class=cli_flags.HelpFormatter, allow_abbrev=False,
         description="Train ESAC / SDAC / SAC on an MJX environment; with no flags, a short "
-                    "CPU-friendly run of the 'quick' preset on the embedded point_mass task. The method, "
-                    "its equations and each departure from the paper, with the config field that "
-                    "controls it: docs/algorithm.md.")
+                    "CPU-friendly run of the 'quick' preset on the embedded point_mass task. The "
+                    "method, its equations and each departure from the paper, with the config "
+                    "field that controls it: docs/algorithm.md.")
     p.add_argument("--env", default=DEFAULTS["env"], help=f"environment, one of {known_envs()}")
-    p.add_argument("--preset", default=DEFAULTS["preset"], help=f"named config, one of {presets.names()}")
+    p.add_argument("--preset", default=DEFAULTS["preset"],
+                   help=f"named config, one of {presets.names()}")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="start a new run from a saved config.json (or the run directory holding "
                         "it): its env, preset, sizes, seeds and full config; flags given beside it "
                         "override its values (--preset: that preset with the saved run's own "
                         "overrides). Not a resume: it writes a new run directory")
-    p.add_argument("--num-timesteps", type=int, default=DEFAULTS["num_timesteps"], help="env steps per seed")
-    p.add_argument("--num-envs", type=int, default=DEFAULTS["num_envs"], help="parallel envs per seed")
+    for name, what in (("num_timesteps", "env steps per seed"),
+                       ("num_envs", "parallel envs per seed")):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=DEFAULTS[name], help=what)
     p.add_argument("--episode-length", type=int, default=None,
-                   help="time limit (default: 100 on point_mass, 1000 on the Brax and Playground envs)")
-    p.add_argument("--num-seeds", type=int, default=DEFAULTS["num_seeds"], help="seeds in one program")
+                   help="time limit (default: 100 on point_mass, 1000 on the Brax and Playground "
+                        "envs)")
+    p.add_argument("--num-seeds", type=int, default=DEFAULTS["num_seeds"],
+                   help="seeds in one program")
     p.add_argument("--seed", type=int, default=0, help="first seed (seeds are seed..seed+n-1)")
-    p.add_argument("--num-evals", type=int, default=DEFAULTS["num_evals"], help="epochs (one eval after each)")
-    p.add_argument("--num-eval-envs", type=int, default=DEFAULTS["num_eval_envs"], help="eval episodes per seed")
-    p.add_argument("--logdir", default=None, help="run directory (default: runs/<env>-<preset>-<time>)")
+    for name, what in (("num_evals", "epochs (one eval after each)"),
+                       ("num_eval_envs", "eval episodes per seed")):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=DEFAULTS[name], help=what)
+    p.add_argument("--logdir", default=None,
+                   help="run directory (default: runs/<env>-<preset>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue the run saved in RUN_DIR (only execution flags may change)")
     p.add_argument("--overwrite", action=argparse.BooleanOptionalAction, default=False,
@@ -71,42 +75,25 @@ def build_parser() -> argparse.ArgumentParser:
                         "(esac-render RUN_DIR does it later)")
     p.add_argument("--quiet", action=argparse.BooleanOptionalAction, default=False,
                    help="no per-epoch progress lines (the summary path is still printed)")
-    w = p.add_argument_group("Weights & Biases (pip install 'esac-mjx[wandb]')")
-    w.add_argument("--wandb", action=argparse.BooleanOptionalAction, default=False,
-                   help="also log each epoch's scalars to W&B, with the keys and steps of "
-                        "metrics.jsonl and TensorBoard: one W&B run per seed, grouped by the run "
-                        "directory's name, files under RUN_DIR/wandb/")
-    w.add_argument("--wandb-project", default=None, help="W&B project (default: esac-mjx)")
-    w.add_argument("--wandb-mode", default=None, choices=WANDB_MODES,
-                   help="W&B mode (default: $WANDB_MODE, else offline: nothing leaves the machine until "
-                        "`wandb sync RUN_DIR/wandb/offline-run-*`)")
+    cli_flags.add_wandb_flags(p)
     h = p.add_argument_group("multi-host (one process per host; see esac_mjx.hosts)")
     h.add_argument("--distributed", action=argparse.BooleanOptionalAction, default=False,
-                   help="jax.distributed.initialize() with cluster auto-detection (SLURM, Open MPI, TPU)")
+                   help="jax.distributed.initialize() with cluster auto-detection (SLURM, Open "
+                        "MPI, TPU)")
     h.add_argument("--coordinator", default=None, help="HOST:PORT of process 0 (explicit launch)")
-    h.add_argument("--num-processes", type=int, default=None, help="processes in the run (explicit launch)")
-    h.add_argument("--process-id", type=int, default=None, help="this process's index (explicit launch)")
-    g = p.add_argument_group("config fields (override the preset; each shows ESACConfig's default, "
-                             "then the presets that set another value)")
-    helps = cli_flags.field_help(field_docs())
-    for f in dataclasses.fields(ESACConfig):
-        flag = "--" + f.name.replace("_", "-")
-        d = f.default
-        kind: dict[str, Any]
-        if isinstance(d, bool):
-            kind = {"action": argparse.BooleanOptionalAction}
-        else:
-            kind = {"type": _parse_tuple if isinstance(d, tuple) else type(d),
-                    "metavar": f.name.upper()}
-        # default None: not given, so the preset's (or --config's) value stands
-        g.add_argument(flag, dest="cfg_" + f.name, default=None, help=helps[f.name], **kind)
+    h.add_argument("--num-processes", type=int, default=None,
+                   help="processes in the run (explicit launch)")
+    h.add_argument("--process-id", type=int, default=None,
+                   help="this process's index (explicit launch)")
+    cli_flags.add_config_fields(p)
     return p
 
 
 def _versions() -> dict[str, str]:
     import importlib.metadata as md
     out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint"):
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax",
+                "orbax-checkpoint"):
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
@@ -168,7 +155,8 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
                                      if k.startswith("cfg_") and v is not None}}
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         # ':' of playground:<Name> is not a portable file name
-        run_dir = args.logdir or os.path.join("runs", f"{args.env.replace(':', '_')}-{args.preset}-{stamp}")
+        run_dir = args.logdir or os.path.join(
+            "runs", f"{args.env.replace(':', '_')}-{args.preset}-{stamp}")
         args.episode_length = episode_length_of(args)
     try:
         cfg = presets.get(args.preset, **overrides)
@@ -321,15 +309,15 @@ def _render_rollout(run_dir: str) -> None:
     run_dir = os.path.abspath(run_dir)
     p = subprocess.run([sys.executable, "-m", "esac_mjx.render", run_dir], capture_output=True,
                        text=True, cwd=run_dir)
-    lines = [l for l in (p.stdout + p.stderr).splitlines() if l.startswith("[esac-render]")
-             or l.startswith("esac-render:")]
-    print(lines[-1] if lines else f"[esac-train] rendering the rollout failed (exit {p.returncode}); "
-          f"try esac-render {run_dir}", flush=True)
+    lines = [line for line in (p.stdout + p.stderr).splitlines()
+             if line.startswith(("[esac-render]", "esac-render:"))]
+    print(lines[-1] if lines else f"[esac-train] rendering the rollout failed (exit "
+          f"{p.returncode}); try esac-render {run_dir}", flush=True)
 
 
 # ---------------------------------------------------------------- esac-eval
-def rollout_returns(policy: Callable, env: "Env", episodes: int, episode_length: int,
-                    key: "jax.Array") -> "jax.Array":
+def rollout_returns(policy: Callable, env: Env, episodes: int, episode_length: int,
+                    key: jax.Array) -> jax.Array:
     """Returns of `episodes` parallel episodes (jax.vmap over envs, one jitted lax.scan over at most
     `episode_length` steps; reward stops counting once an episode is done)."""
     import jax
@@ -359,8 +347,10 @@ def build_eval_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", metavar="RUN_DIR", help="an esac-train run directory")
     p.add_argument("--episodes", type=int, default=10, help="episodes (run in parallel)")
     p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (0-based)")
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (epoch) (default: the latest)")
-    p.add_argument("--episode-length", type=int, default=None, help="time limit (default: the run's)")
+    p.add_argument("--step", type=int, default=None,
+                   help="checkpoint step (epoch) (default: the latest)")
+    p.add_argument("--episode-length", type=int, default=None,
+                   help="time limit (default: the run's)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the episodes' initial states")
     return p
 
@@ -392,11 +382,12 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     env = make_env(cli["env"])
     length = args.episode_length or cli["episode_length"]
     t0 = time.time()
-    ret = np.asarray(rollout_returns(policy, env, args.episodes, length, jax.random.PRNGKey(args.seed)))
+    ret = np.asarray(rollout_returns(policy, env, args.episodes, length,
+                                     jax.random.PRNGKey(args.seed)))
     step = policy.step
     print(f"[esac-eval] {cli['env']} / {cli['preset']}, seed {cli['seed'] + args.seed_index} "
-          f"(index {args.seed_index}), checkpoint {step}: {args.episodes} episode(s) of <= {length} "
-          f"steps, deterministic: return {ret.mean():.2f} ± {ret.std():.2f} "
+          f"(index {args.seed_index}), checkpoint {step}: {args.episodes} episode(s) of <= "
+          f"{length} steps, deterministic: return {ret.mean():.2f} ± {ret.std():.2f} "
           f"(min {ret.min():.2f}, max {ret.max():.2f}; {time.time() - t0:.1f} s)", flush=True)
     return 0
 

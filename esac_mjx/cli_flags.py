@@ -10,8 +10,9 @@ import os
 from typing import Any
 
 from esac_mjx import presets
-from esac_mjx.config import ESACConfig
+from esac_mjx.config import ESACConfig, field_docs
 
+WANDB_MODES = ("offline", "online", "disabled")
 # config.json's "cli": the esac-train arguments that, with the config, define a run.
 CLI_RECORD = {"env": str, "preset": str, "num_timesteps": int, "num_envs": int,
               "episode_length": int, "num_seeds": int, "seed": int, "num_evals": int,
@@ -62,6 +63,38 @@ def field_help(docs: dict[str, str]) -> dict[str, str]:
         where = f"; {', '.join(others)}" if others else ""
         out[f.name] = f"{docs[f.name]} (default: {_shown(d)}{where})".replace("%", "%%")
     return out
+
+
+def _parse_tuple(text: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in text.replace("x", ",").split(",") if x.strip())
+
+
+def add_config_fields(p: argparse.ArgumentParser) -> None:
+    """A flag per ESACConfig field (--num-heads for num_heads, --x/--no-x for booleans), stored
+    as cfg_<field>; None where not given, so the preset's (or --config's) value stands."""
+    g = p.add_argument_group("config fields (override the preset; each shows ESACConfig's "
+                             "default, then the presets that set another value)")
+    helps = field_help(field_docs())
+    for f in dataclasses.fields(ESACConfig):
+        d = f.default
+        kind: dict[str, Any] = {"action": argparse.BooleanOptionalAction}
+        if not isinstance(d, bool):
+            kind = {"type": _parse_tuple if isinstance(d, tuple) else type(d),
+                    "metavar": f.name.upper()}
+        g.add_argument("--" + f.name.replace("_", "-"), dest="cfg_" + f.name, default=None,
+                       help=helps[f.name], **kind)
+
+
+def add_wandb_flags(p: argparse.ArgumentParser) -> None:
+    w = p.add_argument_group("Weights & Biases (pip install 'esac-mjx[wandb]')")
+    w.add_argument("--wandb", action=argparse.BooleanOptionalAction, default=False,
+                   help="also log each epoch's scalars to W&B, with the keys and steps of "
+                        "metrics.jsonl and TensorBoard: one W&B run per seed, grouped by the run "
+                        "directory's name, files under RUN_DIR/wandb/")
+    w.add_argument("--wandb-project", default=None, help="W&B project (default: esac-mjx)")
+    w.add_argument("--wandb-mode", default=None, choices=WANDB_MODES,
+                   help="W&B mode (default: $WANDB_MODE, else offline: nothing leaves the "
+                        "machine until `wandb sync RUN_DIR/wandb/offline-run-*`)")
 
 
 def _field_value(name: str, value: Any, default: Any) -> Any:

@@ -14,7 +14,8 @@ import os
 import sys
 import time
 import warnings
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +47,8 @@ def split_seeds(metrics: dict[str, Any], num_seeds: int) -> list[dict[str, Any]]
                         rows[i][k] = a.tolist()
                 continue
         for i in range(num_seeds):
-            rows[i][k] = v if v is None or isinstance(v, (str, int, float, bool, list, dict)) else str(v)
+            plain = v is None or isinstance(v, (str, int, float, bool, list, dict))
+            rows[i][k] = v if plain else str(v)
     return rows
 
 
@@ -70,9 +72,10 @@ class RunLog:
 
     native_metrics = True  # train() hands `log` the trainer's own metric dict, not Brax's keys
 
-    def __init__(self, run_dir: str, *, num_seeds: int, seed: int = 0, num_timesteps: int | None = None,
-                 command: str = "", quiet: bool = False, tensorboard: bool = True, plots: bool = True,
-                 resumed: bool = False, prefix: str = "[esac-train]",
+    def __init__(self, run_dir: str, *, num_seeds: int, seed: int = 0,
+                 num_timesteps: int | None = None, command: str = "", quiet: bool = False,
+                 tensorboard: bool = True, plots: bool = True, resumed: bool = False,
+                 prefix: str = "[esac-train]",
                  saved_metrics: dict[int, dict[str, Any]] | None = None,
                  notes: Sequence[tuple[str, str]] = (), wandb: dict[str, Any] | None = None):
         """`saved_metrics` ({checkpoint step: the epoch metrics it was saved with}) lets a resumed
@@ -81,7 +84,8 @@ class RunLog:
         project, mode), turns on W&B logging: one run per seed, its config the config.json's
         config and cli (with that seed), grouped by the run directory's name."""
         self.run_dir, self.num_seeds, self.seed = run_dir, num_seeds, seed
-        self.num_timesteps, self.command, self.quiet, self.resumed = num_timesteps, command, quiet, resumed
+        self.num_timesteps, self.command = num_timesteps, command
+        self.quiet, self.resumed = quiet, resumed
         self.prefix, self.saved_metrics, self.notes = prefix, saved_metrics or {}, list(notes)
         self.metrics_path = os.path.join(run_dir, "metrics.jsonl")
         self.plots_dir = os.path.join(run_dir, "plots")
@@ -259,8 +263,8 @@ class RunLog:
             eta = float("nan") if step < total else 0.0
         rate = metrics.get("env_steps_per_s")
         rate_s = f"{float(rate):8.0f} env-steps/s  " if rate is not None else ""
-        return (f"{self.prefix} [{bar}] {100 * frac:3.0f}%  step {step:>9d}/{total}  {ret_s}  {rate_s}"
-                f"elapsed {_fmt_time(now - self.t0)}  ETA {_fmt_time(eta)}")
+        return (f"{self.prefix} [{bar}] {100 * frac:3.0f}%  step {step:>9d}/{total}  {ret_s}  "
+                f"{rate_s}elapsed {_fmt_time(now - self.t0)}  ETA {_fmt_time(eta)}")
 
     # ---------------------------------------------------------------- end of run
     def summary(self, status: str = "finished") -> str:
@@ -271,13 +275,15 @@ class RunLog:
         table: list[tuple[str, str]] = []
         if len(steps):
             mean, std = mean_std(vals)
-            table.append(("Final eval return", f"{mean[-1]:.2f} ± {std[-1]:.2f} (mean ± std over "
-                          f"{int(np.sum(np.isfinite(vals[-1])))} seed(s), env step {int(steps[-1])})"))
+            table.append(("Final eval return", f"{mean[-1]:.2f} ± {std[-1]:.2f} (mean ± std "
+                          f"over {int(np.sum(np.isfinite(vals[-1])))} seed(s), env step "
+                          f"{int(steps[-1])})"))
             table.append(("Final eval return per seed",
                           ", ".join(f"seed {s}: {v:.2f}" for s, v in zip(seeds, vals[-1]))))
             b = int(np.nanargmax(mean)) if np.isfinite(mean).any() else len(mean) - 1
             table.append(("Best epoch (by mean eval return)",
-                          f"{b + 1} of {len(steps)} (env step {int(steps[b])}): {mean[b]:.2f} ± {std[b]:.2f}"))
+                          f"{b + 1} of {len(steps)} (env step {int(steps[b])}): "
+                          f"{mean[b]:.2f} ± {std[b]:.2f}"))
         else:
             table.append(("Final eval return", "none (no epoch finished)"))
         wall = time.time() - self.t0
@@ -285,11 +291,12 @@ class RunLog:
                       ("; this invocation, resumed" if self.resumed else "") + ")"))
         rates = [e["rate"] for e in self.session_epochs]
         if len(rates) > 1:
-            table.append(("Throughput", f"{np.nanmean(rates[1:]):.0f} env-steps/s per seed (mean over "
-                          f"the {len(rates) - 1} epoch(s) after the first, which includes compilation)"))
+            table.append(("Throughput", f"{np.nanmean(rates[1:]):.0f} env-steps/s per seed (mean "
+                          f"over the {len(rates) - 1} epoch(s) after the first, which includes "
+                          "compilation)"))
         elif rates:
-            table.append(("Throughput", f"{rates[0]:.0f} env-steps/s per seed (one epoch, compilation "
-                          "included)"))
+            table.append(("Throughput", f"{rates[0]:.0f} env-steps/s per seed (one epoch, "
+                          "compilation included)"))
         table += self.notes
         if self.command:
             table.append(("Command", f"`{self.command}`"))
@@ -298,9 +305,11 @@ class RunLog:
             table.append(("Started as", f"`{first}`"))
         cell = lambda v: v.replace("|", "\\|")  # noqa: E731 - a '|' would end the table cell
         lines += ["| | |", "|---|---|"] + [f"| {k} | {cell(v)} |" for k, v in table]
-        lines += ["", "Files: `config.json` (full config, versions, device), `metrics.jsonl` (one row "
-                  "per epoch per seed), `tb/seed_<n>/` (`tensorboard --logdir " + self.run_dir + "`), "
-                  "`checkpoints/`, `plots/`.", ""]
+        wandb = (", `wandb/` (Weights & Biases; `wandb sync` uploads offline runs)"
+                 if os.path.isdir(os.path.join(self.run_dir, "wandb")) else "")
+        lines += ["", "Files: `config.json` (full config, versions, device), `metrics.jsonl` (one "
+                  "row per epoch per seed), `tb/seed_<n>/` (`tensorboard --logdir "
+                  + self.run_dir + f"`), `checkpoints/`, `plots/`{wandb}.", ""]
         for name in ("returns.png", "diagnostics.png", "throughput.png"):
             if os.path.exists(os.path.join(self.plots_dir, name)):
                 lines.append(f"![{name[:-4]}](plots/{name})")

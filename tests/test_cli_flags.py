@@ -6,7 +6,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import types
 
@@ -199,7 +198,7 @@ def test_runlog_wandb_keys_and_steps(tmp_path, fake_wandb, capsys, monkeypatch):
                        "env_steps_per_s": 100.0 + epoch,
                        "nonfinite": ["q"]})
     log.finish("finished")
-    rows = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r.kw["name"] for r in fake_wandb.runs] == ["r-seed_4", "r-seed_5"]
     for i, run in enumerate(fake_wandb.runs):
         assert {k: run.kw[k] for k in ("project", "mode", "dir", "group", "reinit")} == \
@@ -238,7 +237,7 @@ def test_new_run_from_config_file_with_wandb(tiny_run, tmp_path, fake_wandb, mon
     assert resume.plain(dataclasses.asdict(rebuilt)) == saved["config"]
     assert rec["cli"] == {**saved["cli"], "seed": 3, "no_checkpoint": True}
     assert rec["from_config"] == str(tiny_run / "config.json") and rec["resumes"] == []
-    rows = [json.loads(l) for l in (new / "metrics.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in (new / "metrics.jsonl").read_text().splitlines()]
     assert {r["seed"] for r in rows} == {3, 4} and not (new / "checkpoints").exists()
     assert len(fake_wandb.runs) == saved["cli"]["num_seeds"]
     for run, s in zip(fake_wandb.runs, (3, 4)):
