@@ -165,7 +165,7 @@ def test_config_file_plans_a_new_run(tiny_run, tmp_path, fake_wandb):
     assert cfg == presets.get("esac_flow", **tiny) and "weight_temperature" not in tiny
     assert cfg.weight_temperature == ESACConfig().weight_temperature != \
         saved["config"]["weight_temperature"]  # quick's 50, gone with the preset
-    argv = ["--resume", str(tiny_run), "--wandb", "--wandb-mode", "offline"]
+    argv = ["--resume", str(tiny_run), "--wandb", "--wandb-mode", "offline", "--no-overwrite"]
     args = cli.build_parser().parse_args(argv)
     *_, changed = cli._plan(args, argv)  # logging is an execution flag: allowed on resume
     assert changed == {"wandb": (None, True), "wandb_mode": (None, "offline")}
