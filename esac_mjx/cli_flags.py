@@ -1,6 +1,6 @@
 """The parser pieces of `esac-train`: help that states each default once, `--x/--no-x` flags, the
-config-field flags' help (ESACConfig's default and the presets that set another), and reading a
-saved config.json for `--config FILE` (a new run from a saved one)."""
+config-field flags and their help (ESACConfig's default and the presets that set another), the
+W&B flags, and reading a saved config.json for `--config FILE` (a new run from a saved one)."""
 from __future__ import annotations
 
 import argparse
