@@ -16,7 +16,8 @@ Where the meaning differs from Brax's:
 - randomization_fn: each episode draws one of the num_envs randomised models at its reset
   (Brax: env slot i keeps model i), see envs.DomainRandomization;
 - action repeat ends the step if any repeated step ended the episode (Brax: the last one's);
-- normalize_observations=True is refused until the trainer keeps observation statistics."""
+- normalize_observations: the statistics ride in params["normalizer"] (Brax: a
+  (normalizer_params, policy_params) pair)."""
 from __future__ import annotations
 
 import dataclasses
@@ -34,7 +35,8 @@ from esac_mjx.config import ESACConfig
 # Brax SAC argument -> the config field it sets.
 TO_CONFIG = {"learning_rate": "lr", "discounting": "gamma", "reward_scaling": "reward_scale",
              "batch_size": "batch_size", "grad_updates_per_step": "updates_per_step", "tau": "tau",
-             "max_replay_size": "buffer_size", "min_replay_size": "warmup_steps"}
+             "max_replay_size": "buffer_size", "min_replay_size": "warmup_steps",
+             "normalize_observations": "normalize_observations"}
 # Brax arguments with no meaning here -> what to use instead.
 REFUSED = {
     "network_factory": "esac-mjx builds its own ensemble of generative policies and critics; set "
@@ -76,15 +78,9 @@ def refuse(extra: dict[str, Any], accepted: list[str]) -> None:
                         f"Brax SAC's arguments and its own: {accepted}")
 
 
-def check_args(*, normalize_observations: bool, action_repeat: int, max_devices_per_host: Any,
-               wrap_env: bool, randomization_fn: Any, wrap_env_fn: Any) -> None:
+def check_args(*, action_repeat: int, max_devices_per_host: Any, wrap_env: bool,
+               randomization_fn: Any, wrap_env_fn: Any) -> None:
     """The Brax-only arguments' own checks (the rest are check_train_args')."""
-    if normalize_observations:
-        raise ValueError(
-            "normalize_observations=True is not supported yet: running observation statistics "
-            "exist (esac_mjx.normalization) but the trainer does not yet update them in its "
-            "training scan, apply them to the policy and critic inputs or checkpoint them; pass "
-            "normalize_observations=False")
     for name, v in (("action_repeat", action_repeat),
                     ("max_devices_per_host", max_devices_per_host)):
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
@@ -281,14 +277,13 @@ def plan(environment: Any, eval_env: Any, *, config: ESACConfig | None, brax: di
          num_timesteps: int, episode_length: int, num_envs: int, num_eval_envs: int,
          num_evals: int, num_seeds: int, seed: int, progress: bool, native: bool,
          action_repeat: int, wrap_env: bool, wrap_env_fn: Callable | None,
-         randomization_fn: Callable | None, obs_key: str | None, normalize_observations: bool,
+         randomization_fn: Callable | None, obs_key: str | None,
          max_devices_per_host: int | None) -> Plan:
     """Check every argument (before anything is built or compiled) and prepare the envs."""
     from esac_mjx.validation import check_train_args
 
-    check_args(normalize_observations=normalize_observations, action_repeat=action_repeat,
-               max_devices_per_host=max_devices_per_host, wrap_env=wrap_env,
-               randomization_fn=randomization_fn, wrap_env_fn=wrap_env_fn)
+    check_args(action_repeat=action_repeat, max_devices_per_host=max_devices_per_host,
+               wrap_env=wrap_env, randomization_fn=randomization_fn, wrap_env_fn=wrap_env_fn)
     cfg = effective_config(config, **brax)
     check_train_args(environment=environment, num_timesteps=num_timesteps, num_envs=num_envs,
                      episode_length=episode_length, num_seeds=num_seeds, num_evals=num_evals,

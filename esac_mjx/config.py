@@ -61,6 +61,11 @@ class ESACConfig:
     batch_size: int = _f(256, "replay minibatch per gradient step")
     buffer_size: int = _f(1_000_000, "replay capacity in transitions per seed (capped at num_timesteps)")
     updates_per_step: int = _f(1, "gradient steps per vectorised env step")
+    normalize_observations: bool = _f(False, "feed policies and critics (x - mean) / std of "
+                                      "running observation statistics (Brax's running_statistics:"
+                                      " updated with each iteration's observations before its "
+                                      "updates, warm-up included; std floored at 1e-6), unclipped"
+                                      " as in Brax's SAC; the replay keeps raw observations")
     reset_pool_size: int = _f(1024, "P > 0: restart finished episodes from P exact env.reset states "
                               "per seed, drawn once from the seed's key and chosen at random, so no "
                               "env step pays for a reset (each restart is an exact reset draw, but "
@@ -158,6 +163,9 @@ class ESACConfig:
         if not isinstance(self.reset_pool_size, int) or self.reset_pool_size < 0:
             raise ValueError(f"reset_pool_size={self.reset_pool_size!r} must be an integer >= 0 "
                              "(0: a fresh reset per restart)")
+        if not isinstance(self.normalize_observations, bool):
+            raise ValueError(f"normalize_observations={self.normalize_observations!r} must be "
+                             "True or False")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps={self.warmup_steps!r} must be >= 0")
         for name in ("bootstrap_p", "gamma", "tau"):

@@ -1,11 +1,14 @@
 """Brax-style inference functions: `make_policy(params, deterministic=False)` of a trained
-agent, and the seed slice of params with a seed axis."""
+agent, the seed slice of params with a seed axis, and the observations as the networks see
+them (normalised where the run keeps observation statistics)."""
 from __future__ import annotations
 
 from typing import Any, Callable
 
 import jax
 import numpy as np
+
+from esac_mjx import normalization
 
 
 def seed_slice(params: dict[str, Any], i: int) -> dict[str, Any]:
@@ -18,6 +21,13 @@ def seed_slice(params: dict[str, Any], i: int) -> dict[str, Any]:
     if not -n[0] <= i < n[0]:
         raise ValueError(f"seed index {i} is out of range for {n[0]} seed(s)")
     return jax.tree_util.tree_map(lambda x: x[i], params)
+
+
+def observe(stats: normalization.RunningStats | None, obs: jax.Array) -> jax.Array:
+    """obs as policies and critics take it: normalised with `stats` (not clipped, as Brax's SAC
+    does it), or untouched, with no op at all, where there are none (normalize_observations off:
+    the computation is exactly the one without normalisation)."""
+    return obs if stats is None else normalization.normalize(obs, stats)
 
 
 def _one_seed(params: dict[str, Any]) -> dict[str, Any]:
@@ -34,11 +44,13 @@ def _one_seed(params: dict[str, Any]) -> dict[str, Any]:
 def policy_factory(trainer: Any) -> Callable:
     """Brax's make_inference_fn for a trainer (anything with an `agent`: train.Trainer)."""
     agent = trainer.agent
+    normalizes = trainer.cfg.normalize_observations
 
     def make_policy(params: dict[str, Any], deterministic: bool = False):
         """policy(obs, key) -> (action, extras) of one seed's params: those `train` returned for
         num_seeds=1 as they are, or `seed_slice(params, i)` of several seeds. obs is (obs,) or
-        (E, obs).
+        (E, obs), raw: with normalize_observations the policy normalises it with the
+        statistics in params["normalizer"] (those of the end of training).
 
         deterministic=True: the evaluation rule (Agent.deterministic_action). deterministic=False
         (Brax's default): training's acting rule with its exploration noise, all drawn from `key`
@@ -48,10 +60,17 @@ def policy_factory(trainer: Any) -> Callable:
         head anew. The Gaussian actor draws from its tanh-Gaussian (False) or takes tanh of its
         mean (True)."""
         p = _one_seed(params)
+        stats = p.get("normalizer")
+        if (stats is not None) != normalizes:
+            raise ValueError(
+                "params without 'normalizer' for a run with normalize_observations=True: pass "
+                "the params train() returned, which carry the observation statistics"
+                if normalizes else "params carry a 'normalizer' but this run does not normalise "
+                "observations (normalize_observations=False): they are another run's")
 
         def policy(obs: jax.Array, key: jax.Array):
             single = obs.ndim == 1
-            o = obs[None] if single else obs
+            o = observe(stats, obs[None] if single else obs)
             if deterministic:
                 a = agent.deterministic_action(p["policy"], p["critic"], o, key)
             else:

@@ -12,11 +12,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx import diagnostics, envs, hosts, replay
+from esac_mjx import diagnostics, envs, hosts, normalization, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
-from esac_mjx.policy import policy_factory, seed_slice
+from esac_mjx.policy import observe, policy_factory, seed_slice
 
 __all__ = ["Trainer", "make_train", "params_of", "policy_factory", "seed_keys", "seed_slice",
            "train"]
@@ -45,6 +45,9 @@ class SeedState:
     key: jax.Array
     reset_key: jax.Array   # fixed for the run: the restart pool's key (cfg.reset_pool_size)
     probe: ProbeBatch
+    # Running statistics of the observations the envs produced; None (no leaves, no ops) unless
+    # cfg.normalize_observations. The replay keeps raw observations; see Trainer._observe.
+    normalizer: normalization.RunningStats | None = None
 
 
 @flax.struct.dataclass
@@ -70,7 +73,7 @@ class Trainer:
                                 max(self.num_iterations * num_envs, cfg.batch_size)))
         self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
         self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
-        self._evaluate = jax.jit(jax.vmap(self._evaluate_one, in_axes=(0, 0, 0)))
+        self._evaluate = jax.jit(jax.vmap(self._evaluate_one))
         self._diagnose = jax.jit(jax.vmap(self._diagnose_one))
 
     # ---------------------------------------------------------------- init
@@ -81,12 +84,14 @@ class Trainer:
         probe = ProbeBatch(jax.random.randint(k_probe, (PROBE_SIZE,), 0, filled),
                            jnp.zeros((PROBE_SIZE, self.obs_dim)),
                            jnp.zeros((PROBE_SIZE, self.action_dim)))
+        stats = (normalization.init(jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32))
+                 if self.cfg.normalize_observations else None)
         return SeedState(
             agent=self.agent.init(k_agent),
             explore=self.agent.init_explore(k_ex, self.num_envs),
             replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
             env=envs.reset(self.env, k_env, self.num_envs),
-            key=k_run, reset_key=k_reset, probe=probe)
+            key=k_run, reset_key=k_reset, probe=probe, normalizer=stats)
 
     def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
@@ -168,11 +173,17 @@ class Trainer:
         explore = explore.redraw_heads(done, k_head, self.cfg.num_heads)
         rb = replay.insert(ss.replay, tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal,
                            tr.truncation)
+        # As Brax: the statistics take in the observations just acted on (acting used the old
+        # ones), so this iteration's updates already use them.
+        stats = ss.normalizer
+        if stats is not None:
+            stats = normalization.update(stats, tr.obs)
         n_done = done.sum()
         ended = {"train_episode_return": Mean(finished.sum() / jnp.maximum(n_done, 1.0) * n_done,
                                               n_done)}
         metrics = merge(weighted(info, 1.0 - warm.astype(jnp.float32)), ended)
-        return ss.replace(env=env_c, explore=explore, replay=rb, key=key), metrics, k_learn
+        return (ss.replace(env=env_c, explore=explore, replay=rb, key=key, normalizer=stats),
+                metrics, k_learn)
 
     def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
         """Uniform random actions during warm-up, the agent's acting rule after it. Both draw
@@ -182,7 +193,7 @@ class Trainer:
 
         def policy_act(carry):
             _, ex = carry
-            a, ex, info = self.agent.act(ss.agent, ex, ss.env.state.obs, key)
+            a, ex, info = self.agent.act(ss.agent, ex, self._observe(ss, ss.env.state.obs), key)
             return (a, ex), info
 
         (action, explore), info = cond_or_zeros(~warm, policy_act, (uniform, ss.explore))
@@ -206,6 +217,9 @@ class Trainer:
         ag, cfg = self.agent, self.cfg
         k_batch, k_critic, k_policy, k_alpha = jax.random.split(key, 4)
         batch = replay.sample(ss.replay, k_batch, cfg.batch_size)
+        # Raw in the replay: the current statistics apply to old and new transitions alike.
+        batch = batch._replace(obs=self._observe(ss, batch.obs),
+                               next_obs=self._observe(ss, batch.next_obs))
         st, m_critic = ag.critic_step(ss.agent, batch, k_critic)
 
         def every(n: int, step: Callable, st: AgentState, k: jax.Array):
@@ -220,8 +234,14 @@ class Trainer:
         st, m_alpha = every(cfg.alpha_delay, ag.alpha_step, st, k_alpha)
         return ss.replace(agent=st), merge(weighted(m_critic, 1.0), m_policy, m_alpha)
 
+    @staticmethod
+    def _observe(ss: SeedState, obs: jax.Array) -> jax.Array:
+        """obs as the seed's networks take it: normalised with its running statistics, or as it
+        is (no op) without normalize_observations."""
+        return observe(ss.normalizer, obs)
+
     # ---------------------------------------------------------------- evaluation
-    def _evaluate_one(self, policy, critic, key: jax.Array) -> jax.Array:
+    def _evaluate_one(self, policy, critic, stats, key: jax.Array) -> jax.Array:
         """Return of the first episode of each of num_eval_envs envs under the deterministic
         rule."""
         env, n = self.eval_env, self.num_eval_envs
@@ -230,7 +250,7 @@ class Trainer:
 
         def body(c, k):
             st, ret, alive = c
-            a = self.agent.deterministic_action(policy, critic, st.obs, k)
+            a = self.agent.deterministic_action(policy, critic, observe(stats, st.obs), k)
             st = jax.vmap(env.step)(st, a)
             ret = ret + alive * st.reward
             alive = alive * (1.0 - st.done)
@@ -240,7 +260,8 @@ class Trainer:
         (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, self.episode_length))
         return ret
 
-    def _diagnose_one(self, agent_state: AgentState, init_critic, obs, act, key):
+    def _diagnose_one(self, agent_state: AgentState, init_critic, stats, obs, act, key):
+        obs = observe(stats, obs)  # the probe holds raw observations: today's statistics apply
         q0 = jax.vmap(self.agent.critic_net.apply, in_axes=(0, None, None))(init_critic, obs, act)
         return diagnostics.probe_diagnostics(self.agent, agent_state, obs, act, key,
                                              diagnostics.critic_distance(q0))
@@ -249,7 +270,8 @@ class Trainer:
                  keys: jax.Array) -> Metrics:
         """Ensemble diagnostics per seed on a fixed probe batch (obs, actions), each (S, B, ...);
         critic distance also relative to the critics at initialisation (`init_critic`)."""
-        return self._diagnose(ts.seeds.agent, init_critic, probe[0], probe[1], np.asarray(keys))
+        return self._diagnose(ts.seeds.agent, init_critic, ts.seeds.normalizer, probe[0],
+                              probe[1], np.asarray(keys))
 
     def probe_ready(self, ts: TrainState) -> bool:
         """Whether the probe batch has been drawn (learning has started)."""
@@ -261,7 +283,8 @@ class Trainer:
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
         ag = ts.seeds.agent
-        return self._evaluate(self.agent.acting_policy(ag), ag.critic, np.asarray(keys))
+        return self._evaluate(self.agent.acting_policy(ag), ag.critic, ts.seeds.normalizer,
+                              np.asarray(keys))
 
 
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:
@@ -314,7 +337,12 @@ def _eval_keys(seed: int, num_seeds: int, epoch: int) -> jax.Array:
 
 
 def params_of(trainer: Trainer, ts: TrainState) -> dict[str, Any]:
-    return trainer.agent.policy_params(ts.seeds.agent)
+    """What `train` returns and make_policy takes; with normalize_observations also the
+    observation statistics, under "normalizer" (Brax returns them beside its policy params)."""
+    params = trainer.agent.policy_params(ts.seeds.agent)
+    if ts.seeds.normalizer is not None:
+        params["normalizer"] = ts.seeds.normalizer
+    return params
 
 
 def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
@@ -328,7 +356,7 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
           grad_updates_per_step: int | None = None, tau: float | None = None,
           max_replay_size: int | None = None, min_replay_size: int | None = None,
           wrap_env: bool = True, wrap_env_fn: Callable | None = None, action_repeat: int = 1,
-          randomization_fn: Callable | None = None, normalize_observations: bool = False,
+          randomization_fn: Callable | None = None, normalize_observations: bool | None = None,
           deterministic_eval: bool = True, max_devices_per_host: int | None = None,
           obs_key: str | None = None, native_metrics: bool | None = None, **unsupported: Any
           ) -> tuple[Callable, dict[str, Any], Metrics]:
@@ -342,6 +370,9 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
     what checkpoints record. min_replay_size -> warmup_steps: Brax prefills its buffer by acting
     with the freshly initialised policy; here those first steps take uniform random actions.
     deterministic_eval defaults to True (Brax: False), the paper's evaluation protocol.
+    normalize_observations -> config normalize_observations: as Brax's, and the returned params
+    then carry the statistics under "normalizer" (Brax: the first of its params pair), which
+    make_policy applies itself.
     progress_fn(step, metrics) gets Brax's keys at step 0 (when num_evals > 1) and after each of
     the max(num_evals - 1, 1) epochs; the last metrics are returned. Brax's arguments with no
     meaning here (network_factory, ...) are refused by name.
@@ -367,11 +398,12 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
         num_evals=num_evals, num_seeds=num_seeds, seed=seed, progress=progress_fn is not None,
         native=native_metrics, action_repeat=action_repeat, wrap_env=wrap_env,
         wrap_env_fn=wrap_env_fn, randomization_fn=randomization_fn, obs_key=obs_key,
-        normalize_observations=normalize_observations, max_devices_per_host=max_devices_per_host,
+        max_devices_per_host=max_devices_per_host,
         brax=dict(learning_rate=learning_rate, discounting=discounting,
                   reward_scaling=reward_scaling, batch_size=batch_size,
                   grad_updates_per_step=grad_updates_per_step, tau=tau,
-                  max_replay_size=max_replay_size, min_replay_size=min_replay_size))
+                  max_replay_size=max_replay_size, min_replay_size=min_replay_size,
+                  normalize_observations=normalize_observations))
     cfg, num_timesteps, episode_length = plan.config, plan.num_timesteps, plan.episode_length
     trainer = make_train(cfg, plan.env, num_envs=num_envs, episode_length=episode_length,
                          num_timesteps=num_timesteps, num_eval_envs=num_eval_envs,
