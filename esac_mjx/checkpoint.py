@@ -318,13 +318,17 @@ def load_policy(path: str, step: int | None = None, seed_index: int = 0,
     from the checkpoint's config and its policy/critic params alone: no training state needed.
     `policy.step` is the checkpoint it came from (see load_params for unreadable ones)."""
     from esac_mjx.agent import Agent
+    from esac_mjx.normalization import RunningStats
+    from esac_mjx.policy import observe
 
     cfg, meta, params = load_params(path, step, seed_index, report)
     agent = Agent(cfg, meta["obs_dim"], meta["action_dim"], total_updates=1)
+    stats = params.get("normalizer")  # a normalising run's statistics, restored as a dict
+    stats = None if stats is None else RunningStats(**stats)
 
     @jax.jit
     def policy(obs, key):
-        o = obs[None] if obs.ndim == 1 else obs
+        o = observe(stats, obs[None] if obs.ndim == 1 else obs)
         a = agent.deterministic_action(params["policy"], params["critic"], o, key)
         return a[0] if obs.ndim == 1 else a
 

@@ -36,7 +36,7 @@ def _notebook_cell(train, env, **extra):
     train_fn = functools.partial(
         train, num_timesteps=128, num_evals=3, episode_length=40, num_envs=2, batch_size=16,
         grad_updates_per_step=2, learning_rate=1e-3, discounting=0.97, reward_scaling=1.0,
-        normalize_observations=False, seed=1, num_eval_envs=2, config=TINY, **extra)
+        normalize_observations=True, seed=1, num_eval_envs=2, config=TINY, **extra)
     x_data, y_data, seen = [], [], []
 
     def progress(num_steps, metrics):
@@ -100,7 +100,7 @@ def test_brax_notebook_cell_unchanged_with_action_repeat_and_randomization():
     assert seen[-1]["training/env_steps"] == 128.0 and seen[-1]["training/grad_steps"] > 0
     cfg = make_inference_fn.config  # the effective config: keywords over config=
     assert (cfg.gamma, cfg.lr, cfg.updates_per_step, cfg.batch_size) == (0.97, 1e-3, 2, 16)
-    assert cfg.hidden == (16, 16) and cfg.warmup_steps == 16
+    assert cfg.hidden == (16, 16) and cfg.warmup_steps == 16 and cfg.normalize_observations
     total, actions = _rollout(make_inference_fn, params, env, 20)
     assert np.isfinite(total) and actions.shape == (20, 2) and np.abs(actions).max() <= 1.0
 
@@ -249,8 +249,8 @@ def test_refusals_come_before_anything_is_built(monkeypatch):
         (dict(unroll_length=10), ValueError, r"unroll_length= is an argument of Brax's PPO"),
         (dict(num_envz=3), TypeError, r"unexpected keyword argument\(s\) \['num_envz'\].*"
                                       r"wrap_env_fn"),
-        (dict(normalize_observations=True), ValueError, r"normalize_observations=True is not "
-                                                        r"supported yet.*training scan"),
+        (dict(normalize_observations=1), ValueError, r"normalize_observations=1 must be True "
+                                                     r"or False"),
         (dict(action_repeat=0), ValueError, r"action_repeat=0 must be an integer >= 1"),
         (dict(max_devices_per_host=0), ValueError, r"max_devices_per_host=0 must be"),
         (dict(wrap_env=False, randomization_fn=lambda s, rng: s), ValueError,
