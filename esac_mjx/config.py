@@ -17,7 +17,7 @@ EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
-EXECUTION_ONLY = ("chain_unroll", "fused_sampling")
+EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "hoist_first_layer")
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:
@@ -93,6 +93,12 @@ class ESACConfig:
     fused_sampling: bool = _f(False, "run the no-gradient sampling chains (acting, policy-loss "
                               "candidates, TD-target a', TIDE passes) through the fused Pallas MLP "
                               "kernel; needs activation='mish' and precision tf32 or bf16")
+    hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
+                                 "candidates, TD-target a', TIDE passes) split the policy's first "
+                                 "layer: W_s s once per chain per state, W_e e(t) once per step "
+                                 "for the whole batch, W_x x per row and step; the same function "
+                                 "up to the order of that layer's f32 sum (plain XLA path; not "
+                                 "with fused_sampling)")
     # --- diffusion schedule
     beta_scale: float = _f(0.8, "DDPM betas = beta_scale * linspace(beta_min, beta_max, T)")
     beta_min: float = _f(1e-4, "first DDPM beta before scaling")
@@ -176,6 +182,10 @@ class ESACConfig:
             raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' and "
                              f"precision in {FUSED_PRECISIONS} (got backbone={self.backbone!r}, "
                              f"activation={self.activation!r}, precision={self.precision!r})")
+        if self.hoist_first_layer and (self.fused_sampling or self.backbone == "gaussian"):
+            raise ValueError(f"hoist_first_layer=True needs a generative backbone and "
+                             f"fused_sampling=False (the kernel runs its own first layer); got "
+                             f"backbone={self.backbone!r}, fused_sampling={self.fused_sampling!r}")
         if (isinstance(self.prior_scale, bool) or not isinstance(self.prior_scale, (int, float))
                 or not 0.0 <= self.prior_scale < float("inf")):
             raise ValueError(f"prior_scale={self.prior_scale!r} must be a finite number >= 0 (0: off)")

@@ -93,8 +93,9 @@ def cross_head_predictions(policy_net: PolicyNet, policy_params: Params, traj: T
     offs = jnp.arange(1, K)
     cand_of = (jnp.arange(K)[:, None] + offs[None]) % K                 # (K, K-1)
     x_off = traj.x[cand_of]                                             # (K, K-1, P, E, N, d)
-    t = jnp.broadcast_to(traj.time[0][None, :, None, None], x_off.shape[1:-1])  # (K-1, P, E, N)
-    sb = jnp.broadcast_to(s[None, None, :, None], x_off.shape[1:-1] + s.shape[-1:])
+    # One time per point and one state per env, broadcast by policy_forward (a hoisted first
+    # layer computes their parts at these shapes, the plain MLP on every row).
+    t, sb = traj.time[0][:, None, None], s[:, None]                    # (P, 1, 1), (E, 1, obs)
     fwd = lambda p, x, t, s: policy_forward(policy_net, p, x, t, s)
     off = jax.vmap(fwd, in_axes=(0, 0, None, None))(policy_params, x_off, t, sb)
     # ext[h, j]: head h on candidate (h + j) % K

@@ -73,16 +73,17 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     eps = jax.random.normal(k_eps, (K, B, M, policy_net.action_dim))
 
     if cfg.policy_candidates == "policy":
-        s_m = jnp.broadcast_to(s[:, None], (B, M, s.shape[-1]))
-        cands, _ = sample_heads(gen, policy_net, frozen, s_m, k_cand, (B, M, policy_net.action_dim))
+        # s[:, None] broadcasts over the M draws (sample_heads): one state row per sample
+        cands, _ = sample_heads(gen, policy_net, frozen, s[:, None], k_cand,
+                                (B, M, policy_net.action_dim))
         x = gen.noise(cands, time[..., None], eps)                       # (K, B, M, d)
         target = gen.target(cands, eps)
         x_time = jnp.broadcast_to(time[..., None], (K, B, M))
         s_in = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
     else:  # "reverse": one noised point per state from head k's best-of-N action
         N = cfg.num_particles
-        s_n = jnp.broadcast_to(s[:, None], (B, N, s.shape[-1]))
-        pool, _ = sample_heads(gen, policy_net, frozen, s_n, k_cand, (B, N, policy_net.action_dim))
+        pool, _ = sample_heads(gen, policy_net, frozen, s[:, None], k_cand,
+                               (B, N, policy_net.action_dim))
         s_pool = jnp.broadcast_to(s[None, :, None], (K, B, N, s.shape[-1]))
         q_pool = pair_min_q(critic_net, critic_params, pairs, s_pool, pool)
         best = jnp.take_along_axis(pool, jnp.argmax(q_pool, -1)[..., None, None], axis=2)[:, :, 0]

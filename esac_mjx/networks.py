@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -76,6 +76,7 @@ class PolicyNet(nn.Module):
     time_scale: float = 1.0
     precision: str = "tf32"
     fused: bool = False  # policy_forward runs the MLP through kernels.fused_mlp (no gradient)
+    hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
@@ -92,8 +93,16 @@ def _dense_apply(p: Params, x: jax.Array) -> jax.Array:
 
 def policy_forward(net: "PolicyNet", params: Params, x: jax.Array, time: jax.Array,
                    s: jax.Array) -> jax.Array:
-    """net.apply(params, x, time, s), or with `net.fused` the same function through the fused
-    Pallas kernel (forward only: for chains under stop_gradient)."""
+    """net.apply(params, x, time, s) with `time` and `s` broadcast against x's leading axes: with
+    `net.hoist` through `split_policy` (their first-layer parts at their own shapes), with
+    `net.fused` through the fused Pallas kernel (forward only: for chains under stop_gradient),
+    else the plain MLP on every row (a scalar time is embedded once, as PolicyNet does)."""
+    if net.hoist and not net.fused:
+        sp = split_policy(net, params)
+        return sp.rest(x, sp.state(s), sp.time(time))
+    s = jnp.broadcast_to(s, x.shape[:-1] + s.shape[-1:])
+    if jnp.ndim(time):
+        time = jnp.broadcast_to(time, x.shape[:-1])
     if isinstance(net, WithPrior):  # the same two nets `WithPrior.apply` adds, fused or not
         prior = {"params": jax.lax.stop_gradient(params["prior"])}
         return (policy_forward(net.net, {"params": params["params"]}, x, time, s)
@@ -103,14 +112,86 @@ def policy_forward(net: "PolicyNet", params: Params, x: jax.Array, time: jax.Arr
     from esac_mjx import kernels
 
     p = params["params"]
-    # Same layers as PolicyNet.__call__; flax named the inner Dense(2 * temb) "Dense_1" because
-    # the outer Dense(temb) was constructed first.
-    e = sinusoidal(jnp.asarray(time, x.dtype) * net.time_scale, net.temb_dim)
-    e = _dense_apply(p["Dense_0"], activation("mish")(_dense_apply(p["Dense_1"], e)))
+    e = _time_embedding(net, p, time, x.dtype)
     e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
     ks, bs = kernels.mlp_layers(p["MLP_0"])
     cd = jnp.bfloat16 if net.precision == "bf16" else jnp.float32
     return kernels.fused_mlp(jnp.concatenate([s, x, e], axis=-1), ks, bs, compute_dtype=cd)
+
+
+def _time_embedding(net: "PolicyNet", p: Params, time: jax.Array, dtype) -> jax.Array:
+    """PolicyNet's time-embedding MLP from its raw params (..., ) -> (..., temb). Flax named the
+    inner Dense(2 * temb) "Dense_1" because the outer Dense(temb) was constructed first."""
+    e = sinusoidal(jnp.asarray(time, dtype) * net.time_scale, net.temb_dim)
+    return _dense_apply(p["Dense_0"], activation("mish")(_dense_apply(p["Dense_1"], e)))
+
+
+# ----------------------------------------------------------------------------- the hoisted first layer
+def _matmul(x: jax.Array, kernel: jax.Array, precision: str) -> jax.Array:
+    """x @ kernel as `dense(_, precision)` multiplies, but always with an f32 result (bf16_act's
+    rounding to bf16 is `_add_bias`'s, after the parts are summed)."""
+    if precision.startswith("bf16"):
+        return jax.lax.dot_general(x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16),
+                                   (((x.ndim - 1,), (0,)), ((), ())),
+                                   preferred_element_type=jnp.float32)
+    hi = jax.lax.Precision.HIGHEST if precision == "float32" else None
+    return jnp.matmul(x, kernel, precision=hi)
+
+
+def _add_bias(y: jax.Array, bias: jax.Array, precision: str) -> jax.Array:
+    """`dense(_, precision)`'s bias add on its matmul result y (f32): the bias rounded to bf16
+    under bf16; bf16_act rounds y to bf16 first and adds in bf16, as its Dense does."""
+    if precision == "bf16_act":
+        return y.astype(jnp.bfloat16) + bias.astype(jnp.bfloat16)
+    if precision == "bf16":
+        return y + bias.astype(jnp.bfloat16)
+    return y + bias
+
+
+class SplitPolicy(NamedTuple):
+    """A policy net with its first layer cut by input: W [s; x; e(t)] + b =
+    W_s s + W_e e(t) + W_x x + b. `state(s)` and `time(t)` give their parts at their own shapes
+    (a chain of T steps holds s fixed, and its T times are shared by the batch: so W_s s once per
+    chain and a (T, hidden) table of W_e e(t), not both on every row at every step);
+    `rest(x, state_part, time_part)` adds W_x x and the bias and runs the remaining layers, with
+    the parts broadcast against x's rows. The same function as the plain net up to the order of
+    the first layer's f32 sum (and so, for bf16_act, a rare flip of its bf16 rounding)."""
+    state: Callable[[jax.Array], Any]
+    time: Callable[[jax.Array], Any]
+    rest: Callable[[jax.Array, Any, Any], jax.Array]
+
+
+def split_policy(net: "PolicyNet | WithPrior", params: Params) -> SplitPolicy:
+    """`net`'s SplitPolicy at `params` (one head's); WithPrior splits both of its nets."""
+    if isinstance(net, WithPrior):
+        main = split_policy(net.net, {"params": params["params"]})
+        prior = split_policy(net.net, {"params": jax.lax.stop_gradient(params["prior"])})
+        return SplitPolicy(lambda s: (main.state(s), prior.state(s)),
+                           lambda t: (main.time(t), prior.time(t)),
+                           lambda x, hs, ht: (main.rest(x, hs[0], ht[0])
+                                              + net.scale * prior.rest(x, hs[1], ht[1])))
+    p, prec = params["params"], net.precision
+    layers = [p["MLP_0"][f"Dense_{i}"] for i in range(len(net.hidden) + 1)]
+    w0 = layers[0]["kernel"]  # rows: [s; x; e], as PolicyNet concatenates
+
+    def state(s: jax.Array) -> jax.Array:
+        return _matmul(s, w0[:s.shape[-1]], prec)
+
+    def time(t: jax.Array) -> jax.Array:
+        return _matmul(_time_embedding(net, p, t, jnp.float32), w0[-net.temb_dim:], prec)
+
+    def rest(x: jax.Array, hs: jax.Array, ht: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        obs = w0.shape[0] - d - net.temb_dim
+        f, keep = activation(net.act), jnp.bfloat16 if prec == "bf16_act" else jnp.float32
+        h = f(_add_bias(_matmul(x, w0[obs:obs + d], prec) + hs + ht, layers[0]["bias"], prec)
+              .astype(keep))
+        for width, lp in zip(net.hidden[1:], layers[1:-1]):  # as MLP.__call__ from layer 1 on
+            h = f(dense(width, prec).apply({"params": lp}, h).astype(keep))
+        last = "bf16" if prec == "bf16_act" else prec
+        return dense(net.action_dim, last).apply({"params": layers[-1]}, h).astype(jnp.float32)
+
+    return SplitPolicy(state, time, rest)
 
 
 class CriticNet(nn.Module):
@@ -145,7 +226,7 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> "nn.Module | WithPrior"
                              cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
     net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision,
-                    cfg.fused_sampling)
+                    cfg.fused_sampling, cfg.hoist_first_layer)
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 

@@ -29,9 +29,9 @@ class GenerativeActor:
     def candidates(self, policy: Params, obs: jax.Array, key: jax.Array, n: int
                    ) -> tuple[jax.Array, Trajectory]:
         """n draws of every head at every observation: (K, E, n, d) and their Trajectory."""
-        E = obs.shape[0]
-        s = jnp.broadcast_to(obs[:, None], (E, n, obs.shape[-1]))
-        return sample_heads(self.gen, self.policy_net, policy, s, key, (E, n, self.action_dim))
+        # obs[:, None] broadcasts over the n draws (sample_heads): one state row per env
+        return sample_heads(self.gen, self.policy_net, policy, obs[:, None], key,
+                            (obs.shape[0], n, self.action_dim))
 
     def noise(self, a: jax.Array, log_alpha: jax.Array, key: jax.Array) -> jax.Array:
         return xp.exploration_noise(a, log_alpha, self.cfg.noise_scale, key)

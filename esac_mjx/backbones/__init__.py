@@ -5,12 +5,12 @@ from __future__ import annotations
 from typing import Callable
 
 from esac_mjx.backbones import diffusion, flow, gaussian
-from esac_mjx.backbones.base import (Generative, PredictFn, Trajectory, sample_heads,
-                                     tide_indices)
+from esac_mjx.backbones.base import (ChainNet, Generative, PredictFn, Trajectory, hoisted_chain,
+                                     plain_chain, sample_heads, tide_indices)
 from esac_mjx.config import ESACConfig
 
-__all__ = ["Generative", "PredictFn", "Trajectory", "gaussian", "make_generative", "sample_heads",
-           "tide_indices"]
+__all__ = ["ChainNet", "Generative", "PredictFn", "Trajectory", "gaussian", "hoisted_chain",
+           "make_generative", "plain_chain", "sample_heads", "tide_indices"]
 
 GENERATIVE: dict[str, Callable[[ESACConfig], Generative]] = {
     "diffusion": diffusion.make,

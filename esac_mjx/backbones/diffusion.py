@@ -5,7 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx.backbones.base import Generative, PredictFn, Trajectory, tide_indices
+from esac_mjx.backbones.base import (ChainNet, Generative, PredictFn, Trajectory, plain_chain,
+                                     tide_indices)
 from esac_mjx.config import ESACConfig
 
 
@@ -34,21 +35,27 @@ def make(cfg: ESACConfig) -> Generative:
     def predict_x0(x, n, eps):
         return jnp.clip((x - sqrt_1mab[n] * eps) / sqrt_ab[n], -1.0, 1.0)
 
-    def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
+    ns = jnp.arange(T - 1, -1, -1)  # the calls' 0-based steps, in order; the network sees n
+
+    def run(net: ChainNet, key: jax.Array, shape: tuple[int, ...]):
         k0, kz = jax.random.split(key)
         x = 0.5 * jax.random.normal(k0, shape)
 
         def step(x, inp):
-            n, k = inp
+            n, k, row = inp
             tn = n.astype(x.dtype)
-            eps = f(x, tn, s)
+            eps = net.predict(x, tn, row)
             mean = coef_x0[n] * predict_x0(x, n, eps) + coef_xt[n] * x
             x_new = mean + post_std[n] * jax.random.normal(k, shape)
             return x_new, (x, tn, eps)
 
-        ns = jnp.arange(T - 1, -1, -1)
-        x, (xs, ts, preds) = jax.lax.scan(step, x, (ns, jax.random.split(kz, T)), unroll=unroll)
+        rows = net.table(ns.astype(jnp.float32))
+        x, (xs, ts, preds) = jax.lax.scan(step, x, (ns, jax.random.split(kz, T), rows),
+                                          unroll=unroll)
         return jnp.clip(x, -1.0, 1.0), Trajectory(xs[points], ts[points], preds[points])
+
+    def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
+        return run(plain_chain(f, s), key, shape)
 
     def noise(a0, n, eps):
         n = jnp.asarray(n, jnp.int32)
@@ -66,4 +73,5 @@ def make(cfg: ESACConfig) -> Generative:
         target=lambda a0, eps: eps,
         draw_time=lambda key, shape: jax.random.randint(key, shape, 0, T),
         invert=invert,
+        run=run,
     )

@@ -4,7 +4,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from esac_mjx.backbones.base import Generative, PredictFn, Trajectory, tide_indices
+from esac_mjx.backbones.base import (ChainNet, Generative, PredictFn, Trajectory, plain_chain,
+                                     tide_indices)
 from esac_mjx.config import ESACConfig
 
 # (x_t - t eps) / (1 - t) blows up at t = 1; candidates from "reverse" draw t below this.
@@ -16,16 +17,21 @@ def make(cfg: ESACConfig) -> Generative:
     points = tide_indices(cfg)
     unroll = cfg.chain_scan_unroll
 
-    def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
+    times = (jnp.arange(T - 1, -1, -1) + 1).astype(jnp.float32) / T  # t of the calls, in order
+
+    def run(net: ChainNet, key: jax.Array, shape: tuple[int, ...]):
         x = jax.random.normal(key, shape)
 
-        def step(x, n):
-            t = (n + 1).astype(x.dtype) / T
-            v = f(x, t, s)
+        def step(x, inp):
+            t, row = inp
+            v = net.predict(x, t, row)
             return x - v / T, (x, t, v)
 
-        x, (xs, ts, preds) = jax.lax.scan(step, x, jnp.arange(T - 1, -1, -1), unroll=unroll)
+        x, (xs, ts, preds) = jax.lax.scan(step, x, (times, net.table(times)), unroll=unroll)
         return jnp.clip(x, -1.0, 1.0), Trajectory(xs[points], ts[points], preds[points])
+
+    def sample(f: PredictFn, s: jax.Array, key: jax.Array, shape: tuple[int, ...]):
+        return run(plain_chain(f, s), key, shape)
 
     def noise(a0, t, eps):
         t = jnp.asarray(t)[..., None]
@@ -42,4 +48,5 @@ def make(cfg: ESACConfig) -> Generative:
         # U(0, T_MAX_INVERT]: U(0, 1] less its last 0.1%, so both candidate modes can invert.
         draw_time=lambda key, shape: T_MAX_INVERT * (1.0 - jax.random.uniform(key, shape)),
         invert=invert,
+        run=run,
     )
