@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from esac_mjx.backbones import diffusion, flow
+from esac_mjx.backbones import ChainNet, diffusion, flow
 from esac_mjx.config import ESACConfig
 from numpy_reference import (ATOL, DDPM_RTOL, RTOL, f32, np64, np_ddpm_schedule, rng, tide_ns)
 
@@ -221,3 +221,33 @@ def test_flow_exact_velocity_reaches_target():
     v = lambda x, t, s: (x - f32(a_star)) / t
     act, _ = gen.sample(v, jnp.zeros((4, 1)), jax.random.PRNGKey(9), (4, 2))
     np.testing.assert_allclose(np.asarray(act), a_star, atol=1e-5)
+
+
+@pytest.mark.parametrize("backbone", ["flow", "diffusion"])
+def test_chain_run_feeds_each_step_its_table_row(backbone):
+    """gen.run(ChainNet): `table` sees the T call times in call order, once, and step i gets
+    row i with time i; the chain equals gen.sample of the same velocity written with its time
+    (the table built from t^2 and cos t, rows a pytree)."""
+    T = 5
+    _, gen = (flow_gen if backbone == "flow" else diffusion_gen)(T)
+    s = f32(rng(91).normal(size=(4, 2)))
+    seen = []
+
+    def table(times):
+        seen.append(times)
+        return {"sq": times**2, "cos": jnp.cos(times)[:, None] * jnp.ones((T, 2))}
+
+    def predict(x, t, row):
+        return 0.3 * x * row["sq"] + row["cos"] * 0.1 + s - 0.05 * t
+
+    f = lambda x, t, ss: 0.3 * x * t**2 + jnp.cos(t) * 0.1 + ss - 0.05 * t
+    key = jax.random.PRNGKey(92)
+    act, traj = gen.run(ChainNet(table, predict), key, (4, 2))
+    want, wtraj = gen.sample(f, s, key, (4, 2))
+    assert len(seen) == 1
+    ns = np.arange(T - 1, -1, -1)
+    np.testing.assert_allclose(np.asarray(seen[0]), (ns + 1) / T if backbone == "flow" else ns,
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(act), np.asarray(want), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(traj.pred), np.asarray(wtraj.pred), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(traj.time), np.asarray(wtraj.time))
