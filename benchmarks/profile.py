@@ -92,10 +92,28 @@ def sac_flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
             "policy_step": 3 * B * f_a + 2 * C * B * f_q, "alpha_step": B * f_a, "buffer_insert_sample": 0.0}
 
 
+def chain_cost(cfg: ESACConfig, obs_dim: int, d: int, rows: int, states: int,
+               cost: Callable[..., int] = mlp_flops, times: int = 0) -> float:
+    """Counted cost of one head's policy calls over a T-step chain: `rows` rows a step, drawn at
+    `states` distinct states. With cfg.hoist_first_layer the first layer is split
+    (networks.split_policy): each row-step runs W_x x and the rest (an MLP with fan-in d), W_s s
+    runs once per state and W_e e(t) once per time (a (T, hidden) table). `times` > 0: a
+    single pass (TIDE's cross-head) of `rows` rows at that many distinct times, not a chain."""
+    T = cfg.denoise_steps
+    n_steps, n_times = (1, times) if times else (T, T)
+    if not (cfg.hoist_first_layer and not cfg.fused_sampling):
+        return rows * n_steps * cost(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
+    h1 = cfg.hidden[0]
+    return (rows * n_steps * cost(d, cfg.hidden, d) + states * cost(obs_dim, (), h1)
+            + n_times * cost(cfg.time_embed_dim, (), h1))
+
+
 def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
                 cost: Callable[..., int] = mlp_flops) -> dict[str, float]:
     """Counted MLP FLOPs of one call of each part (the time-embedding MLP left out: 2 x 16 wide);
-    with cost=mlp_bytes, the same rows' unfused HBM traffic (backward again 2x forward)."""
+    with cost=mlp_bytes, the same rows' unfused HBM traffic (backward again 2x forward). The
+    sampling chains and TIDE's passes follow cfg.hoist_first_layer (chain_cost); the policy
+    loss's differentiated pass is always the plain MLP."""
     if cfg.backbone == "gaussian":
         return sac_flop_counts(cfg, obs_dim, d, num_envs, cost)
     K, C, E, N, T, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
@@ -103,17 +121,71 @@ def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
     P = len(cfg.tide_points)
     f_pol = cost(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
     f_q = cost(obs_dim + d, cfg.critic_hidden, 1)
-    chain_f = K * E * N * T * f_pol
+    chain = functools.partial(chain_cost, cfg, obs_dim, d, cost=cost)
+    chain_f = K * chain(E * N, E)
+    cand_f = K * chain(B * M, B)
     return {
         "env_step": 0.0,
         "act_chains": chain_f,
         "act_best_of_n": chain_f + 2 * K * E * N * f_q,
-        "act_tide": chain_f + K * (K - 1) * P * E * N * f_pol + C * K * E * N * f_q,
-        "critic_step": B * N * T * f_pol + 2 * B * N * f_q + C * B * f_q + 3 * C * B * f_q,
-        "candidate_sampling": K * B * M * T * f_pol,
-        "policy_step": K * B * M * T * f_pol + 2 * K * B * M * f_q + 3 * K * B * M * f_pol,
+        "act_tide": chain_f + K * chain((K - 1) * P * E * N, E, times=P) + C * K * E * N * f_q,
+        "critic_step": chain(B * N, B) + 2 * B * N * f_q + C * B * f_q + 3 * C * B * f_q,
+        "candidate_sampling": cand_f,
+        "policy_step": cand_f + 2 * K * B * M * f_q + 3 * K * B * M * f_pol,
         "buffer_insert_sample": 0.0,
     }
+
+
+def hoist_table(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> list[dict[str, Any]]:
+    """Counted FLOPs and unfused bytes of each sampling part and of one row-step, with and
+    without hoist_first_layer, at cfg.precision (the prediction for the hoist, before timing)."""
+    rows = []
+    for part in ("act_chains", "act_tide", "critic_step", "candidate_sampling", "policy_step"):
+        row: dict[str, Any] = {"part": part}
+        for hoist in (False, True):
+            c = cfg.replace(hoist_first_layer=hoist)
+            tag = "hoisted" if hoist else "plain"
+            row[f"gflop_{tag}"] = flop_counts(c, obs_dim, d, num_envs)[part] / 1e9
+            row[f"gbyte_{tag}"] = byte_counts(c, obs_dim, d, num_envs)[part] / 1e9
+        row["flop_ratio"] = row["gflop_hoisted"] / row["gflop_plain"]
+        row["byte_ratio"] = row["gbyte_hoisted"] / row["gbyte_plain"]
+        rows.append(row)
+    op = 2 if cfg.precision.startswith("bf16") else 4
+    act = 2 if cfg.precision == "bf16_act" else 4
+    per = functools.partial(mlp_bytes, op_bytes=op, act_bytes=act)
+    fan = obs_dim + d + cfg.time_embed_dim
+    rows.append({"part": "one row-step", "flop_plain": mlp_flops(fan, cfg.hidden, d),
+                 "flop_hoisted": mlp_flops(d, cfg.hidden, d), "byte_plain": per(fan, cfg.hidden, d),
+                 "byte_hoisted": per(d, cfg.hidden, d),
+                 # the plain path also writes its concat(s, x, e) operand (not in mlp_bytes)
+                 "concat_byte_plain": fan * op})
+    return rows
+
+
+def chain_step_ops(cfg: ESACConfig, obs_dim: int, d: int, rows: int = 4) -> dict[str, int]:
+    """Primitive ops in one step of the acting chain's loop body (all heads, traced at `rows`
+    draws of one state: the op count does not depend on sizes): the matmuls and all ops, a
+    proxy for the kernels a latency-bound step launches (XLA fuses the elementwise ones)."""
+    ag = Agent(cfg, obs_dim, d, 10)
+    st = jax.eval_shape(ag.init, jax.random.PRNGKey(0))
+    s = jnp.zeros((1, 1, obs_dim))
+    fn = lambda p, k: sample_heads(ag.gen, ag.policy_net, p, s, k, (1, rows, d))[0]
+    jaxpr = jax.make_jaxpr(fn)(st.policy_target, jax.random.PRNGKey(0)).jaxpr
+    scans = [e for e in _eqns(jaxpr) if e.primitive.name == "scan"
+             and e.params["length"] == cfg.denoise_steps]
+    body = list(_eqns(scans[0].params["jaxpr"].jaxpr))
+    return {"dots": sum(e.primitive.name == "dot_general" for e in body), "ops": len(body)}
+
+
+def _eqns(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs inside it (vmap, pjit, scan bodies)."""
+    for e in jaxpr.eqns:
+        yield e
+        for v in e.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns") and e.primitive.name != "scan":
+                    yield from _eqns(inner)
 
 
 def byte_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
@@ -186,13 +258,12 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     ex = ag.init_explore(key, E)
     common, obs, batch = _common_parts(env, ag, st, obs_dim, d, E, B, key)
 
+    # One state row per env / sample, broadcast over its draws, as the actor and the loss call it.
     def chains(st, obs, k):
-        s = jnp.broadcast_to(obs[:, None], (E, N, obs_dim))
-        return sample_heads(ag.gen, ag.policy_net, st.policy_target, s, k, (E, N, d))[0]
+        return sample_heads(ag.gen, ag.policy_net, st.policy_target, obs[:, None], k, (E, N, d))[0]
 
     def cand_sampling(st, s, k):
-        sb = jnp.broadcast_to(s[:, None], (B, M, obs_dim))
-        return sample_heads(ag.gen, ag.policy_net, st.policy, sb, k, (B, M, d))[0]
+        return sample_heads(ag.gen, ag.policy_net, st.policy, s[:, None], k, (B, M, d))[0]
 
     fns = {
         "env_step": common["env_step"],
@@ -217,10 +288,24 @@ def main(argv=None) -> int:
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run nothing")
     p.add_argument("--updates-per-step", type=int, default=1, help="with --flops-only")
     p.add_argument("--at", default="325,615", help="TFLOP/s for --flops-only's bounds")
+    p.add_argument("--hoist-table", action="store_true",
+                   help="print counted FLOPs and bytes of the sampling parts with and without "
+                   "hoist_first_layer at each --precision; run nothing")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
     if a.flops_only:
         return print_bounds(env, a)
+    if a.hoist_table:
+        obs_dim, d = envs.env_dims(env)
+        for prec in a.precision.split(","):
+            cfg = presets.get(a.preset, precision=prec)
+            for row in hoist_table(cfg, obs_dim, d, a.num_envs):
+                print(json.dumps({"precision": prec, "num_envs": a.num_envs, **row}))
+            for hoist in (False, True):
+                ops = chain_step_ops(cfg.replace(hoist_first_layer=hoist), obs_dim, d)
+                print(json.dumps({"precision": prec, "hoist_first_layer": hoist,
+                                  "part": "acting chain step ops", **ops}))
+        return 0
     device = str(jax.devices()[0].device_kind)
     ceil = matmul_ceilings(8192 if jax.default_backend() != "cpu" else 1024)
 

@@ -228,3 +228,27 @@ def test_hoist_field_is_execution_only_and_checked():
     with pytest.raises(ValueError, match="backbone='gaussian'"):
         presets.get("quick_sac", hoist_first_layer=True)
     assert networks.make_policy_net(presets.get("quick", hoist_first_layer=True), 2).hoist
+
+
+@pytest.mark.parametrize("part", ["act_tide", "candidate_sampling"])
+def test_hoisted_counts_match_xla_cost_analysis(part):
+    """benchmarks.profile's hoisted counts (chain_cost) against XLA's own count of the hoisted
+    program (chains unrolled: XLA counts a while body once; a little above 1 for the elementwise
+    ops and the time-embedding MLP the count leaves out), and below the plain count by exactly
+    the first layer's concat columns, less W_s s once per state and the W_e e(t) table."""
+    from benchmarks import profile
+    from esac_mjx import envs
+    cfg = presets.get("quick", chain_unroll=4, batch_size=32, num_mc=8, hoist_first_layer=True)
+    env = envs.make_env("point_mass")
+    fn, args, counted = profile.parts(cfg, env, 3)[part]
+    ca = fn.lower(*args).compile().cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    assert 1.0 <= ca["flops"] / counted <= 1.25, (part, ca["flops"], counted)
+    obs, d = envs.env_dims(env)
+    plain = profile.flop_counts(cfg.replace(hoist_first_layer=False), obs, d, 3)[part]
+    K, T, B, M, h = cfg.num_heads, cfg.denoise_steps, cfg.batch_size, cfg.num_mc, cfg.hidden[0]
+    if part == "candidate_sampling":
+        saved = K * (B * M * T * 2 * (obs + cfg.time_embed_dim) * h
+                     - B * 2 * obs * h - T * 2 * cfg.time_embed_dim * h)
+        assert plain - counted == saved
+    assert counted < plain
