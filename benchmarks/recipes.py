@@ -158,6 +158,15 @@ RECIPES: dict[str, Recipe] = {
          Step("benchmarks.profile", "--env ant --precision bf16,bf16_act --no-fused "
               "--out {out}/profile.jsonl", 0.55, "profile.log"),
          _tp("paper", PAPER_LEVERS, 1.0, "throughput_paper.log", "--no-brax"))),
+    "levers": Recipe(
+        "the paper protocol's iteration time at 1 and 5 seeds: the default and each lever "
+        "(hoist_first_layer, bf16, bf16_act, chain_unroll=20) compiled and timed in one process, "
+        "with the matmul ceilings; ~9 minutes",
+        (Step("benchmarks.levers", "--env ant --seeds {seeds} --variants {variants} --iters "
+              "{iters} --compile-workers {workers} --out {out}/levers.jsonl", 1.0, "levers.log",
+              env=tuple(CACHE_ENV.items())),),
+        params=(("seeds", "1,5"), ("variants", "default,hoist,bf16,bf16_act,unroll20"),
+                ("iters", "100"), ("workers", "5"))),
     "scaling": Recipe(
         "esac_flow throughput against seeds in one program (paper protocol; bf16 at 5) and envs",
         (Step("benchmarks.scaling", "--env ant --seeds {seeds} --num-envs {envs} --precision "

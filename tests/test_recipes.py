@@ -40,6 +40,27 @@ def test_recipe_step_parses(name, i, step, monkeypatch):
         assert set(ns.methods.split(",")) <= set(METHODS), ns.methods
         settings = getattr(ns, "settings", None) or ns.setting
         assert set(settings.split(",")) <= set(SETTINGS), settings
+    if step.module == "benchmarks.levers":
+        from benchmarks.levers import overrides_of
+        assert [overrides_of(v) for v in ns.variants.split(",")]  # every variant a known lever
+
+
+def test_levers_recipe_times_each_lever_at_1_and_5_seeds(tmp_path, capsys):
+    from benchmarks import levers
+    values = dict(RECIPES["levers"].params)
+    assert values["seeds"] == "1,5"
+    got = [levers.overrides_of(v) for v in values["variants"].split(",")]
+    assert got == [{}, {"hoist_first_layer": True}, {"precision": "bf16"},
+                   {"precision": "bf16_act"}, {"chain_unroll": 20}]
+    assert levers.overrides_of("hoist+bf16") == {"hoist_first_layer": True, "precision": "bf16"}
+    out = tmp_path / "levers.jsonl"
+    for bad, message in (("hoist,bf17", "variant part 'bf17' is not a lever"),
+                         ("hoist", "--seeds '0' and --iters 100 must be integers >= 1")):
+        seeds = "0" if bad == "hoist" else "1"
+        with pytest.raises(SystemExit) as e:
+            levers.main(["--variants", bad, "--seeds", seeds, "--out", str(out)])
+        assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_placeholders_fill_whole_words():

@@ -1,0 +1,107 @@
+"""The speed levers at the paper protocol, each against the default measured in the same process.
+
+python -m benchmarks.levers --env ant --seeds 1,5 --out levers.jsonl
+python -m benchmarks.levers --variants default,hoist,hoist+bf16 --seeds 5
+
+Every (variant, seed count) program compiles at once (rows.run_concurrently); then the matmul
+ceilings are measured, then each program is timed alone, seed count by seed count, the default
+first and once more at the end (`default_repeat`: the run-to-run drift the ratios carry). Each
+row: iteration_ms (ms per vectorised step of training: 5 envs, 1 update), env-steps/s and
+`vs_default`, the default's iteration_ms at the same seed count over the row's."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import jax
+
+from benchmarks.rows import emit_row
+from benchmarks.throughput import SETTINGS, measure_or_error, prepare_all
+from esac_mjx import envs
+from experiments.cli_args import add_flags
+
+# name -> config overrides; "a+b" on the command line merges a's and b's.
+LEVERS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "hoist": {"hoist_first_layer": True},
+    "bf16": {"precision": "bf16"},
+    "bf16_act": {"precision": "bf16_act"},
+    "unroll20": {"chain_unroll": 20},
+    "fused_bf16": {"precision": "bf16", "fused_sampling": True},
+}
+DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
+
+
+def overrides_of(variant: str) -> dict[str, Any]:
+    """The merged overrides of 'a+b+...' (ValueError naming an unknown part)."""
+    out: dict[str, Any] = {}
+    for part in variant.split("+"):
+        if part not in LEVERS:
+            raise ValueError(f"variant part {part!r} is not a lever; allowed: {list(LEVERS)} "
+                             "(joined with '+')")
+        out.update(LEVERS[part])
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_flags(p, env="ant", preset="esac_flow", out="levers.jsonl", compile_workers=5)
+    p.add_argument("--seeds", default="1,5", help="comma list of seed counts in one program")
+    p.add_argument("--variants", default=DEFAULT_VARIANTS,
+                   help=f"comma list of {list(LEVERS)} or their '+' combinations; "
+                   "'default' is always measured")
+    p.add_argument("--iters", type=int, default=100, help="iterations per timed epoch")
+    a = p.parse_args(argv)
+    variants = ["default"] + [v for v in a.variants.split(",") if v and v != "default"]
+    try:
+        overrides = {v: overrides_of(v) for v in variants}
+    except ValueError as e:
+        p.error(str(e))
+    seeds = [x for x in a.seeds.split(",") if x]
+    if not seeds or not all(x.isdigit() and int(x) >= 1 for x in seeds) or a.iters < 1:
+        p.error(f"--seeds {a.seeds!r} and --iters {a.iters} must be integers >= 1")
+    seeds = [int(x) for x in seeds]
+    from benchmarks.profile import matmul_ceilings  # after the usage checks: imports jax work
+
+    env = envs.make_env(a.env)
+    device = str(jax.devices()[0].device_kind)
+    commit = _commit()
+
+    def emit(row: dict[str, Any]) -> None:
+        emit_row(a.out, {"env": a.env, "preset": a.preset, "device": device, "commit": commit,
+                         "date": time.strftime("%Y-%m-%d"), **row})
+
+    setting = {**SETTINGS["paper"], "iters": a.iters}
+    specs = {(v, n): (env, a.preset, overrides[v], setting, n) for n in seeds for v in variants}
+    done = prepare_all(specs, a.compile_workers)
+    ceil = matmul_ceilings(8192 if jax.default_backend() != "cpu" else 1024)
+    emit({"part": "matmul_ceiling_tflops", **ceil})
+    for n in seeds:
+        base = None
+        for v in variants + ["default_repeat"]:
+            prepared = done[("default" if v == "default_repeat" else v, n)]
+            row = measure_or_error(prepared)
+            if v == "default" and "iteration_ms" in row:
+                base = row["iteration_ms"]
+            if base and "iteration_ms" in row:
+                row["vs_default"] = base / row["iteration_ms"]
+            emit({"part": "iteration", "variant": v, "num_seeds": n, **overrides.get(v, {}),
+                  "num_envs": setting["num_envs"], "updates_per_step": setting["updates_per_step"],
+                  "compile_workers": a.compile_workers, **row})
+    return 0
+
+
+def _commit() -> str:
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+if __name__ == "__main__":
+    sys.exit(main())
