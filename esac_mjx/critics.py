@@ -43,10 +43,12 @@ def apply_all(critic_net: CriticNet, critic_params: Params, s: jax.Array, a: jax
 def pair_min_q(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,
                a: jax.Array) -> jax.Array:
     """q_k = min(Q_{pairs[k,0]}, Q_{pairs[k,1]})(s[k], a[k]); s, a carry a leading K axis
-    -> (K, ...)."""
-    def one(col):
-        return jax.vmap(critic_net.apply)(take_heads(critic_params, pairs[:, col]), s, a)
-    return jnp.minimum(one(0), one(1))
+    -> (K, ...). Both columns of the pairs run in one vmapped call, so each layer is one batched
+    matmul over the 2K gathered critics (the inputs shared by a pair's two critics, not
+    copied)."""
+    both = jax.tree_util.tree_map(lambda p: p[pairs.T], critic_params)   # (2, K, ...)
+    q = jax.vmap(jax.vmap(critic_net.apply), in_axes=(0, None, None))(both, s, a)
+    return jnp.minimum(q[0], q[1])
 
 
 def all_q(critic_net: CriticNet, critic_params: Params, s: jax.Array, cands: jax.Array
