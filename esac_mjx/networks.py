@@ -126,7 +126,7 @@ def _time_embedding(net: "PolicyNet", p: Params, time: jax.Array, dtype) -> jax.
     return _dense_apply(p["Dense_0"], activation("mish")(_dense_apply(p["Dense_1"], e)))
 
 
-# ----------------------------------------------------------------------------- the hoisted first layer
+# ------------------------------------------------------------------------ the hoisted first layer
 def _matmul(x: jax.Array, kernel: jax.Array, precision: str) -> jax.Array:
     """x @ kernel as `dense(_, precision)` multiplies, but always with an f32 result (bf16_act's
     rounding to bf16 is `_add_bias`'s, after the parts are summed)."""
