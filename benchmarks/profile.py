@@ -17,7 +17,8 @@ import functools
 import json
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +29,6 @@ from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
 from esac_mjx.config import FUSED_PRECISIONS, ESACConfig
 from experiments.cli_args import add_flags
-
 
 # Parts the fused kernel does not touch: not re-timed in the fused variant.
 FUSED_SKIP = ("env_step", "buffer_insert_sample")
@@ -116,8 +116,8 @@ def flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
     loss's differentiated pass is always the plain MLP."""
     if cfg.backbone == "gaussian":
         return sac_flop_counts(cfg, obs_dim, d, num_envs, cost)
-    K, C, E, N, T, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
-                           cfg.denoise_steps, cfg.batch_size, cfg.num_mc)
+    K, C, E, N, B, M = (cfg.num_heads, cfg.num_critics, num_envs, cfg.num_particles,
+                        cfg.batch_size, cfg.num_mc)
     P = len(cfg.tide_points)
     f_pol = cost(obs_dim + d + cfg.time_embed_dim, cfg.hidden, d)
     f_q = cost(obs_dim + d, cfg.critic_hidden, 1)
@@ -249,7 +249,7 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     if cfg.backbone == "gaussian":
         return sac_parts(cfg, env, num_envs)
     obs_dim, d = envs.env_dims(env)
-    K, E, N, B, M = cfg.num_heads, num_envs, cfg.num_particles, cfg.batch_size, cfg.num_mc
+    E, N, B, M = num_envs, cfg.num_particles, cfg.batch_size, cfg.num_mc
     flops = flop_counts(cfg, obs_dim, d, num_envs)
     key = jax.random.PRNGKey(0)
     agents = {x: Agent(cfg.replace(exploration=x), obs_dim, d, 10**6) for x in ("best_of_n", "tide")}

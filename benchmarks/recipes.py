@@ -32,7 +32,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 END_RESERVE_S = 10                     # kept back from every step for the runner's own end
 NOISE = re.compile(r"warp|warning|warn\(", re.IGNORECASE)   # lines left out of the logs

@@ -5,9 +5,9 @@ Each row: setting, method, env-steps/s and updates/s of a steady-state epoch (co
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
-import functools
 from typing import Any, NamedTuple
 
 import jax

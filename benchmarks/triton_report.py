@@ -15,13 +15,14 @@ import argparse
 import contextlib
 import importlib
 import os
-import shutil
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,9 @@ H100_SMEM_BYTES = 232448  # the most dynamic shared memory one program may use o
 
 @contextlib.contextmanager
 def _captured_modules() -> Iterator[list[str]]:
-    from jax._src.pallas.triton import lowering  # private: the one place the Triton module exists as text
+    from jax._src.pallas.triton import (
+        lowering,  # private: the one place the Triton module exists as text
+    )
 
     original, texts = lowering.lower_jaxpr_to_triton_module, []
 

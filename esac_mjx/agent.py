@@ -3,7 +3,8 @@ differs between the policy classes lives in their actor (`esac_mjx.actors`); the
 built in one place (`make_losses`), in the manner of Brax's `sac.losses.make_losses`."""
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -14,8 +15,13 @@ from esac_mjx.actors import Actor, make_actor, polyak
 from esac_mjx.config import ESACConfig
 from esac_mjx.critics import apply_all, critic_pairs
 from esac_mjx.exploration import ExploreState
-from esac_mjx.networks import (init_stacked, make_critic_net, make_policy_net, policy_optimizer,
-                               tie_policy_init)
+from esac_mjx.networks import (
+    init_stacked,
+    make_critic_net,
+    make_policy_net,
+    policy_optimizer,
+    tie_policy_init,
+)
 from esac_mjx.types import AgentState, Batch, Params, PolicyParams
 
 __all__ = ["Agent", "AgentState", "Batch", "ExploreState", "make_losses", "polyak"]

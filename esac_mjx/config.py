@@ -128,7 +128,7 @@ class ESACConfig:
                           "twin critics at K = 1 (SDAC's rule), mean over the K critics at K >= 2 "
                           "(ESAC's rule); the Gaussian actor evaluates its mean action instead")
 
-    def replace(self, **changes: Any) -> "ESACConfig":
+    def replace(self, **changes: Any) -> ESACConfig:
         return dataclasses.replace(self, **changes)
 
     @property
@@ -147,7 +147,7 @@ class ESACConfig:
         T = self.denoise_steps
         return tuple(sorted({0, T // 4, T // 2, (3 * T) // 4}))
 
-    def validate(self) -> "ESACConfig":
+    def validate(self) -> ESACConfig:
         """Raise ValueError naming the field, its value and what is allowed; return self."""
         enums = {
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,

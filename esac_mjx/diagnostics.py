@@ -7,7 +7,7 @@ distance / std 0) instead of a NaN from an empty mean over pairs.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Optional
+from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
@@ -104,8 +104,8 @@ def _sample_common_noise(agent, policy: Params, s: jax.Array, key: jax.Array,
     return jax.vmap(one)(policy)                     # (K, *shape), Trajectory (K, P, ...)
 
 
-def probe_diagnostics(agent: "Agent", agent_state: "AgentState", probe_obs: jax.Array, probe_actions: jax.Array,
-                      key: jax.Array, init_critic_distance: Optional[jax.Array] = None
+def probe_diagnostics(agent: Agent, agent_state: AgentState, probe_obs: jax.Array, probe_actions: jax.Array,
+                      key: jax.Array, init_critic_distance: jax.Array | None = None
                       ) -> dict[str, jax.Array]:
     """All diagnostics of one seed on a probe batch: probe_obs (B, obs), probe_actions (B, d).
 

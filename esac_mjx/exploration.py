@@ -4,7 +4,8 @@ the config's `exploration` name to a scoring function; plus the exploration nois
 rules carry between steps (`ExploreState`) and the deterministic evaluation rule."""
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import flax.struct
 import jax
@@ -57,13 +58,13 @@ class TideRing:
     ptr: jax.Array    # int32: next slot
 
     @staticmethod
-    def create(window: int) -> "TideRing":
+    def create(window: int) -> TideRing:
         return TideRing(jnp.zeros((window, NUM_STATS), jnp.float32), jnp.zeros((), jnp.int32))
 
     def rho(self) -> jax.Array:
         return pearson_from_totals(self.stats.sum(axis=0))
 
-    def push(self, rows: jax.Array) -> "TideRing":
+    def push(self, rows: jax.Array) -> TideRing:
         W = self.stats.shape[0]
         if rows.shape[0] > W:  # more decisions in one step than the window holds: keep the newest W
             rows = rows[-W:]
@@ -129,13 +130,13 @@ class ExploreState:
     head: jax.Array  # (E,) Thompson head of each env, redrawn at episode start
 
     @staticmethod
-    def create(cfg: ESACConfig, key: jax.Array, num_envs: int) -> "ExploreState":
+    def create(cfg: ESACConfig, key: jax.Array, num_envs: int) -> ExploreState:
         """An empty TIDE ring (rho = 0: no bonus until decisions accumulate) and a uniform head
         per env."""
         return ExploreState(TideRing.create(cfg.tide_window),
                             jax.random.randint(key, (num_envs,), 0, cfg.num_heads))
 
-    def redraw_heads(self, done: jax.Array, key: jax.Array, num_heads: int) -> "ExploreState":
+    def redraw_heads(self, done: jax.Array, key: jax.Array, num_heads: int) -> ExploreState:
         """A fresh uniform Thompson head for each env whose episode ended (done > 0)."""
         heads = jax.random.randint(key, done.shape, 0, num_heads)
         return self.replace(head=jnp.where(done > 0, heads, self.head))

@@ -11,7 +11,7 @@ Pallas' interpreter, which tests use to check it against the plain JAX path."""
 from __future__ import annotations
 
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -125,7 +125,6 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1]))).astype(compute_dtype)
           for i, k in enumerate(kernels)]
     bs = [jnp.pad(b, (0, pdims[i + 1] - b.shape[0]))[None] for i, b in enumerate(biases)]
-    L = len(kernels)
     plan = tile_plan(pdims, jnp.dtype(compute_dtype).itemsize, col_tile)
     whole = lambda shape: pl.BlockSpec(shape, lambda r: (0, 0))
     out = pl.pallas_call(

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -91,7 +92,7 @@ def _dense_apply(p: Params, x: jax.Array) -> jax.Array:
     return x @ p["kernel"] + p["bias"]
 
 
-def policy_forward(net: "PolicyNet", params: Params, x: jax.Array, time: jax.Array,
+def policy_forward(net: PolicyNet, params: Params, x: jax.Array, time: jax.Array,
                    s: jax.Array) -> jax.Array:
     """net.apply(params, x, time, s) with `time` and `s` broadcast against x's leading axes: with
     `net.hoist` through `split_policy` (their first-layer parts at their own shapes), with
@@ -119,7 +120,7 @@ def policy_forward(net: "PolicyNet", params: Params, x: jax.Array, time: jax.Arr
     return kernels.fused_mlp(jnp.concatenate([s, x, e], axis=-1), ks, bs, compute_dtype=cd)
 
 
-def _time_embedding(net: "PolicyNet", p: Params, time: jax.Array, dtype) -> jax.Array:
+def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Array:
     """PolicyNet's time-embedding MLP from its raw params (..., ) -> (..., temb). Flax named the
     inner Dense(2 * temb) "Dense_1" because the outer Dense(temb) was constructed first."""
     e = sinusoidal(jnp.asarray(time, dtype) * net.time_scale, net.temb_dim)
@@ -161,7 +162,7 @@ class SplitPolicy(NamedTuple):
     rest: Callable[[jax.Array, Any, Any], jax.Array]
 
 
-def split_policy(net: "PolicyNet | WithPrior", params: Params) -> SplitPolicy:
+def split_policy(net: PolicyNet | WithPrior, params: Params) -> SplitPolicy:
     """`net`'s SplitPolicy at `params` (one head's); WithPrior splits both of its nets."""
     if isinstance(net, WithPrior):
         main = split_policy(net.net, {"params": params["params"]})
@@ -220,7 +221,7 @@ class GaussianActor(nn.Module):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
-def make_policy_net(cfg: ESACConfig, action_dim: int) -> "nn.Module | WithPrior":
+def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
     if cfg.backbone == "gaussian":
         return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max,
                              cfg.precision)

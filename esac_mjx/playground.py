@@ -110,7 +110,7 @@ def check_name(name: str, impl: str = "jax") -> None:
 
 
 def make(name: str, *, impl: str = "jax", obs_key: str | None = None,
-         config_overrides: dict[str, Any] | None = None, pool_size: int = 1024) -> "PlaygroundEnv":
+         config_overrides: dict[str, Any] | None = None, pool_size: int = 1024) -> PlaygroundEnv:
     """The Playground env `name` (`playground:<Name>` or `<Name>`) wrapped for the trainer, with
     `impl` "jax" (MJX) or "warp" (MuJoCo Warp, where installed). `config_overrides` go to
     Playground's config (e.g. {"ctrl_dt": 0.02}); `obs_key` picks the array of dict observations."""
@@ -127,7 +127,7 @@ def is_playground_env(env: Any) -> bool:
     return mod is not None and isinstance(env, mod.MjxEnv)
 
 
-def from_instance(env: Any, *, obs_key: str | None = None, pool_size: int = 1024) -> "PlaygroundEnv":
+def from_instance(env: Any, *, obs_key: str | None = None, pool_size: int = 1024) -> PlaygroundEnv:
     """A Playground env instance (e.g. from `registry.load`) wrapped for the trainer."""
     return PlaygroundEnv(type(env).__name__, env, pool_size=pool_size, obs_key=obs_key)
 

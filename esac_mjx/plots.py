@@ -7,7 +7,8 @@ import json
 import os
 import sys
 import warnings
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -3,7 +3,8 @@ agent, the seed slice of params with a seed axis, and the observations as the ne
 them (normalised where the run keeps observation statistics)."""
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import numpy as np

@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from esac_mjx.config import EXECUTION_ONLY
 

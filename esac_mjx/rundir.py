@@ -21,7 +21,8 @@ import socket
 import sys
 import threading
 import time
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 LOCK_NAME = ".lock"
 RUN_ENTRIES = ("config.json", "metrics.jsonl", "summary.md", "tb", "plots", "checkpoints",
@@ -77,7 +78,7 @@ class Lock:
         self.path = os.path.join(run_dir, LOCK_NAME)
         self.fd: int | None = None
 
-    def acquire(self) -> "Lock":
+    def acquire(self) -> Lock:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

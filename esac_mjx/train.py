@@ -5,7 +5,8 @@ from __future__ import annotations
 import inspect
 import math
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax

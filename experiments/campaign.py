@@ -24,8 +24,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 PROTOCOL = {"num_timesteps": 300_000, "num_seeds": 3, "num_envs": 20, "updates_per_step": 4,
             "eval_every": 10_000, "num_eval_envs": 10}
@@ -128,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def report(args: argparse.Namespace) -> int:
-    from experiments import main_table, report as rep
+    from experiments import main_table
+    from experiments import report as rep
     from experiments.sweep import read_rows
 
     rows = [r for path in args.rows for r in read_rows(path)]

@@ -15,7 +15,8 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from experiments import report
 from experiments.cli_args import add_flags

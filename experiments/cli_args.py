@@ -10,7 +10,8 @@ esac_mjx, so any script may import it before choosing its platform.
 from __future__ import annotations
 
 import argparse
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 
 def csv(text: str) -> list[str]:

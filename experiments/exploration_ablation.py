@@ -6,11 +6,17 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from experiments import report
 from experiments.cli_args import add_flags, csv
-from experiments.sweep import add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
+from experiments.sweep import (
+    add_common_override_arg,
+    add_run_args,
+    common_overrides,
+    run_kwargs,
+    run_sweep,
+)
 
 RULES = ("thompson", "ucb", "tide")
 # Paper Table 3 (single seed, seed 100, 1M steps; 5M for Humanoid).

@@ -13,11 +13,17 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from experiments import report
 from experiments.cli_args import add_flags
-from experiments.sweep import add_common_override_arg, add_run_args, common_overrides, run_kwargs, run_sweep
+from experiments.sweep import (
+    add_common_override_arg,
+    add_run_args,
+    common_overrides,
+    run_kwargs,
+    run_sweep,
+)
 
 PRESETS = ("esac_flow", "esac_diffusion", "sdac", "sac")
 ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher")

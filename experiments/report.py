@@ -17,7 +17,7 @@ import math
 import os
 import sys
 import textwrap
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 from esac_mjx import presets
 from experiments.sweep import config_overrides, label_of, read_rows

@@ -30,7 +30,8 @@ import sys
 import time
 import traceback
 import uuid
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 from experiments.cli_args import add_flags, csv
 
@@ -166,7 +167,7 @@ class _Writer:
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 # ----------------------------------------------------------------------------- the sweep

@@ -8,7 +8,8 @@ from esac_mjx import losses
 from esac_mjx.backbones import gaussian
 from esac_mjx.config import ESACConfig
 from esac_mjx.exploration import ExploreState
-from esac_mjx.networks import CriticNet, GaussianActor as GaussianNet, init_stacked
+from esac_mjx.networks import CriticNet, init_stacked
+from esac_mjx.networks import GaussianActor as GaussianNet
 from esac_mjx.types import AgentState, Params, PolicyParams
 
 

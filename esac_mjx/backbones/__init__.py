@@ -2,11 +2,19 @@
 tanh-Gaussian stands apart (`gaussian`). Members import `base`, never this package's namespace."""
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 from esac_mjx.backbones import diffusion, flow, gaussian
-from esac_mjx.backbones.base import (ChainNet, Generative, PredictFn, Trajectory, hoisted_chain,
-                                     plain_chain, sample_heads, tide_indices)
+from esac_mjx.backbones.base import (
+    ChainNet,
+    Generative,
+    PredictFn,
+    Trajectory,
+    hoisted_chain,
+    plain_chain,
+    sample_heads,
+    tide_indices,
+)
 from esac_mjx.config import ESACConfig
 
 __all__ = ["ChainNet", "Generative", "PredictFn", "Trajectory", "gaussian", "hoisted_chain",

@@ -1,7 +1,8 @@
 """The interface every generative backbone implements, and running all heads' chains at once."""
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -5,8 +5,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx.backbones.base import (ChainNet, Generative, PredictFn, Trajectory, plain_chain,
-                                     tide_indices)
+from esac_mjx.backbones.base import (
+    ChainNet,
+    Generative,
+    PredictFn,
+    Trajectory,
+    plain_chain,
+    tide_indices,
+)
 from esac_mjx.config import ESACConfig
 
 
@@ -23,7 +29,6 @@ def make(cfg: ESACConfig) -> Generative:
     a64 = np.cumprod(1.0 - b64)
     ap64 = np.concatenate([[1.0], a64[:-1]])
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    betas, abar = f32(b64), f32(a64)
     # Posterior q(x_{n} | x_{n+1}, x0) of the 0-based chain; variance 0 at the last call (n = 0).
     coef_x0 = f32(b64 * np.sqrt(ap64) / (1.0 - a64))
     coef_xt = f32((1.0 - ap64) * np.sqrt(1.0 - b64) / (1.0 - a64))

@@ -4,8 +4,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from esac_mjx.backbones.base import (ChainNet, Generative, PredictFn, Trajectory, plain_chain,
-                                     tide_indices)
+from esac_mjx.backbones.base import (
+    ChainNet,
+    Generative,
+    PredictFn,
+    Trajectory,
+    plain_chain,
+    tide_indices,
+)
 from esac_mjx.config import ESACConfig
 
 # (x_t - t eps) / (1 - t) blows up at t = 1; candidates from "reverse" draw t below this.
