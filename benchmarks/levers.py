@@ -17,8 +17,8 @@ from typing import Any
 
 import jax
 
-from benchmarks.rows import emit_row
-from benchmarks.throughput import SETTINGS, measure_or_error, prepare_all
+from benchmarks.rows import emit_row, error_row
+from benchmarks.throughput import SETTINGS, Prepared, measure_on, prepare_all
 from esac_mjx import envs
 from experiments.cli_args import add_flags
 
@@ -82,8 +82,8 @@ def main(argv=None) -> int:
     for n in seeds:
         base = None
         for v in variants + ["default_repeat"]:
-            prepared = done[("default" if v == "default_repeat" else v, n)]
-            row = measure_or_error(prepared)
+            key = ("default" if v == "default_repeat" else v, n)
+            row, done[key] = _measure(done[key])
             if v == "default" and "iteration_ms" in row:
                 base = row["iteration_ms"]
             if base and "iteration_ms" in row:
@@ -92,6 +92,18 @@ def main(argv=None) -> int:
                   "num_envs": setting["num_envs"], "updates_per_step": setting["updates_per_step"],
                   "compile_workers": a.compile_workers, **row})
     return 0
+
+
+def _measure(p: Any) -> tuple[dict[str, Any], Any]:
+    """(row, what to measure next time): measure_on's, or the error row it already is / that
+    measuring raised (the others go on)."""
+    if not isinstance(p, Prepared):
+        return p, p
+    try:
+        return measure_on(p)
+    except Exception as e:  # keep measuring the others; the row says what broke
+        row = error_row(e)
+        return row, row
 
 
 def _commit() -> str:

@@ -89,6 +89,12 @@ def prepare(env, preset: str, overrides: dict[str, Any], setting: dict[str, Any]
 
 def measure(p: Prepared) -> dict[str, float]:
     """Steady-state rates of the second epoch (the first covers the short warm-up)."""
+    return measure_on(p)[0]
+
+
+def measure_on(p: Prepared) -> tuple[dict[str, float], Prepared]:
+    """measure(p), and p with the state its epochs returned (an epoch donates the state it is
+    given, so measuring again needs the new one)."""
     tr, ts, iters = p.trainer, p.state, p.iters
     E, num_seeds = tr.num_envs, ts.seeds.key.shape[0]
     t0 = time.perf_counter()
@@ -102,7 +108,7 @@ def measure(p: Prepared) -> dict[str, float]:
     dt = time.perf_counter() - t0
     return {"env_steps_per_s": num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
             "iteration_ms": 1e3 * dt / iters, "compile_s": p.compile_s, "first_epoch_s": first,
-            "finite": bool(np.isfinite(np.asarray(m["critic_loss"])).all())}
+            "finite": bool(np.isfinite(np.asarray(m["critic_loss"])).all())}, p._replace(state=ts)
 
 
 def prepare_all(specs: dict[str, tuple], workers: int) -> dict[str, Any]:
