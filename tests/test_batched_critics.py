@@ -5,9 +5,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from numpy_reference import critic_setup, np_critic, rng
 
 from esac_mjx.critics import circular_pairs, pair_min_q
-from numpy_reference import critic_setup, np_critic, rng
 
 
 def _dots(jaxpr) -> int:

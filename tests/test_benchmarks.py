@@ -143,6 +143,7 @@ def test_devices_benchmark_runs_and_compares(tmp_path):
     # In-process on this one CPU device (test_sharding covers 4 forced devices vs 1): the run, its
     # rows, and the comparison logic on the one-device result against itself and a perturbed copy.
     import json
+
     from benchmarks import devices
     tiny = ("num_heads=2 hidden=16,16 critic_hidden=16,16 denoise_steps=4 num_particles=4 num_mc=4 "
             "eval_candidates=4 batch_size=8 buffer_size=96 warmup_steps=8 tide_window=16")

@@ -7,10 +7,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpy_reference import ATOL, DDPM_RTOL, RTOL, f32, np64, np_ddpm_schedule, rng, tide_ns
 
 from esac_mjx.backbones import ChainNet, diffusion, flow
 from esac_mjx.config import ESACConfig
-from numpy_reference import (ATOL, DDPM_RTOL, RTOL, f32, np64, np_ddpm_schedule, rng, tide_ns)
 
 
 # ----------------------------------------------------------------------------- 5. diffusion

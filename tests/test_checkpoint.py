@@ -73,6 +73,7 @@ def test_other_config_is_refused_by_name(full_run):
 
 def test_execution_only_fields_may_change_on_resume():
     import dataclasses
+
     from esac_mjx.checkpoint import _mismatch
     now = {"config": dataclasses.asdict(CFG.replace(chain_unroll=4)), "env": "point_mass"}
     old = {"config": {k: v for k, v in now["config"].items() if k != "chain_unroll"}, "env": "point_mass"}

@@ -106,7 +106,7 @@ def test_identical_and_single_heads():
     assert float(dg.function_distance(z)) == 0.0 and float(dg.head_cosine(z)) == 0.0
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _setup(name, seeds=2):
     preset, over = CONFIGS[name]
     cfg = presets.get(preset, **over)
@@ -131,7 +131,7 @@ def _setup(name, seeds=2):
     return cfg, ag, st, obs, act, keys
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _probe_fn(name):
     """One jitted per-seed probe_diagnostics per config, shared by the tests (compiles dominate)."""
     ag = _setup(name)[1]

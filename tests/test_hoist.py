@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpy_reference import init_stacked, np64, np_mish, rng
+from test_chains import np_ddpm_chain
 
 from esac_mjx import exploration as xp
 from esac_mjx import losses, networks, presets
@@ -16,8 +18,6 @@ from esac_mjx.agent import Agent
 from esac_mjx.backbones import make_generative, sample_heads
 from esac_mjx.config import EXECUTION_ONLY, ESACConfig
 from esac_mjx.types import Batch
-from numpy_reference import init_stacked, np64, np_mish, rng
-from test_chains import np_ddpm_chain
 
 OBS, ACT = 5, 3
 

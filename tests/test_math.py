@@ -12,12 +12,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpy_reference import (
+    ATOL,
+    RTOL,
+    critic_setup,
+    f32,
+    init_stacked,
+    np64,
+    np_critic,
+    np_softmax,
+    rng,
+    tree_rel_diff,
+)
 
 from esac_mjx import critics, exploration, losses, networks, replay
 from esac_mjx.backbones import gaussian
 from esac_mjx.config import ESACConfig
-from numpy_reference import (ATOL, RTOL, critic_setup, f32, init_stacked, np64, np_critic, np_softmax, rng, tree_rel_diff)
-
 
 
 # ----------------------------------------------------------------------------- 1. pairing

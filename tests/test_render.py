@@ -16,7 +16,7 @@ import zlib
 import numpy as np
 import pytest
 
-from esac_mjx import cli, render
+from esac_mjx import render
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LENGTH = 8

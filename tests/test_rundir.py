@@ -14,10 +14,9 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import TINY_RUN
 
 from esac_mjx import cli, rundir
-
-from conftest import TINY_RUN
 
 ROOT = Path(__file__).resolve().parents[1]
 LIMIT = 900  # seconds any one subprocess may take (a cold compile on a busy 2-core machine)

@@ -12,8 +12,6 @@ import pytest
 
 from esac_mjx import cli, plots, runlog
 
-from conftest import TINY_RUN as TINY
-
 
 @pytest.fixture(scope="module")
 def run(tiny_run):
