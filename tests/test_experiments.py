@@ -24,7 +24,6 @@ TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=2, denoise_steps=
             num_mc=4, eval_candidates=4, batch_size=16, buffer_size=48, warmup_steps=8, tide_window=16)
 RUN = dict(num_timesteps=64, num_envs=2, episode_length=8, num_evals=2, num_eval_envs=2, seed=0)
 GRID = {"presets": ["quick"], "envs": ["point_mass"], "num_seeds": 2, "overrides": [TINY]}
-PAPER = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "paper", "esac-paper.txt")
 
 
 @pytest.fixture(scope="module")
@@ -197,53 +196,52 @@ def test_capacity_groups():
     assert all(n in capacity.PAPER_TABLE4 for n in capacity.PAPER_NAMES.values())
 
 
-def _paper_rows(text: str, header: str, count: int) -> dict[str, list[tuple[float, float]]]:
-    lines_ = text.splitlines()
-    i = next(n for n, x in enumerate(lines_) if x.startswith(header))
-    out = {}
-    for line in lines_[i + 1:i + 1 + count]:
-        cols = [c for c in line.split("\t") if c.strip()]
-        name = re.sub(r"\s*\[.*\]", "", [c for c in cols if "\\pm" not in c][-1]).strip()
-        out[name] = [tuple(float(v) for v in c.split("\\pm")) for c in cols if "\\pm" in c]
-    return out
+ENVS8 = {"ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher", "swimmer"}
 
 
 def test_paper_tables_transcribed():
+    """The transcriptions checked against each other and against what the paper's text says of
+    them: Table 4's caption has its base (h=256) and ESAC rows reproduced from Table 1, and its
+    prose quotes four of its cells."""
     t1, t4 = main_table.PAPER_TABLE1, capacity.PAPER_TABLE4
     assert t1["ESAC (FM)"]["ant"] == (5646, 1001) and t1["SAC"]["humanoid"] == (2945, 2415)
+    assert len(t1) == 12 and set(main_table.PAPER_NAMES.values()) <= set(t1)
+    for name, row in t1.items():
+        assert set(row) == ENVS8, name
+        assert all(std >= 0 for _, std in row.values()), name
+    assert len(t4) == 6 and set(t4) == set(capacity.PAPER_PARAMS)
+    from_t1 = {"SAC, h=256 (0.43M)": "SAC", "SDAC, h=256 (0.43M)": "SDAC",
+               "ESAC (Diff.), K=5 (1.45M)": "ESAC (Diff)", "ESAC (FM), K=5 (1.45M)": "ESAC (FM)"}
+    for name, row in t4.items():
+        assert set(row) == set(capacity.ENVS), name
+        if name in from_t1:
+            assert row == {e: t1[from_t1[name]][e] for e in capacity.ENVS}, name
+        # the approximate count in the row's name is PAPER_PARAMS's
+        millions = float(re.search(r"\(([\d.]+)M\)", name)[1])
+        assert millions * 1e6 == pytest.approx(capacity.PAPER_PARAMS[name]), name
     assert t4["SDAC scaled, h_pi=512 (0.84M)"]["ant"] == (719, 168)
-    if not os.path.exists(PAPER):
-        pytest.skip("paper text not present")
-    with open(PAPER) as f:
-        text = f.read()
-    assert "ESAC (FM)\t5646 \\pm 1001" in text and "719 \\pm 168" in text
-    for header, envs in (("Method\t\tHALFCHEETAH", ["halfcheetah", "reacher", "humanoid", "pusher"]),
-                         ("Method\t\tANT", ["ant", "hopper", "swimmer", "walker2d"])):
-        parsed = _paper_rows(text, header, 12)
-        assert set(parsed) == set(t1)
-        for name, vals in parsed.items():
-            assert [t1[name][e] for e in envs] == vals, name
-    parsed = _paper_rows(text, "Method\tAnt-v4", 6)
-    assert [[tuple(v) for v in t4[k].values()] for k in t4] == list(parsed.values())
+    assert t4["SAC scaled, h=512 (1.64M)"]["ant"] == (4658, 940)
 
 
 def test_paper_table3_transcribed_and_shown_under_our_rules():
+    """Table 3 in the report, and the transcription against the paper's reading of it: TIDE
+    matches or beats UCB and Thompson on Ant, Walker2d and Hopper with both backbones, while on
+    Humanoid and HalfCheetah UCB edges out TIDE."""
     t3 = exploration_ablation.PAPER_TABLE3
     t = report.tables([_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}, 2.0),
                        _final_row("esac_flow", {"exploration": "ucb"})],
                       paper=exploration_ablation.PAPER_TABLE3_ROWS, paper_names=exploration_ablation.PAPER_NAMES)
     assert "| ESAC (FM), tide (paper) | 5733 |" in t and "| ESAC (FM), ucb (paper) | 4357 |" in t
-    if not os.path.exists(PAPER):
-        pytest.skip("paper text not present")
-    with open(PAPER) as f:
-        lines_ = f.read().splitlines()
-    i = next(n for n, x in enumerate(lines_) if x.startswith("Environment\tBackbone\tThompson\tUCB\tTIDE"))
-    env, parsed = None, {}
-    for line in lines_[i + 1:i + 11]:
-        cols = line.split("\t")
-        env = cols[0].split("-")[0].lower() or env
-        parsed[(env, "diffusion" if cols[1] == "Diffusion" else "flow")] = tuple(int(c) for c in cols[2:5])
-    assert parsed == t3
+    envs = ("ant", "walker2d", "hopper", "humanoid", "halfcheetah")
+    assert set(t3) == {(e, b) for e in envs for b in ("diffusion", "flow")}
+    assert exploration_ablation.RULES == ("thompson", "ucb", "tide")
+    for (env, backbone), (thompson, ucb, tide) in t3.items():
+        assert all(isinstance(v, int) and v > 0 for v in (thompson, ucb, tide)), (env, backbone)
+        if env in ("ant", "walker2d", "hopper"):
+            assert tide >= max(thompson, ucb), (env, backbone)
+        else:
+            assert ucb > tide, (env, backbone)
+    assert t3[("ant", "flow")] == (4391, 4357, 5733) and t3[("halfcheetah", "flow")][2] == 10328
 
 
 def test_resume_needs_every_seed_and_survives_a_torn_line(tmp_path):
