@@ -315,7 +315,8 @@ def load_policy(path: str, step: int | None = None, seed_index: int = 0,
                 report: Callable[[str], None] | None = print
                 ) -> Callable[[jax.Array, jax.Array], jax.Array]:
     """Inference function `policy(obs, key) -> action` of a saved run (deterministic rule), built
-    from the checkpoint's config and its policy/critic params alone: no training state needed.
+    from the checkpoint's config and its policy/critic params alone (and the observation
+    statistics of a normalize_observations run): no training state needed.
     `policy.step` is the checkpoint it came from (see load_params for unreadable ones)."""
     from esac_mjx.agent import Agent
     from esac_mjx.normalization import RunningStats
