@@ -146,7 +146,7 @@ def test_probe_diagnostics_finite_and_vmap_equals_per_seed(name):
     batched = jax.jit(jax.vmap(fn))(st, obs, act, keys, init)
     has_delta = not ag.gaussian and cfg.num_heads >= 2
     want = {"diag_critic_distance", "diag_critic_distance_ratio", "diag_head_cosine",
-            "diag_action_std", "diag_function_distance", "diag_param_distance"}
+            "diag_head_cosine_state_mean", "diag_action_std", "diag_function_distance", "diag_param_distance"}
     if has_delta:
         want |= {"diag_delta_traj", "diag_delta_0", "diag_delta_ratio"}
     assert set(batched) == want
@@ -161,9 +161,11 @@ def test_probe_diagnostics_finite_and_vmap_equals_per_seed(name):
     if cfg.num_heads >= 2:  # independently initialised heads differ in every sense
         assert float(one["diag_function_distance"]) > 0 and float(one["diag_param_distance"]) > 0
         assert float(one["diag_head_cosine"]) < 1 and float(one["diag_action_std"]) > 0
+        assert float(one["diag_head_cosine_state_mean"]) < 1
         assert float(one["diag_delta_traj"]) > 0 and float(one["diag_delta_0"]) > 0
     else:  # K = 1: head metrics at their single-head values
         assert float(one["diag_head_cosine"]) == 1.0 and float(one["diag_function_distance"]) == 0.0
+        assert float(one["diag_head_cosine_state_mean"]) == 1.0
         assert float(one["diag_param_distance"]) == 0.0 and float(one["diag_action_std"]) == 0.0
 
 
@@ -179,4 +181,5 @@ def test_probe_diagnostics_identical_heads(name):
     np.testing.assert_allclose(out["diag_delta_traj"], 0.0, atol=1e-6)
     # chains share their noise across heads, so identical heads give identical actions
     np.testing.assert_allclose(out["diag_head_cosine"], 1.0, rtol=1e-5)
+    np.testing.assert_allclose(out["diag_head_cosine_state_mean"], 1.0, rtol=1e-5)
     np.testing.assert_allclose(out["diag_action_std"], 0.0, atol=1e-6)
