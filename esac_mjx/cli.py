@@ -11,17 +11,12 @@ import platform
 import shlex
 import sys
 import time
-from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from typing import Any
 
 from esac_mjx import cli_flags, presets, resume, rundir
 from esac_mjx.config import ESACConfig
 from esac_mjx.envs import default_episode_length, known_envs
-
-if TYPE_CHECKING:  # for annotations only
-    import jax
-
-    from esac_mjx.envs import Env
 
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
             "num_seeds": 1, "num_evals": 10, "num_eval_envs": 8}
@@ -316,30 +311,6 @@ def _render_rollout(run_dir: str) -> None:
 
 
 # ---------------------------------------------------------------- esac-eval
-def rollout_returns(policy: Callable, env: Env, episodes: int, episode_length: int,
-                    key: jax.Array) -> jax.Array:
-    """Returns of `episodes` parallel episodes (jax.vmap over envs, one jitted lax.scan over at most
-    `episode_length` steps; reward stops counting once an episode is done)."""
-    import jax
-    import jax.numpy as jnp
-
-    @jax.jit
-    def run(key):
-        k_reset, k_run = jax.random.split(key)
-        st = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
-
-        def body(c, k):
-            st, ret, alive = c
-            st = jax.vmap(env.step)(st, policy(st.obs, k))
-            return (st, ret + alive * st.reward, alive * (1.0 - st.done)), None
-
-        init = (st, jnp.zeros(episodes), jnp.ones(episodes))
-        (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, episode_length))
-        return ret
-
-    return run(key)
-
-
 def build_eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="esac-eval", formatter_class=cli_flags.HelpFormatter, allow_abbrev=False,
@@ -371,6 +342,7 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     import numpy as np
 
     from esac_mjx.envs import make_env
+    from esac_mjx.evaluation import episode_returns
 
     try:  # an unreadable checkpoint is skipped with one line (or, named by --step, refused)
         policy = load_policy(os.path.join(args.run_dir, "checkpoints"), step=args.step,
@@ -382,8 +354,8 @@ def eval_main(argv: Sequence[str] | None = None) -> int:
     env = make_env(cli["env"])
     length = args.episode_length or cli["episode_length"]
     t0 = time.time()
-    ret = np.asarray(rollout_returns(policy, env, args.episodes, length,
-                                     jax.random.PRNGKey(args.seed)))
+    run = jax.jit(lambda key: episode_returns(policy, env, args.episodes, length, key))
+    ret = np.asarray(run(jax.random.PRNGKey(args.seed)))
     step = policy.step
     print(f"[esac-eval] {cli['env']} / {cli['preset']}, seed {cli['seed'] + args.seed_index} "
           f"(index {args.seed_index}), checkpoint {step}: {args.episodes} episode(s) of <= "

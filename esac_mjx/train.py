@@ -16,6 +16,7 @@ import numpy as np
 from esac_mjx import diagnostics, envs, hosts, normalization, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
+from esac_mjx.evaluation import episode_returns
 from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
 from esac_mjx.policy import observe, policy_factory, seed_slice
 
@@ -245,21 +246,8 @@ class Trainer:
     def _evaluate_one(self, policy, critic, stats, key: jax.Array) -> jax.Array:
         """Return of the first episode of each of num_eval_envs envs under the deterministic
         rule."""
-        env, n = self.eval_env, self.num_eval_envs
-        k_reset, k_run = jax.random.split(key)
-        st = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-
-        def body(c, k):
-            st, ret, alive = c
-            a = self.agent.deterministic_action(policy, critic, observe(stats, st.obs), k)
-            st = jax.vmap(env.step)(st, a)
-            ret = ret + alive * st.reward
-            alive = alive * (1.0 - st.done)
-            return (st, ret, alive), None
-
-        init = (st, jnp.zeros(n), jnp.ones(n))
-        (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, self.episode_length))
-        return ret
+        act = lambda obs, k: self.agent.deterministic_action(policy, critic, observe(stats, obs), k)
+        return episode_returns(act, self.eval_env, self.num_eval_envs, self.episode_length, key)
 
     def _diagnose_one(self, agent_state: AgentState, init_critic, stats, obs, act, key):
         obs = observe(stats, obs)  # the probe holds raw observations: today's statistics apply
