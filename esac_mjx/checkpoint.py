@@ -20,7 +20,8 @@ def run_meta(cfg: ESACConfig, environment: Any, num_envs: int, episode_length: i
     env_name = environment if isinstance(environment, str) else type(environment).__name__
     return {"config": json.loads(json.dumps(dataclasses.asdict(cfg))), "env": env_name,
             "num_envs": num_envs, "episode_length": episode_length, "num_seeds": num_seeds,
-            "seed": seed, "num_timesteps": num_timesteps, "obs_dim": obs_dim, "action_dim": action_dim}
+            "seed": seed, "num_timesteps": num_timesteps, "obs_dim": obs_dim,
+            "action_dim": action_dim}
 
 
 class _Manager:
@@ -264,7 +265,8 @@ def check_run_dir(run_dir: str, seed_index: int = 0,
     if step is not None and step not in steps:
         raise ValueError(f"no checkpoint step {step}; kept: {steps}")
     if not 0 <= seed_index < cli["num_seeds"]:
-        raise ValueError(f"--seed-index {seed_index} out of range: the run has {cli['num_seeds']} seed(s)")
+        raise ValueError(f"--seed-index {seed_index} out of range: the run has "
+                         f"{cli['num_seeds']} seed(s)")
     return cli, steps
 
 

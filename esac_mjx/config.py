@@ -35,9 +35,9 @@ class ESACConfig:
     num_heads: int = _f(5, "K: number of (policy, critic) heads; 1 is SDAC (keeps twin critics)")
     backbone: str = _f("flow", f"generative policy class, one of {BACKBONES}")
     exploration: str = _f("tide", f"acting rule, one of {EXPLORATIONS} ('sample': one policy draw)")
-    critic_mode: str = _f("independent", f"importance-weight critics, one of {CRITIC_MODES}: head k's "
-                          "pessimistic pair (k, k+1 mod K), or (0, 1) for every head; at K <= 2 the "
-                          "two coincide")
+    critic_mode: str = _f("independent", f"importance-weight critics, one of {CRITIC_MODES}: "
+                          "head k's pessimistic pair (k, k+1 mod K), or (0, 1) for every head; at "
+                          "K <= 2 the two coincide")
     policy_candidates: str = _f("policy", f"Q-weighted loss candidates, one of {POLICY_CANDIDATES}")
     bootstrap: str = _f("scalar", f"per-head loss mask (paper Thm. 1), one of {BOOTSTRAPS}")
     bootstrap_p: float = _f(0.8, "Bernoulli keep probability of the bootstrap mask")
@@ -59,20 +59,21 @@ class ESACConfig:
     # --- schedule
     warmup_steps: int = _f(30000, "env steps of uniform random actions before any gradient step")
     batch_size: int = _f(256, "replay minibatch per gradient step")
-    buffer_size: int = _f(1_000_000, "replay capacity in transitions per seed (capped at num_timesteps)")
+    buffer_size: int = _f(1_000_000, "replay capacity in transitions per seed (capped at "
+                          "num_timesteps)")
     updates_per_step: int = _f(1, "gradient steps per vectorised env step")
     normalize_observations: bool = _f(False, "feed policies and critics (x - mean) / std of "
                                       "running observation statistics (Brax's running_statistics:"
                                       " updated with each iteration's observations before its "
                                       "updates, warm-up included; std floored at 1e-6), unclipped"
                                       " as in Brax's SAC; the replay keeps raw observations")
-    reset_pool_size: int = _f(1024, "P > 0: restart finished episodes from P exact env.reset states "
-                              "per seed, drawn once from the seed's key and chosen at random, so no "
-                              "env step pays for a reset (each restart is an exact reset draw, but "
-                              "from a fixed sample of P; Brax reuses one state per env); 0: a fresh "
-                              "env.reset on every step, kept where an episode ended (SAC 1.45x "
-                              "slower on an H100 at 5 envs). Envs with their own auto_reset "
-                              "(Playground) use that instead")
+    reset_pool_size: int = _f(1024, "P > 0: restart finished episodes from P exact env.reset "
+                              "states per seed, drawn once from the seed's key and chosen at "
+                              "random, so no env step pays for a reset (each restart is an exact "
+                              "reset draw, but from a fixed sample of P; Brax reuses one state per "
+                              "env); 0: a fresh env.reset on every step, kept where an episode "
+                              "ended (SAC 1.45x slower on an H100 at 5 envs). Envs with their own "
+                              "auto_reset (Playground) use that instead")
     policy_delay: int = _f(2, "critic steps per policy + target update")
     alpha_delay: int = _f(250, "critic steps per temperature update")
     # --- optimisation
@@ -85,13 +86,16 @@ class ESACConfig:
     hidden: tuple[int, ...] = _f((256, 256, 256), "hidden widths of policy nets")
     critic_hidden: tuple[int, ...] = _f((256, 256, 256), "hidden widths of critics")
     activation: str = _f("mish", f"hidden activation, one of {ACTIVATIONS}")
-    time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> Dense(x))")
-    flow_time_scale: float = _f(20.0, "flow's t is multiplied by this before the sinusoidal embedding")
+    time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> "
+                             "Dense(x))")
+    flow_time_scale: float = _f(20.0, "flow's t is multiplied by this before the sinusoidal "
+                                "embedding")
     precision: str = _f("tf32", f"MLP matmul operands, one of {PRECISIONS}: float32 = exact f32 "
-                        "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; these accumulate "
-                        "in f32 and keep f32 params/activations (identical on CPU for f32/tf32); "
-                        "bf16_act = bf16 operands and bf16 hidden activations too (half the "
-                        "activation traffic of the memory-bound chains; final outputs stay f32)")
+                        "(HIGHEST), tf32 = JAX's GPU default, bf16 = bf16 operands; these "
+                        "accumulate in f32 and keep f32 params/activations (identical on CPU for "
+                        "f32/tf32); bf16_act = bf16 operands and bf16 hidden activations too (half "
+                        "the activation traffic of the memory-bound chains; final outputs stay "
+                        "f32)")
     chain_unroll: int = _f(1, "lax.scan unroll factor of every T-step sampling chain: 1 keeps a "
                            "loop; T makes it straight-line code (no per-step loop trip on the GPU, "
                            "fusion across steps) at a longer compile; same function either way")
@@ -151,8 +155,8 @@ class ESACConfig:
         """Raise ValueError naming the field, its value and what is allowed; return self."""
         enums = {
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
-            "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS, "activation": ACTIVATIONS,
-            "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
+            "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS,
+            "activation": ACTIVATIONS, "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
             "eval_reduce": EVAL_REDUCES,
         }
         for name, allowed in enums.items():
@@ -185,18 +189,21 @@ class ESACConfig:
             v = getattr(self, name)
             if len(v) < 1 or any((not isinstance(h, int)) or h < 1 for h in v):
                 raise ValueError(f"{name}={v!r} must be a non-empty tuple of integers >= 1")
-        if self.fused_sampling and (self.activation != "mish" or self.precision not in FUSED_PRECISIONS
+        if self.fused_sampling and (self.activation != "mish"
+                                    or self.precision not in FUSED_PRECISIONS
                                     or self.backbone == "gaussian"):
-            raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' and "
-                             f"precision in {FUSED_PRECISIONS} (got backbone={self.backbone!r}, "
-                             f"activation={self.activation!r}, precision={self.precision!r})")
+            raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' "
+                             f"and precision in {FUSED_PRECISIONS} (got "
+                             f"backbone={self.backbone!r}, activation={self.activation!r}, "
+                             f"precision={self.precision!r})")
         if self.hoist_first_layer and (self.fused_sampling or self.backbone == "gaussian"):
             raise ValueError(f"hoist_first_layer=True needs a generative backbone and "
                              f"fused_sampling=False (the kernel runs its own first layer); got "
                              f"backbone={self.backbone!r}, fused_sampling={self.fused_sampling!r}")
         if (isinstance(self.prior_scale, bool) or not isinstance(self.prior_scale, (int, float))
                 or not 0.0 <= self.prior_scale < float("inf")):
-            raise ValueError(f"prior_scale={self.prior_scale!r} must be a finite number >= 0 (0: off)")
+            raise ValueError(f"prior_scale={self.prior_scale!r} must be a finite number >= 0 "
+                             "(0: off)")
         for name, on in (("policy_sharing", self.policy_sharing == "backbone"),
                          ("prior_scale", self.prior_scale > 0)):
             if on and self.backbone == "gaussian":
@@ -207,16 +214,19 @@ class ESACConfig:
                              f"head layer); got hidden={self.hidden!r}")
         if self.redq_subset > self.num_critics:
             raise ValueError(f"redq_subset={self.redq_subset} exceeds the number of critics "
-                             f"({self.num_critics} for num_heads={self.num_heads}); allowed 1..{self.num_critics}")
+                             f"({self.num_critics} for num_heads={self.num_heads}); allowed "
+                             f"1..{self.num_critics}")
         if self.batch_size > self.buffer_size:
-            raise ValueError(f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}")
+            raise ValueError(f"batch_size={self.batch_size} is larger than "
+                             f"buffer_size={self.buffer_size}")
         if self.backbone == "gaussian":
             if self.exploration != "sample":
                 raise ValueError(f"exploration={self.exploration!r} with backbone='gaussian': "
                                  "the Gaussian SAC baseline only supports exploration='sample'")
         elif self.exploration in ("tide", "ucb") and self.num_heads < 2:
             raise ValueError(f"exploration={self.exploration!r} needs num_heads >= 2 "
-                             f"(it measures disagreement across heads); got num_heads={self.num_heads}")
+                             f"(it measures disagreement across heads); got "
+                             f"num_heads={self.num_heads}")
         return self
 
 

@@ -86,7 +86,8 @@ def action_std(actions: jax.Array) -> jax.Array:
 
 def critic_distance(q: jax.Array) -> jax.Array:
     """q (C, B) critics' outputs on the probe (s, a) -> mean over pairs of RMS_B(q_i - q_j), i.e.
-    pairwise L2 distance / sqrt(B) so the value does not depend on the probe size (Fig. 7 bottom)."""
+    pairwise L2 distance / sqrt(B) so the value does not depend on the probe size (Fig. 7
+    bottom)."""
     C = q.shape[0]
     if C < 2:
         return jnp.zeros((), q.dtype)
@@ -104,8 +105,9 @@ def _sample_common_noise(agent, policy: Params, s: jax.Array, key: jax.Array,
     return jax.vmap(one)(policy)                     # (K, *shape), Trajectory (K, P, ...)
 
 
-def probe_diagnostics(agent: Agent, agent_state: AgentState, probe_obs: jax.Array, probe_actions: jax.Array,
-                      key: jax.Array, init_critic_distance: jax.Array | None = None
+def probe_diagnostics(agent: Agent, agent_state: AgentState, probe_obs: jax.Array,
+                      probe_actions: jax.Array, key: jax.Array,
+                      init_critic_distance: jax.Array | None = None
                       ) -> dict[str, jax.Array]:
     """All diagnostics of one seed on a probe batch: probe_obs (B, obs), probe_actions (B, d).
 
@@ -115,8 +117,9 @@ def probe_diagnostics(agent: Agent, agent_state: AgentState, probe_obs: jax.Arra
     use every head's predictions on the pooled chain inputs of all heads' candidates
     (exploration.cross_head_predictions), so every head is evaluated on the same (x, time, s) and
     the distance measures function space, not sampling noise.
-    param_distance is of the same acting params, so Fig. 2's two panels describe one network. Delta keys are present
-    only for generative backbones with K >= 2 (Delta is a ddof=1 std over heads)."""
+    param_distance is of the same acting params, so Fig. 2's two panels describe one network.
+    Delta keys are present only for generative backbones with K >= 2 (Delta is a ddof=1 std over
+    heads)."""
     cfg = agent.cfg
     pol = agent.acting_policy(agent_state)
     q = jax.vmap(agent.critic_net.apply, in_axes=(0, None, None))(
@@ -134,10 +137,11 @@ def probe_diagnostics(agent: Agent, agent_state: AgentState, probe_obs: jax.Arra
     else:
         B, n = probe_obs.shape[0], cfg.eval_candidates
         s = jnp.broadcast_to(probe_obs[:, None], (B, n, probe_obs.shape[-1]))
-        cands, traj = _sample_common_noise(agent, pol, s, key, (B, n, agent.action_dim))  # (K,B,n,d)
+        # cands (K, B, n, d); preds (K, Kc, P, B, n, d)
+        cands, traj = _sample_common_noise(agent, pol, s, key, (B, n, agent.action_dim))
         actions = cands.mean(axis=2)
-        preds = xp.cross_head_predictions(agent.policy_net, pol, traj, probe_obs)  # (K, Kc, P, B, n, d)
-        fn_out = preds.reshape(preds.shape[0], -1, preds.shape[-1])        # all heads, shared inputs
+        preds = xp.cross_head_predictions(agent.policy_net, pol, traj, probe_obs)
+        fn_out = preds.reshape(preds.shape[0], -1, preds.shape[-1])  # all heads, shared inputs
 
     out["diag_head_cosine"] = head_cosine(actions)
     out["diag_head_cosine_state_mean"] = head_cosine(actions, state_mean=True)  # Fig. 4's reading

@@ -44,7 +44,8 @@ def known_envs() -> list[str]:
 
 def default_episode_length(name: str) -> int:
     """Time limit when none is given: 100 for the embedded toy task (its episodes are short by
-    design), else 1000, Brax's and Playground's episode length for their suites (and the paper's)."""
+    design), else 1000, Brax's and Playground's episode length for their suites (and the
+    paper's)."""
     return 100 if name in EMBEDDED_ENVS else 1000
 
 

@@ -34,7 +34,8 @@ def mish(x: jax.Array) -> jax.Array:
 
 
 def _dense(h, w, b, compute_dtype):
-    return jnp.dot(h.astype(compute_dtype), w, preferred_element_type=jnp.float32) + b.astype(jnp.float32)
+    return (jnp.dot(h.astype(compute_dtype), w, preferred_element_type=jnp.float32)
+            + b.astype(jnp.float32))
 
 
 def _kernel(plan: tuple, compute_dtype, tile_loop: bool, x_ref, *refs):
@@ -56,7 +57,8 @@ def _kernel(plan: tuple, compute_dtype, tile_loop: bool, x_ref, *refs):
             def tile(j, acc, w1=w1, b1=b1, w2=w2, h=h):
                 cols = pl.ds(pl.multiple_of(j * c, c), c) if tile_loop else pl.ds(j * c, c)
                 t = mish(_dense(h, w1[:, cols], b1[:, cols], compute_dtype))
-                return acc + jnp.dot(t.astype(compute_dtype), w2[cols, :], preferred_element_type=jnp.float32)
+                return acc + jnp.dot(t.astype(compute_dtype), w2[cols, :],
+                                     preferred_element_type=jnp.float32)
 
             acc = jnp.zeros((h.shape[0], w2.shape[1]), jnp.float32)
             n = w1.shape[1] // c
@@ -80,29 +82,31 @@ def pipeline_stages(compute_dtype, tile_loop: bool) -> int:
     return 1 if tile_loop and jnp.dtype(compute_dtype).itemsize > 2 else 3
 
 
-def tile_plan(pdims: Sequence[int], itemsize: int, col_tile: int, max_bytes: int = 64 << 10) -> tuple:
+def tile_plan(pdims: Sequence[int], itemsize: int, col_tile: int,
+              max_bytes: int = 64 << 10) -> tuple:
     """Which layer pairs the kernel runs column-tiled: layer i (with a layer after it) whose padded
     matrix exceeds `max_bytes` in the compute dtype, when col_tile divides its width."""
     plan, i, L = [0] * (len(pdims) - 1), 0, len(pdims) - 1
     while i < L:
         big = pdims[i] * pdims[i + 1] * itemsize > max_bytes
-        if col_tile and big and i + 1 < L and pdims[i + 1] % col_tile == 0 and pdims[i + 1] > col_tile:
+        if (col_tile and big and i + 1 < L and pdims[i + 1] % col_tile == 0
+                and pdims[i + 1] > col_tile):
             plan[i], i = col_tile, i + 2
         else:
             i += 1
     return tuple(plan)
 
 
-@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "num_warps", "tile_loop",
-                                             "num_stages", "interpret"))
+@functools.partial(jax.jit, static_argnames=("block_rows", "compute_dtype", "col_tile", "num_warps",
+                                             "tile_loop", "num_stages", "interpret"))
 def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
-              block_rows: int = 128, compute_dtype=jnp.bfloat16, col_tile: int = 64, num_warps: int = 8,
-              tile_loop: bool = False, num_stages: int | None = None,
+              block_rows: int = 128, compute_dtype=jnp.bfloat16, col_tile: int = 64,
+              num_warps: int = 8, tile_loop: bool = False, num_stages: int | None = None,
               interpret: bool | None = None) -> jax.Array:
-    """Mish MLP forward: x (..., in) -> (..., out), layers given as kernels[i] (a, b), biases[i] (b,).
-    Dimensions are zero-padded to powers of two (zeros stay zero through Mish, so padding never
-    leaks into real outputs); rows are cut into blocks of `block_rows`, one kernel program each.
-    `col_tile` > 0 runs each pair of large layers in column tiles of that width (`tile_plan`);
+    """Mish MLP forward: x (..., in) -> (..., out), layers given as kernels[i] (a, b), biases[i]
+    (b,). Dimensions are zero-padded to powers of two (zeros stay zero through Mish, so padding
+    never leaks into real outputs); rows are cut into blocks of `block_rows`, one kernel program
+    each. `col_tile` > 0 runs each pair of large layers in column tiles of that width (`tile_plan`);
     0 loads every matrix whole. `num_warps`: threads per program / 32. The defaults (128 rows,
     8 warps) were the fastest in benchmarks/kernel_sweep.py on an H100 (benchmarks/RESULTS.md):
     at 4 warps the kernel spills more registers (its (rows, 256) f32 activations and weight
@@ -122,8 +126,8 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
     rows = jnp.pad(rows, ((0, Rp - R), (0, pdims[0] - fan_in)))
     # Cast outside the kernel: bf16 halves the on-chip memory a loaded matrix takes (a whole
     # 256 x 256 f32 matrix alone exceeds an H100 SM's shared memory; hence also `col_tile`).
-    ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1]))).astype(compute_dtype)
-          for i, k in enumerate(kernels)]
+    ks = [jnp.pad(k, ((0, pdims[i] - k.shape[0]), (0, pdims[i + 1] - k.shape[1])))
+          .astype(compute_dtype) for i, k in enumerate(kernels)]
     bs = [jnp.pad(b, (0, pdims[i + 1] - b.shape[0]))[None] for i, b in enumerate(biases)]
     plan = tile_plan(pdims, jnp.dtype(compute_dtype).itemsize, col_tile)
     whole = lambda shape: pl.BlockSpec(shape, lambda r: (0, 0))
@@ -138,7 +142,8 @@ def fused_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.A
         # block whole into shared memory (327 KB in bf16 here, over an H100 SM's 227 KB) and so
         # refuses this kernel; Triton loads the weight slices the program indexes.
         compiler_params=pltriton.CompilerParams(
-            num_warps=num_warps, num_stages=num_stages or pipeline_stages(compute_dtype, tile_loop)),
+            num_warps=num_warps,
+            num_stages=num_stages or pipeline_stages(compute_dtype, tile_loop)),
         interpret=interpret,
     )(rows, *ks, *bs)
     return out[:R, :out_dim].reshape(*lead, out_dim)

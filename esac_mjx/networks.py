@@ -1,4 +1,5 @@
-"""Policy and critic MLPs, and the stacked (leading head axis) init/apply used for every ensemble."""
+"""Policy and critic MLPs, and the stacked (leading head axis) init/apply used for every
+ensemble."""
 from __future__ import annotations
 
 import functools
@@ -41,7 +42,8 @@ def dense(features: int, precision: str = "tf32") -> nn.Dense:
         return nn.Dense(features, precision=jax.lax.Precision.HIGHEST)
     if precision == "tf32":
         return nn.Dense(features)
-    raise ValueError(f"precision={precision!r} is not allowed; choose float32, tf32, bf16 or bf16_act")
+    raise ValueError(f"precision={precision!r} is not allowed; choose float32, tf32, bf16 or "
+                     "bf16_act")
 
 
 class MLP(nn.Module):
@@ -56,7 +58,8 @@ class MLP(nn.Module):
         keep = jnp.bfloat16 if self.precision == "bf16_act" else jnp.float32
         for h in self.hidden:
             x = f(dense(h, self.precision)(x).astype(keep))
-        last = "bf16" if self.precision == "bf16_act" else self.precision  # an f32 output either way
+        # an f32 output either way
+        last = "bf16" if self.precision == "bf16_act" else self.precision
         return dense(self.out, last)(x).astype(jnp.float32)
 
 
@@ -202,7 +205,8 @@ class CriticNet(nn.Module):
 
     @nn.compact
     def __call__(self, s: jax.Array, a: jax.Array) -> jax.Array:
-        return MLP(self.hidden, 1, self.act, self.precision)(jnp.concatenate([s, a], axis=-1))[..., 0]
+        return MLP(self.hidden, 1, self.act, self.precision)(
+            jnp.concatenate([s, a], axis=-1))[..., 0]
 
 
 class GaussianActor(nn.Module):
@@ -223,11 +227,11 @@ class GaussianActor(nn.Module):
 
 def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
     if cfg.backbone == "gaussian":
-        return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min, cfg.log_std_max,
-                             cfg.precision)
+        return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min,
+                             cfg.log_std_max, cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
-    net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale, cfg.precision,
-                    cfg.fused_sampling, cfg.hoist_first_layer)
+    net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale,
+                    cfg.precision, cfg.fused_sampling, cfg.hoist_first_layer)
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 

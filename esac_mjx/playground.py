@@ -210,8 +210,10 @@ class PlaygroundEnv:
                              f"trainer needs a flat vector")
         self.observation_size = int(obs.shape[0])
         cfg = getattr(env, "_config", None)
-        self.episode_length = int(cfg.episode_length) if cfg is not None and "episode_length" in cfg else None
-        self.action_repeat = int(cfg.action_repeat) if cfg is not None and "action_repeat" in cfg else 1
+        self.episode_length = (int(cfg.episode_length)
+                               if cfg is not None and "episode_length" in cfg else None)
+        self.action_repeat = (int(cfg.action_repeat)
+                              if cfg is not None and "action_repeat" in cfg else 1)
 
     def __repr__(self) -> str:
         key = f", obs_key={self.obs_key!r}" if self.obs_key else ""

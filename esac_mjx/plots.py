@@ -98,8 +98,8 @@ def _mean_band(ax, steps, vals, label=None, color=None, per_seed: bool = False):
     if per_seed and vals.shape[1] > 1:
         for j in range(vals.shape[1]):
             ax.plot(steps, vals[:, j], color=color, alpha=0.3, lw=0.8)
-    (line,) = ax.plot(steps, mean, color=color, lw=2, label=label, marker="o" if len(steps) < 20 else None,
-                      ms=3)
+    (line,) = ax.plot(steps, mean, color=color, lw=2, label=label,
+                      marker="o" if len(steps) < 20 else None, ms=3)
     if vals.shape[1] > 1:
         ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
     return line
@@ -117,7 +117,8 @@ def plot_returns(rows: Rows, path: str, title: str = "") -> str | None:
     mean, std = mean_std(vals)
     ax.plot(steps, mean, color="black", lw=2, label=f"mean over {len(seeds)} seed(s)")
     if len(seeds) > 1:
-        ax.fill_between(steps, mean - std, mean + std, color="black", alpha=0.15, lw=0, label="± std")
+        ax.fill_between(steps, mean - std, mean + std, color="black", alpha=0.15, lw=0,
+                        label="± std")
     ax.set_xlabel("env steps (per seed)")
     ax.set_ylabel("eval return (deterministic)")
     ax.set_title(title or "evaluation return")
@@ -177,8 +178,8 @@ def plot_throughput(rows: Rows, path: str, title: str = "") -> str | None:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("env steps / s (per seed)")
-    ax.set_title((f"{title}: " if title else "") + "throughput (a process's first epoch includes compilation)",
-                 fontsize=10)
+    ax.set_title((f"{title}: " if title else "")
+                 + "throughput (a process's first epoch includes compilation)", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     return _save(fig, path)
 
@@ -207,8 +208,8 @@ def compare(run_dirs: Iterable[str], out: str, metric: str = "eval_return_mean")
     for d, lab in zip(run_dirs, labels):
         steps, seeds, vals = series(load_rows(d), metric)
         if not len(steps):
-            print(f"esac-plot: warning: no {metric!r} in {os.path.join(d, 'metrics.jsonl')}; skipped",
-                  file=sys.stderr)
+            print(f"esac-plot: warning: no {metric!r} in "
+                  f"{os.path.join(d, 'metrics.jsonl')}; skipped", file=sys.stderr)
             continue
         _mean_band(ax, steps, vals, label=f"{lab}, {len(seeds)} seed(s)", color=f"C{drawn % 10}")
         drawn += 1
@@ -225,7 +226,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="esac-plot", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Overlay several esac-train runs' mean ± std (over seeds) return curves.")
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (with metrics.jsonl)")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                   help="run directories (with metrics.jsonl)")
     p.add_argument("--out", default="compare.png", metavar="FILE", help="PNG to write")
     p.add_argument("--metric", default="eval_return_mean", help="metrics.jsonl key to plot")
     args = p.parse_args(argv)

@@ -1,4 +1,5 @@
-"""Named configs: the paper's methods, all in one trainer so comparisons share envs, buffer and loop."""
+"""Named configs: the paper's methods, all in one trainer so comparisons share envs, buffer and
+loop."""
 from __future__ import annotations
 
 from typing import Any
@@ -10,7 +11,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "esac_flow": {},
     "esac_diffusion": {"backbone": "diffusion"},
     # SDAC (Ma et al. 2025): one diffusion head with twin critics, best-of-N acting.
-    "sdac": {"backbone": "diffusion", "num_heads": 1, "exploration": "best_of_n", "bootstrap": "none"},
+    "sdac": {"backbone": "diffusion", "num_heads": 1, "exploration": "best_of_n",
+             "bootstrap": "none"},
     # The paper's K = 1, N = 160 ablation (App. G): SDAC with 5x the candidates per decision, as
     # many as ESAC's K x N = 5 x 32 pool, so candidate count alone is compared with the ensemble.
     # N sets acting's and the TD target's a' candidates (one field in this trainer); evaluation

@@ -36,8 +36,9 @@ def probe_gl(backend: str, timeout: float = 60.0) -> str | None:
 
 
 def choose_gl() -> tuple[str | None, str]:
-    """(backend that works, "") or (None, why none does). A user-set MUJOCO_GL is the only one tried;
-    unset, "egl" (GPU or Mesa) then "osmesa" (software). The winner is put in os.environ."""
+    """(backend that works, "") or (None, why none does). A user-set MUJOCO_GL is the only one
+    tried; unset, "egl" (GPU or Mesa) then "osmesa" (software). The winner is put in
+    os.environ."""
     if "mujoco" in sys.modules:  # too late to choose: try what this process has loaded
         return os.environ.get("MUJOCO_GL", ""), ""
     user = os.environ.get("MUJOCO_GL")
@@ -54,8 +55,9 @@ def choose_gl() -> tuple[str | None, str]:
 
 def rollout(run_dir: str, seed_index: int = 0, episode_length: int | None = None, key: int = 0,
             env: Any = None, step: int | None = None) -> list[Any]:
-    """Pipeline states (on host) after each step of one episode of the saved deterministic policy on
-    one env, loaded as esac-eval loads it. Stops at the first `done` or after episode_length steps."""
+    """Pipeline states (on host) after each step of one episode of the saved deterministic policy
+    on one env, loaded as esac-eval loads it. Stops at the first `done` or after episode_length
+    steps."""
     import jax
 
     from esac_mjx.checkpoint import check_run_dir, load_policy
@@ -134,14 +136,15 @@ def _ffmpeg_exe() -> str | None:
 
 
 def write_frames(frames: np.ndarray, out_path: str, fps: float) -> tuple[str, str]:
-    """(path written, note). H.264 mp4 through ffmpeg when there is one; else an animated GIF next to
-    out_path (Pillow comes with matplotlib), and the note says so."""
+    """(path written, note). H.264 mp4 through ffmpeg when there is one; else an animated GIF next
+    to out_path (Pillow comes with matplotlib), and the note says so."""
     _, h, w, _ = frames.shape
     exe = _ffmpeg_exe()
     if exe:
         p = subprocess.run([exe, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
-                            "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-", "-an", "-vcodec", "libx264",
-                            "-pix_fmt", "yuv420p", out_path], input=frames.tobytes(), capture_output=True)
+                            "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-", "-an", "-vcodec",
+                            "libx264", "-pix_fmt", "yuv420p", out_path],
+                           input=frames.tobytes(), capture_output=True)
         if p.returncode == 0:
             return out_path, ""
         why = f"ffmpeg failed: {p.stderr.decode(errors='replace').strip()[-300:]}"
@@ -151,7 +154,8 @@ def write_frames(frames: np.ndarray, out_path: str, fps: float) -> tuple[str, st
     gif = os.path.splitext(out_path)[0] + ".gif"
     images = [Image.fromarray(f) for f in frames]
     # Pillow merges identical consecutive frames into one longer frame; total duration is kept.
-    images[0].save(gif, save_all=True, append_images=images[1:], duration=round(1000.0 / fps), loop=0)
+    images[0].save(gif, save_all=True, append_images=images[1:], duration=round(1000.0 / fps),
+                   loop=0)
     return gif, f"{why}; wrote an animated GIF instead"
 
 
@@ -180,16 +184,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="esac-render", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         description="Render one episode of a run's saved policy (deterministic rule) to a video; "
-                    "headless with MUJOCO_GL=egl or osmesa (unset: tries egl, then osmesa). Without "
-                    "GL it writes Brax's HTML viewer instead.")
+                    "headless with MUJOCO_GL=egl or osmesa (unset: tries egl, then osmesa). "
+                    "Without GL it writes Brax's HTML viewer instead.")
     p.add_argument("run_dir", metavar="RUN_DIR", help="an esac-train run directory")
     p.add_argument("--out", default=None, help="video path (default RUN_DIR/rollout.mp4)")
     p.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (0-based)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (epoch); default latest")
     p.add_argument("--episode-length", type=int, default=None, help="default: the run's")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the episode")
-    p.add_argument("--width", type=int, default=480, help="pixels (rounded down to even for H.264)")
-    p.add_argument("--height", type=int, default=360, help="pixels (rounded down to even for H.264)")
+    p.add_argument("--width", type=int, default=480,
+                   help="pixels (rounded down to even for H.264)")
+    p.add_argument("--height", type=int, default=360,
+                   help="pixels (rounded down to even for H.264)")
     return p
 
 
@@ -210,7 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from esac_mjx.envs import make_env
 
     env = make_env(cli["env"])
-    states = rollout(args.run_dir, args.seed_index, args.episode_length, args.seed, env=env, step=args.step)
+    states = rollout(args.run_dir, args.seed_index, args.episode_length, args.seed, env=env,
+                     step=args.step)
     what = (f"{cli['env']} / {cli['preset']}, seed {cli['seed'] + args.seed_index} (index "
             f"{args.seed_index}), checkpoint {args.step if args.step is not None else steps[-1]}")
     if backend is not None:
@@ -223,8 +230,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             fps = real_time_fps(env)
             path, note = write_frames(frames, out, fps)
             print(f"[esac-render] {what}: {len(frames)} frames at {fps:g} fps "
-                  f"(MUJOCO_GL={backend}) -> {os.path.abspath(path)}" + (f" ({note})" if note else ""),
-                  flush=True)
+                  f"(MUJOCO_GL={backend}) -> {os.path.abspath(path)}"
+                  + (f" ({note})" if note else ""), flush=True)
             return 0
     path = html_fallback(env, states, out)
     print(f"[esac-render] GL unavailable ({gl_error}); wrote the Brax HTML viewer of {what} "

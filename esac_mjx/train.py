@@ -474,7 +474,8 @@ def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int
     first_bad = int(np.min(metrics.pop("first_nonfinite_iter")))
     metrics.update(_evaluation(trainer, ts, ep, seed, num_seeds))
     metrics.update({
-        "env_steps_per_s": length * trainer.num_envs / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+        "env_steps_per_s": length * trainer.num_envs / dt,
+        "updates_per_s": (int(ts.grad_steps) - g0) / dt,
         "epoch_time_s": dt, "wall_time_s": time.time() - t_start,
     })
     bad = diagnostics.nonfinite_report(metrics)
@@ -482,5 +483,6 @@ def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int
         bad.append("params")
     metrics["nonfinite"] = bad
     metrics["first_nonfinite_env_step"] = (
-        int(ts.env_steps) - (length - first_bad - 1) * trainer.num_envs if first_bad < length else None)
+        int(ts.env_steps) - (length - first_bad - 1) * trainer.num_envs
+        if first_bad < length else None)
     return metrics, ts
