@@ -1,7 +1,7 @@
 """Baseline: Brax's own SAC on an MJX-backed Brax env, timed for comparison with esac-mjx.
 
-Run: python -m benchmarks.brax_sac --env inverted_pendulum --num-timesteps 4000 --min-replay-size 500 \
-     --num-envs 5 --batch-size 64 --num-evals 2
+Run: python -m benchmarks.brax_sac --env inverted_pendulum --num-timesteps 4000 \
+     --min-replay-size 500 --num-envs 5 --batch-size 64 --num-evals 2
 """
 
 from __future__ import annotations
@@ -112,7 +112,8 @@ def run_brax_sac(
         "window_eval_s": window_eval_s,
         "train_env_steps_per_s": (last[1] - first[1]) / (window_s - window_eval_s)
         if window_s > window_eval_s else float("nan"),
-        # brax's own clock for the last epoch alone: no eval, but includes compile if it was epoch 1.
+        # brax's own clock for the last epoch alone: no eval, but includes compile if it was
+        # epoch 1.
         "brax_last_epoch_sps": final.get("training/sps", float("nan")),
         "final_eval_return": final.get("eval/episode_reward", float("nan")),
         "final_eval_return_std": final.get("eval/episode_reward_std", float("nan")),

@@ -39,11 +39,13 @@ def run_on(tr, devices: list, num_seeds: int, epochs: int, length: int) -> dict[
             "first_epoch_s": first, "steady_s": steady, "wall_s": first + steady,
             "env_steps_per_s": steps / steady if epochs > 1 else None,
             "eval_return": ret.reshape(num_seeds, -1).mean(-1).tolist(),
-            "critic_loss": np.asarray(jax.device_get(m["critic_loss"])).reshape(num_seeds, -1)[:, -1].tolist()}
+            "critic_loss": np.asarray(jax.device_get(m["critic_loss"]))
+            .reshape(num_seeds, -1)[:, -1].tolist()}
 
 
 def compare(one: dict[str, Any], all_: dict[str, Any], rtol: float) -> dict[str, Any]:
-    diffs = {k: float(np.max(np.abs(np.subtract(one[k], all_[k])))) for k in ("eval_return", "critic_loss")}
+    diffs = {k: float(np.max(np.abs(np.subtract(one[k], all_[k]))))
+             for k in ("eval_return", "critic_loss")}
     scale = max(1.0, float(np.max(np.abs(one["eval_return"]))))
     return {"speedup_wall": one["wall_s"] / all_["wall_s"],
             "speedup_steady": (all_["env_steps_per_s"] or 0) / (one["env_steps_per_s"] or 1),
@@ -53,14 +55,16 @@ def compare(one: dict[str, Any], all_: dict[str, Any], rtol: float) -> dict[str,
 
 def check_seeds(num_seeds: int, num_devices: int) -> None:
     if num_seeds % num_devices:
-        raise SystemExit(f"--num-seeds {num_seeds} must be a multiple of the {num_devices} local devices")
+        raise SystemExit(f"--num-seeds {num_seeds} must be a multiple of the {num_devices} local "
+                         "devices")
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     add_flags(p, env="ant", preset="esac_flow", num_seeds=8, num_timesteps=20_000, num_envs=5,
               episode_length=1000, override=[], out="devices.jsonl")
-    p.add_argument("--epochs", type=int, default=4, help="equal epochs; the first holds the compile")
+    p.add_argument("--epochs", type=int, default=4,
+                   help="equal epochs; the first holds the compile")
     p.add_argument("--rtol", type=float, default=1e-4, help="tolerance of the per-seed comparison")
     a = p.parse_args(argv)
     devs = jax.local_devices()

@@ -37,16 +37,20 @@ def chain(mlp, x: jax.Array, steps: int, d: int) -> jax.Array:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--rows", type=int, default=256 * 64, help="rows per head (default B x N_mc)")
-    p.add_argument("--fan-in", type=int, default=27 + 8 + 16, help="obs + action + time embedding (Ant)")
+    p.add_argument("--fan-in", type=int, default=27 + 8 + 16,
+                   help="obs + action + time embedding (Ant)")
     p.add_argument("--out-dim", type=int, default=8)
     # defaults: the variants still open after the first H100 sweeps (32 / 256 rows and 4 warps lost)
     p.add_argument("--block-rows", default="128,64")
-    p.add_argument("--col-tiles", default="64,0", help="kernels.fused_mlp col_tile values (0: whole matrices)")
+    p.add_argument("--col-tiles", default="64,0",
+                   help="kernels.fused_mlp col_tile values (0: whole matrices)")
     p.add_argument("--num-warps", default="8", help="kernels.fused_mlp num_warps values")
-    p.add_argument("--tile-loops", default="1,0", help="kernels.fused_mlp tile_loop values (1: looped column tiles)")
+    p.add_argument("--tile-loops", default="1,0",
+                   help="kernels.fused_mlp tile_loop values (1: looped column tiles)")
     p.add_argument("--chain-steps", type=int, default=20,
-                   help="T: time a T-step chain of calls (each step's action fed back, as in sampling), "
-                        "which XLA compiles as it does inside training; 1: one lone call (the first sweeps)")
+                   help="T: time a T-step chain of calls (each step's action fed back, as in "
+                        "sampling), which XLA compiles as it does inside training; 1: one lone "
+                        "call (the first sweeps)")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     cfg = presets.get("esac_flow")
@@ -68,19 +72,21 @@ def main(argv=None) -> int:
     for prec in ("bf16", "tf32"):  # bf16 first: the rows that matter most if the call is cut
         net = MLP(hidden, a.out_dim, cfg.activation, prec)
         params = jax.vmap(lambda k: net.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(1), K))
-        plain = jax.jit(jax.vmap(lambda p_, x_: chain(lambda z: net.apply(p_, z), x_, a.chain_steps, a.out_dim)))
+        plain = jax.jit(jax.vmap(lambda p_, x_: chain(lambda z: net.apply(p_, z), x_,
+                                                      a.chain_steps, a.out_dim)))
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
-                    for b in a.block_rows.split(",") if int(c) or not int(lp)]  # no tiles: nothing to loop
+                    # no tiles: nothing to loop
+                    for b in a.block_rows.split(",") if int(c) or not int(lp)]
         for br, tile, nw, loop in variants:
             fused = jax.jit(jax.vmap(lambda x_, k_, b_: chain(lambda z: kernels.fused_mlp(
-                z, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile, num_warps=nw, tile_loop=loop),
-                x_, a.chain_steps, a.out_dim)))
-            what = {"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile, "num_warps": nw,
-                    "tile_loop": loop}
+                z, k_, b_, block_rows=br, compute_dtype=cd, col_tile=tile, num_warps=nw,
+                tile_loop=loop), x_, a.chain_steps, a.out_dim)))
+            what = {"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile,
+                    "num_warps": nw, "tile_loop": loop}
             try:
                 dt = timeit(fused, x, ks, bs) if gpu else None
                 err = float(jnp.abs(fused(x, ks, bs) - plain(params, x)).max())

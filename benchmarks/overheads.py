@@ -72,7 +72,8 @@ def update_rows(obs_dim: int, d: int, batch_size: int) -> dict[str, float]:
 
     one = lambda t: jax.tree_util.tree_map(lambda x: x[None], t)
     return interleaved({"plain": (jax.jit(update), (st, b, key)),
-                        "vmap_1": (jax.jit(jax.vmap(update, in_axes=(0, 0, None))), (one(st), one(b), key))},
+                        "vmap_1": (jax.jit(jax.vmap(update, in_axes=(0, 0, None))),
+                                   (one(st), one(b), key))},
                        rounds=30, reps=5)
 
 
@@ -82,14 +83,17 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=200, help="env steps per timed call")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
-    base = {"env": a.env, "device": str(jax.devices()[0].device_kind), "date": time.strftime("%Y-%m-%d")}
+    base = {"env": a.env, "device": str(jax.devices()[0].device_kind),
+            "date": time.strftime("%Y-%m-%d")}
     e = env_rows(env, a.num_envs, a.iters)
     for name in ("skip_idle_reset", "always_reset", "reset_pool"):
         emit_row(a.out, {**base, "part": "env_step", "variant": name, "num_envs": a.num_envs,
-                         "ms": e[name], "raw_step_ms": e["raw_step"], "vs_raw_step": e[name] / e["raw_step"]})
+                         "ms": e[name], "raw_step_ms": e["raw_step"],
+                         "vs_raw_step": e[name] / e["raw_step"]})
     u = update_rows(*envs.env_dims(env), a.batch_size)
     emit_row(a.out, {**base, "part": "sac_update", "variant": "vmap_1", "batch_size": a.batch_size,
-                     "ms": u["vmap_1"], "plain_ms": u["plain"], "vs_plain": u["vmap_1"] / u["plain"]})
+                     "ms": u["vmap_1"], "plain_ms": u["plain"],
+                     "vs_plain": u["vmap_1"] / u["plain"]})
     return 0
 
 

@@ -39,7 +39,8 @@ def mlp_flops(fan_in: int, hidden: tuple[int, ...], out: int) -> int:
     return 2 * sum(a * b for a, b in zip(dims[:-1], dims[1:]))
 
 
-def mlp_bytes(fan_in: int, hidden: tuple[int, ...], out: int, op_bytes: int = 4, act_bytes: int = 4) -> int:
+def mlp_bytes(fan_in: int, hidden: tuple[int, ...], out: int, op_bytes: int = 4,
+              act_bytes: int = 4) -> int:
     """HBM bytes of one row through the MLP with nothing fused: each layer reads its operand
     (op_bytes a value: 2 in bf16) and writes its result (act_bytes: 4, or 2 for bf16_act's hidden
     layers; the last layer's is f32); each activation reads that result and writes the next
@@ -89,7 +90,8 @@ def sac_flop_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
     f_a = cost(obs_dim, cfg.hidden, 2 * d)
     f_q = cost(obs_dim + d, cfg.critic_hidden, 1)
     return {"env_step": 0.0, "act": E * f_a, "critic_step": B * f_a + 4 * C * B * f_q,
-            "policy_step": 3 * B * f_a + 2 * C * B * f_q, "alpha_step": B * f_a, "buffer_insert_sample": 0.0}
+            "policy_step": 3 * B * f_a + 2 * C * B * f_q, "alpha_step": B * f_a,
+            "buffer_insert_sample": 0.0}
 
 
 def chain_cost(cfg: ESACConfig, obs_dim: int, d: int, rows: int, states: int,
@@ -192,10 +194,12 @@ def byte_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[st
     """Counted unfused HBM bytes of one call of each part (flop_counts' rows, mlp_bytes a row)."""
     op = 2 if cfg.precision.startswith("bf16") else 4
     act = 2 if cfg.precision == "bf16_act" else 4
-    return flop_counts(cfg, obs_dim, d, num_envs, functools.partial(mlp_bytes, op_bytes=op, act_bytes=act))
+    return flop_counts(cfg, obs_dim, d, num_envs,
+                       functools.partial(mlp_bytes, op_bytes=op, act_bytes=act))
 
 
-def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per_step: int) -> float:
+def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
+               updates_per_step: int) -> float:
     """Counted FLOPs of one vectorised env step of training: acting plus its share of updates
     (a policy step every policy_delay critic steps)."""
     f = flop_counts(cfg, obs_dim, d, num_envs)
@@ -209,8 +213,9 @@ def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int, updates_per
 def random_batch(key: jax.Array, B: int, obs_dim: int, d: int) -> Batch:
     """A replay minibatch of random values (timings do not depend on them; no episode ends)."""
     ks = jax.random.split(key, 4)
-    return Batch(jax.random.normal(ks[0], (B, obs_dim)), jax.random.uniform(ks[1], (B, d), minval=-1),
-                 jax.random.normal(ks[2], (B,)), jax.random.normal(ks[3], (B, obs_dim)), jnp.zeros(B))
+    return Batch(jax.random.normal(ks[0], (B, obs_dim)),
+                 jax.random.uniform(ks[1], (B, d), minval=-1), jax.random.normal(ks[2], (B,)),
+                 jax.random.normal(ks[3], (B, obs_dim)), jnp.zeros(B))
 
 
 def _common_parts(env, ag: Agent, st, obs_dim: int, d: int, E: int, B: int, key: jax.Array) -> dict:
@@ -225,7 +230,8 @@ def _common_parts(env, ag: Agent, st, obs_dim: int, d: int, E: int, B: int, key:
 
     batch = random_batch(key, B, obs_dim, d)
     return {
-        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]), (carry, a_rand, key)),
+        "env_step": (jax.jit(lambda c, a, k: envs.step(env, c, a, k, 1000)[0]),
+                     (carry, a_rand, key)),
         "critic_step": (jax.jit(ag.critic_step), (st, batch, key)),
         "policy_step": (jax.jit(ag.policy_step), (st, batch, key)),
         "buffer_insert_sample": (jax.jit(buffer), (rb, key)),
@@ -239,7 +245,8 @@ def sac_parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, 
     ag = Agent(cfg, obs_dim, d, 10**6)
     st, ex = ag.init(key), ag.init_explore(key, num_envs)
     fns, obs, batch = _common_parts(env, ag, st, obs_dim, d, num_envs, cfg.batch_size, key)
-    fns |= {"act": (jax.jit(ag.act), (st, ex, obs, key)), "alpha_step": (jax.jit(ag.alpha_step), (st, batch, key))}
+    fns |= {"act": (jax.jit(ag.act), (st, ex, obs, key)),
+            "alpha_step": (jax.jit(ag.alpha_step), (st, batch, key))}
     flops = sac_flop_counts(cfg, obs_dim, d, num_envs)
     return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
@@ -252,7 +259,8 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     E, N, B, M = num_envs, cfg.num_particles, cfg.batch_size, cfg.num_mc
     flops = flop_counts(cfg, obs_dim, d, num_envs)
     key = jax.random.PRNGKey(0)
-    agents = {x: Agent(cfg.replace(exploration=x), obs_dim, d, 10**6) for x in ("best_of_n", "tide")}
+    agents = {x: Agent(cfg.replace(exploration=x), obs_dim, d, 10**6)
+              for x in ("best_of_n", "tide")}
     ag = agents["tide"]
     st = ag.init(key)
     ex = ag.init_explore(key, E)
@@ -285,7 +293,8 @@ def main(argv=None) -> int:
     p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the sampling parts with fused_sampling (tf32/bf16 only)")
     p.add_argument("--flops-only", action="store_true",
-                   help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run nothing")
+                   help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run "
+                        "nothing")
     p.add_argument("--updates-per-step", type=int, default=1, help="with --flops-only")
     p.add_argument("--at", default="325,615", help="TFLOP/s for --flops-only's bounds")
     p.add_argument("--hoist-table", action="store_true",
@@ -341,7 +350,8 @@ def main(argv=None) -> int:
                 row = {"ms": 1e3 * dt, "tflop": flops / 1e12, "tflops_per_s": flops / dt / 1e12}
                 ref = ceil["bf16" if prec.startswith("bf16") else prec]
                 row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
-                if (b := nbytes[(prec, fused)][name]) and not fused:  # the kernel keeps activations on chip
+                # not fused: the kernel keeps activations on chip
+                if (b := nbytes[(prec, fused)][name]) and not fused:
                     row |= {"gbyte_unfused": b / 1e9, "util_of_bandwidth": b / dt / 1e9 / bw}
             except Exception as e:  # keep measuring the other parts; the row says what broke
                 row = error_row(e)
@@ -357,7 +367,8 @@ def print_bounds(env, a: argparse.Namespace) -> int:
     cfg = presets.get(a.preset)
     row = {"env": a.env, "preset": a.preset, "num_envs": a.num_envs,
            "updates_per_step": a.updates_per_step,
-           **{f"gflop_{k}": v / 1e9 for k, v in flop_counts(cfg, obs_dim, d, a.num_envs).items() if v}}
+           **{f"gflop_{k}": v / 1e9
+              for k, v in flop_counts(cfg, obs_dim, d, a.num_envs).items() if v}}
     per_step = step_flops(cfg, obs_dim, d, a.num_envs, a.updates_per_step)
     row["tflop_per_vector_step"] = per_step / 1e12
     row["gflop_per_env_step"] = per_step / a.num_envs / 1e9

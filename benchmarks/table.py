@@ -1,4 +1,5 @@
-"""Markdown tables of benchmark JSONL rows (throughput.py, xla_flags.py, scaling.py), for benchmarks/RESULTS.md.
+"""Markdown tables of benchmark JSONL rows (throughput.py, xla_flags.py, scaling.py), for
+benchmarks/RESULTS.md.
 
 python -m benchmarks.table throughput.jsonl [xla_flags.jsonl ...]
 Ratios are taken only between rows of the same file, setting, device and date (one run)."""
@@ -42,7 +43,8 @@ def fmt(v: Any) -> str:
 
 def markdown(rows: list[dict[str, Any]]) -> str:
     rows = with_baselines(rows)
-    cols = [c for c in COLUMNS + ("vs_raw_mjx", "vs_brax_sac", "error") if any(c in r for r in rows)]
+    cols = [c for c in COLUMNS + ("vs_raw_mjx", "vs_brax_sac", "error")
+            if any(c in r for r in rows)]
     lines = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
     for r in rows:
         cells = [fmt(r.get(c)).replace("|", "/").replace("\n", " ")[:120] for c in cols]

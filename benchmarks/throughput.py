@@ -38,7 +38,8 @@ METHODS = {
     "esac_flow_tide_fused_bf16": ("esac_flow", {"precision": "bf16", "fused_sampling": True}),
     "esac_flow_tide_fused_tf32": ("esac_flow", {"fused_sampling": True}),
     "esac_flow_tide_unrolled": ("esac_flow", {"chain_unroll": 20}),
-    # The default restarts from each seed's fixed pool of reset states; these draw a fresh reset every step.
+    # The default restarts from each seed's fixed pool of reset states; these draw a fresh reset
+    # every step.
     "sac_fresh_reset": ("sac", {"reset_pool_size": 0}),
     "esac_flow_tide_fresh_reset": ("esac_flow", {"reset_pool_size": 0}),
     "esac_flow_best_of_n_unrolled": ("esac_flow", {"exploration": "best_of_n", "chain_unroll": 20}),
@@ -106,7 +107,8 @@ def measure_on(p: Prepared) -> tuple[dict[str, float], Prepared]:
     ts, m = tr.epoch(ts, iters)
     jax.block_until_ready(m)
     dt = time.perf_counter() - t0
-    return {"env_steps_per_s": num_seeds * E * iters / dt, "updates_per_s": (int(ts.grad_steps) - g0) / dt,
+    return {"env_steps_per_s": num_seeds * E * iters / dt,
+            "updates_per_s": (int(ts.grad_steps) - g0) / dt,
             "iteration_ms": 1e3 * dt / iters, "compile_s": p.compile_s, "first_epoch_s": first,
             "finite": bool(np.isfinite(np.asarray(m["critic_loss"])).all())}, p._replace(state=ts)
 
@@ -114,7 +116,8 @@ def measure_on(p: Prepared) -> tuple[dict[str, float], Prepared]:
 def prepare_all(specs: dict[str, tuple], workers: int) -> dict[str, Any]:
     """name -> Prepared (or its error row) for each name -> prepare() arguments, all compiled at
     once (rows.run_concurrently)."""
-    done = run_concurrently({k: functools.partial(prepare, *args) for k, args in specs.items()}, workers)
+    done = run_concurrently({k: functools.partial(prepare, *args) for k, args in specs.items()},
+                            workers)
     return {k: error_row(v) if isinstance(v, Exception) else v for k, v in done.items()}
 
 
@@ -151,7 +154,8 @@ def main(argv=None) -> int:
                              max_replay_size=max(100_000, steps), num_evals=4)
         except Exception as e:
             r = error_row(e)
-        emit({"setting": name, "method": "brax_sac", **{k: v for k, v in s.items() if k != "iters"}, **r})
+        emit({"setting": name, "method": "brax_sac",
+              **{k: v for k, v in s.items() if k != "iters"}, **r})
 
     methods = a.methods.split(",")
     unknown = [m for m in methods if m not in METHODS]

@@ -58,7 +58,8 @@ def triton_ir(fn: Callable[..., Any], *args: Any) -> list[str]:
     with _captured_modules() as texts:
         jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
     if not texts:
-        raise RuntimeError("no Triton kernel was lowered (a cached lowering, or no pallas_call in fn)")
+        raise RuntimeError("no Triton kernel was lowered (a cached lowering, or no pallas_call in "
+                           "fn)")
     return texts
 
 
@@ -68,7 +69,8 @@ def _ptxas() -> str:
     for pkg, sub in (("triton", ("backends", "nvidia", "bin")), ("nvidia.cuda_nvcc", ("bin",))):
         try:
             mod = importlib.import_module(pkg)
-            candidates.append(os.path.join(os.path.dirname(mod.__file__ or list(mod.__path__)[0]), *sub, "ptxas"))
+            candidates.append(os.path.join(os.path.dirname(mod.__file__ or list(mod.__path__)[0]),
+                                           *sub, "ptxas"))
         except ImportError:
             pass
     candidates.append(shutil.which("ptxas") or "")
@@ -83,10 +85,12 @@ def _ptx_stats(ptx: str, arch: int) -> dict[str, int]:
         src = os.path.join(d, "kernel.ptx")
         with open(src, "w") as fh:
             fh.write(ptx)
-        info = subprocess.run([_ptxas(), "-v", f"--gpu-name=sm_{arch}a", src, "-o", os.path.join(d, "k.cubin")],
+        info = subprocess.run([_ptxas(), "-v", f"--gpu-name=sm_{arch}a", src, "-o",
+                               os.path.join(d, "k.cubin")],
                               capture_output=True, text=True, check=True).stderr
     grab = lambda pattern: int(m.group(1)) if (m := re.search(pattern, info)) else -1
-    return {"registers": grab(r"Used (\d+) registers"), "spill_store_bytes": grab(r"(\d+) bytes spill stores"),
+    return {"registers": grab(r"Used (\d+) registers"),
+            "spill_store_bytes": grab(r"(\d+) bytes spill stores"),
             "spill_load_bytes": grab(r"(\d+) bytes spill loads")}
 
 
@@ -108,8 +112,8 @@ def jaxlib_compile_stats(fn: Callable[..., Any], *args: Any) -> list[dict[str, i
     finally:
         lib_triton.compile = original
     if not got:
-        raise RuntimeError("jaxlib compiled no Triton kernel while lowering (it does from jaxlib 0.10.3 "
-                           "on a GPU machine; elsewhere use the pip-Triton report)")
+        raise RuntimeError("jaxlib compiled no Triton kernel while lowering (it does from jaxlib "
+                           "0.10.3 on a GPU machine; elsewhere use the pip-Triton report)")
     out = []
     for result, arch in got:
         row = {"smem_bytes": int(result.smem_bytes)}
@@ -121,7 +125,8 @@ def jaxlib_compile_stats(fn: Callable[..., Any], *args: Any) -> list[dict[str, i
     return out
 
 
-def compile_stats(ir_text: str, num_warps: int, num_stages: int = 3, arch: int = 90) -> dict[str, int]:
+def compile_stats(ir_text: str, num_warps: int, num_stages: int = 3,
+                  arch: int = 90) -> dict[str, int]:
     """Compile one Triton IR module for sm_`arch` (num_stages 3: Pallas' default on CUDA): shared
     memory, registers and spill bytes."""
     import triton
@@ -131,21 +136,25 @@ def compile_stats(ir_text: str, num_warps: int, num_stages: int = 3, arch: int =
         src = os.path.join(d, "kernel.ttir")
         with open(src, "w") as fh:
             fh.write(ir_text)
-        compiled = triton.compile(src, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps, "num_stages": num_stages})
+        compiled = triton.compile(src, target=GPUTarget("cuda", arch, 32),
+                                  options={"num_warps": num_warps, "num_stages": num_stages})
     return {"smem_bytes": int(compiled.metadata.shared), **_ptx_stats(compiled.asm["ptx"], arch)}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--rows", type=int, default=4096, help="rows of the call (only the grid depends on it)")
-    p.add_argument("--fan-in", type=int, default=27 + 8 + 16, help="obs + action + time embedding (Ant)")
+    p.add_argument("--rows", type=int, default=4096,
+                   help="rows of the call (only the grid depends on it)")
+    p.add_argument("--fan-in", type=int, default=27 + 8 + 16,
+                   help="obs + action + time embedding (Ant)")
     p.add_argument("--out-dim", type=int, default=8)
     p.add_argument("--block-rows", default="16,32,64,128,256")
     p.add_argument("--col-tiles", default="64,0")
     p.add_argument("--num-warps", default="4,8")
     p.add_argument("--tile-loops", default="0,1", help="kernels.fused_mlp tile_loop values")
     p.add_argument("--jaxlib", action="store_true",
-                   help="on a GPU machine: jaxlib's own Triton compiles each variant (no pip triton needed)")
+                   help="on a GPU machine: jaxlib's own Triton compiles each variant (no pip "
+                        "triton needed)")
     p.add_argument("--out", default="triton_report.jsonl")
     a = p.parse_args(argv)
     hidden = presets.get("esac_flow").hidden
@@ -157,18 +166,21 @@ def main(argv: list[str] | None = None) -> int:
         compiler = f"{jax.devices()[0].device_kind}, compiled by jaxlib {jax.__version__}'s Triton"
     else:
         import triton
-        compiler = f"{jax.devices()[0].platform.upper()}, compiled for sm_90 by triton {triton.__version__}"
-    base = {"device": compiler, "date": time.strftime("%Y-%m-%d"), "dims": dims, "smem_limit_bytes": H100_SMEM_BYTES}
+        compiler = (f"{jax.devices()[0].platform.upper()}, compiled for sm_90 by triton "
+                    f"{triton.__version__}")
+    base = {"device": compiler, "date": time.strftime("%Y-%m-%d"), "dims": dims,
+            "smem_limit_bytes": H100_SMEM_BYTES}
     for prec, cd in (("bf16", jnp.bfloat16), ("tf32", jnp.float32)):
         for tile, loop in ((c, bool(lp)) for c in map(int, a.col_tiles.split(","))
                            for lp in map(int, a.tile_loops.split(",")) if c or not lp):
             stages = kernels.pipeline_stages(cd, loop)
             for br in map(int, a.block_rows.split(",")):
-                row = base | {"precision": prec, "col_tile": tile, "tile_loop": loop, "num_stages": stages,
-                              "block_rows": br}
-                kernel = lambda nw, br=br, cd=cd, tile=tile, loop=loop: lambda x_: kernels.fused_mlp(
-                    x_, ks, bs, block_rows=br, compute_dtype=cd, col_tile=tile, tile_loop=loop, num_warps=nw,
-                    interpret=False)
+                row = base | {"precision": prec, "col_tile": tile, "tile_loop": loop,
+                              "num_stages": stages, "block_rows": br}
+                kernel = lambda nw, br=br, cd=cd, tile=tile, loop=loop: (
+                    lambda x_: kernels.fused_mlp(x_, ks, bs, block_rows=br, compute_dtype=cd,
+                                                 col_tile=tile, tile_loop=loop, num_warps=nw,
+                                                 interpret=False))
                 if a.jaxlib:
                     stats_of = lambda nw, kernel=kernel: jaxlib_compile_stats(kernel(nw), x)[0]
                 else:
