@@ -84,7 +84,8 @@ def _parse_cells(text: str) -> list[int]:
         cells = []
     bad = [c for c in cells if c not in CELLS]
     if not cells or bad:
-        raise argparse.ArgumentTypeError(f"--cells {text!r}: choose from {sorted(CELLS)} (comma-separated)")
+        raise argparse.ArgumentTypeError(f"--cells {text!r}: choose from {sorted(CELLS)} "
+                                         "(comma-separated)")
     return cells
 
 

@@ -27,12 +27,18 @@ ENVS = ("ant", "walker2d", "hopper", "halfcheetah")
 # Table 4 of the paper, transcribed from the paper's text ({method: {env: (mean,
 # std)}}, mean ± std over 5 seeds at 1M steps; the -v4 tasks under our Brax env names).
 PAPER_TABLE4: dict[str, dict[str, tuple[float, float]]] = {
-    "SAC, h=256 (0.43M)": {"ant": (2480, 820), "walker2d": (3110, 950), "hopper": (3110, 345), "halfcheetah": (8745, 415)},
-    "SAC scaled, h=512 (1.64M)": {"ant": (4658, 940), "walker2d": (3772, 1290), "hopper": (2574, 1103), "halfcheetah": (7340, 3097)},
-    "SDAC, h=256 (0.43M)": {"ant": (798, 190), "walker2d": (3176, 782), "hopper": (2472, 993), "halfcheetah": (11949, 659)},
-    "SDAC scaled, h_pi=512 (0.84M)": {"ant": (719, 168), "walker2d": (3275, 1180), "hopper": (2584, 716), "halfcheetah": (11478, 392)},
-    "ESAC (Diff.), K=5 (1.45M)": {"ant": (4043, 617), "walker2d": (4172, 483), "hopper": (2284, 1147), "halfcheetah": (11310, 728)},
-    "ESAC (FM), K=5 (1.45M)": {"ant": (5646, 1001), "walker2d": (4305, 529), "hopper": (2759, 437), "halfcheetah": (10328, 1119)},
+    "SAC, h=256 (0.43M)": {"ant": (2480, 820), "walker2d": (3110, 950), "hopper": (3110, 345),
+                           "halfcheetah": (8745, 415)},
+    "SAC scaled, h=512 (1.64M)": {"ant": (4658, 940), "walker2d": (3772, 1290),
+                                  "hopper": (2574, 1103), "halfcheetah": (7340, 3097)},
+    "SDAC, h=256 (0.43M)": {"ant": (798, 190), "walker2d": (3176, 782), "hopper": (2472, 993),
+                            "halfcheetah": (11949, 659)},
+    "SDAC scaled, h_pi=512 (0.84M)": {"ant": (719, 168), "walker2d": (3275, 1180),
+                                      "hopper": (2584, 716), "halfcheetah": (11478, 392)},
+    "ESAC (Diff.), K=5 (1.45M)": {"ant": (4043, 617), "walker2d": (4172, 483),
+                                  "hopper": (2284, 1147), "halfcheetah": (11310, 728)},
+    "ESAC (FM), K=5 (1.45M)": {"ant": (5646, 1001), "walker2d": (4305, 529), "hopper": (2759, 437),
+                               "halfcheetah": (10328, 1119)},
 }
 # The approximate parameter counts the paper gives (Ant-v4 sizes).
 PAPER_PARAMS = {"SAC, h=256 (0.43M)": 0.43e6, "SAC scaled, h=512 (1.64M)": 1.64e6,
@@ -69,7 +75,8 @@ def param_counts(cfg, obs_dim: int, action_dim: int) -> dict[str, int]:
     return {"actor": actor, "critic": critic, "total": actor + critic}
 
 
-def count_table(rows: Sequence[tuple[str, dict[str, Any], str]], obs_dim: int, action_dim: int) -> str:
+def count_table(rows: Sequence[tuple[str, dict[str, Any], str]], obs_dim: int,
+                action_dim: int) -> str:
     from esac_mjx import presets
 
     lines = [f"Trainable parameters at obs_dim={obs_dim}, action_dim={action_dim} "
@@ -87,11 +94,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_flags(p, envs=list(ENVS))
     p.add_argument("--out", default="results/capacity.jsonl",
-                   help="JSONL log (resumable; main_table's log also serves: done groups are skipped)")
+                   help="JSONL log (resumable; main_table's log also serves: done groups are "
+                        "skipped)")
     p.add_argument("--sac-layers", type=int, choices=(2, 3), default=2,
                    help="hidden layers of scaled SAC (3 matches the paper's 1.64M)")
     p.add_argument("--no-base", action="store_true", help="skip the unscaled SAC and SDAC rows")
-    p.add_argument("--counts-only", action="store_true", help="print parameter counts; train nothing")
+    p.add_argument("--counts-only", action="store_true",
+                   help="print parameter counts; train nothing")
     p.add_argument("--with-paper", action="store_true", help="show the paper's Table 4 rows too")
     p.add_argument("--report-dir", default=None, help="also write tables.md and curve PNGs here")
     add_run_args(p)

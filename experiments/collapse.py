@@ -56,7 +56,8 @@ CURVES = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_function_dist
 def final_candidates(agent, params: dict, obs: np.ndarray, key: jax.Array, n: int) -> np.ndarray:
     """K x N candidate actions of each head in one probe state: (K, N, d)."""
     s = jnp.broadcast_to(jnp.asarray(obs)[None, None], (1, n, obs.shape[-1]))
-    cands, _ = sample_heads(agent.gen, agent.policy_net, params["policy"], s, key, (1, n, agent.action_dim))
+    cands, _ = sample_heads(agent.gen, agent.policy_net, params["policy"], s, key,
+                            (1, n, agent.action_dim))
     return np.asarray(cands[:, 0])
 
 
@@ -115,9 +116,10 @@ def main(argv=None) -> int:
     p.add_argument("--prior-scale", type=float, default=1.0,
                    help="prior_scale of the shared_prior mode")
     p.add_argument("--plot-only", action="store_true", help="only draw the figures from --out-dir")
-    p.add_argument("--independent-from", nargs=2, metavar=("SWEEP_JSONL", "GROUP_DIR"), default=None,
-                   help="take the independent arm from an experiments.sweep group (its rows and final "
-                   "checkpoint) instead of training it here; with --plot-only, only that")
+    p.add_argument("--independent-from", nargs=2, metavar=("SWEEP_JSONL", "GROUP_DIR"),
+                   default=None,
+                   help="take the independent arm from an experiments.sweep group (its rows and "
+                   "final checkpoint) instead of training it here; with --plot-only, only that")
     a = p.parse_args(argv)
     modes = a.modes.split(",")
     if any(m not in ALL_MODES for m in modes):
@@ -133,7 +135,8 @@ def main(argv=None) -> int:
             p.error(f"mode {mode}: {e}")
     os.makedirs(a.out_dir, exist_ok=True)
     if a.independent_from:
-        print(f"imported {import_sweep_run(a.out_dir, *a.independent_from)} rows of the independent arm")
+        print(f"imported {import_sweep_run(a.out_dir, *a.independent_from)} rows of the "
+              "independent arm")
     if a.plot_only:
         return plot_dir(a.out_dir)
     device = str(jax.devices()[0].device_kind)
@@ -143,8 +146,10 @@ def main(argv=None) -> int:
         def progress(step, m, mode=mode):
             for i in range(a.num_seeds):
                 r = {"mode": mode, "seed": i, "env_steps": step, "device": device,
-                     "date": time.strftime("%Y-%m-%d"), "eval_return": float(m["eval_return_mean"][i])}
-                r.update({k: float(np.asarray(v)[i]) for k, v in m.items() if k.startswith("diag_")})
+                     "date": time.strftime("%Y-%m-%d"),
+                     "eval_return": float(m["eval_return_mean"][i])}
+                r.update({k: float(np.asarray(v)[i]) for k, v in m.items()
+                          if k.startswith("diag_")})
                 with open(os.path.join(a.out_dir, "diag.jsonl"), "a") as fh:
                     fh.write(json.dumps(r) + "\n")
             print(mode, step, {k: round(float(np.mean(v)), 3) for k, v in m.items()
@@ -157,8 +162,10 @@ def main(argv=None) -> int:
                 print(f"{mode}: finished in {a.out_dir}, skipped")
                 continue
             restore, _ = resume_point(mdir)
-            ckpt = {"checkpoint_logdir": os.path.join(mdir, "checkpoints"), "restore_checkpoint_path": restore}
-            print(f"{mode}: " + (f"resuming {restore}" if restore else f"checkpoints in {mdir}"), flush=True)
+            ckpt = {"checkpoint_logdir": os.path.join(mdir, "checkpoints"),
+                    "restore_checkpoint_path": restore}
+            print(f"{mode}: " + (f"resuming {restore}" if restore else f"checkpoints in {mdir}"),
+                  flush=True)
         env = envs.make_env(a.env)
         mp, params, _ = esac_mjx.train(env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
                                        episode_length=a.episode_length, num_seeds=a.num_seeds,
@@ -190,9 +197,11 @@ def import_sweep_run(out_dir: str, sweep_jsonl: str, group: str) -> int:
     from esac_mjx.checkpoint import load_params
     with open(os.path.join(group, "run_id")) as fh:
         run_id = fh.read().strip()
-    rows = [r for r in read_rows(sweep_jsonl) if r.get("run_id") == run_id and not r.get("final") and "error" not in r]
+    rows = [r for r in read_rows(sweep_jsonl)
+            if r.get("run_id") == run_id and not r.get("final") and "error" not in r]
     if not rows or not saved_steps(group):
-        raise SystemExit(f"{sweep_jsonl} has no epoch rows of run {run_id} ({group}), or {group} no checkpoint")
+        raise SystemExit(f"{sweep_jsonl} has no epoch rows of run {run_id} ({group}), or {group} "
+                         "no checkpoint")
     cfg, _, params = load_params(os.path.join(group, "checkpoints"))
     if cfg.critic_mode != "independent":
         raise SystemExit(f"{group} ran critic_mode={cfg.critic_mode!r}, not 'independent'")
@@ -204,14 +213,17 @@ def import_sweep_run(out_dir: str, sweep_jsonl: str, group: str) -> int:
     with open(path, "w") as fh:
         fh.writelines(kept)
         for r in rows:
-            d = {"mode": "independent", "seed": r["seed"], "env_steps": r["env_steps"], "device": r["device"],
-                 "date": r["date"][:10], "eval_return": r["eval_return_mean"], "from_sweep": r["label"]}
-            fh.write(json.dumps({**d, **{k: v for k, v in r.items() if k.startswith("diag_")}}) + "\n")
+            d = {"mode": "independent", "seed": r["seed"], "env_steps": r["env_steps"],
+                 "device": r["device"], "date": r["date"][:10],
+                 "eval_return": r["eval_return_mean"], "from_sweep": r["label"]}
+            fh.write(json.dumps({**d, **{k: v for k, v in r.items() if k.startswith("diag_")}})
+                     + "\n")
     save_candidates(out_dir, "independent", envs.make_env(rows[0]["env"]), cfg, params)
     return len(rows)
 
 
-SUMMARY = ("eval_return",) + CURVES + ("diag_action_std", "diag_critic_distance_ratio", "diag_delta_ratio")
+SUMMARY = ("eval_return",) + CURVES + ("diag_action_std", "diag_critic_distance_ratio",
+                                       "diag_delta_ratio")
 
 
 def summary_table(rows: list[dict]) -> str:

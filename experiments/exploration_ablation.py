@@ -1,7 +1,8 @@
 """Table 3: thompson / ucb / tide x diffusion / flow (and SDAC's best-of-N with K = 1), seeds
 vmapped, on Ant, Hopper and Walker2d; final return mean ± std and learning curves.
 
-python -m experiments.exploration_ablation --num-timesteps 1000000 --num-seeds 5 --out ablation.jsonl"""
+python -m experiments.exploration_ablation --num-timesteps 1000000 --num-seeds 5 \
+    --out ablation.jsonl"""
 from __future__ import annotations
 
 import argparse
@@ -25,7 +26,8 @@ PAPER_TABLE3 = {
     ("walker2d", "diffusion"): (3987, 3697, 4555), ("walker2d", "flow"): (4120, 2722, 4489),
     ("hopper", "diffusion"): (2197, 2696, 3263), ("hopper", "flow"): (2200, 2554, 2817),
     ("humanoid", "diffusion"): (6044, 6631, 6493), ("humanoid", "flow"): (5578, 6674, 6597),
-    ("halfcheetah", "diffusion"): (12054, 12431, 12186), ("halfcheetah", "flow"): (11816, 11717, 10328),
+    ("halfcheetah", "diffusion"): (12054, 12431, 12186),
+    ("halfcheetah", "flow"): (11816, 11717, 10328),
 }
 _BACKBONE_PRESET = {"diffusion": "esac_diffusion", "flow": "esac_flow"}
 _PAPER_METHOD = {"diffusion": "ESAC (Diff)", "flow": "ESAC (FM)"}
@@ -42,7 +44,8 @@ for (_env, _bb), _vals in PAPER_TABLE3.items():
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.exploration_ablation", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m experiments.exploration_ablation",
+                                description=__doc__)
     add_flags(p, envs=["ant", "hopper", "walker2d"], out="ablation.jsonl")
     p.add_argument("--backbones", type=csv, default=["esac_diffusion", "esac_flow"])
     p.add_argument("--rules", type=csv, default=list(RULES))
@@ -57,8 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "overrides": [{**common, "exploration": r} for r in a.rules]}
     run_sweep(grid, a.out, **run_kwargs(a))
     if not a.no_sdac:
-        run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds, "overrides": [common]},
-                  a.out, **run_kwargs(a))
+        run_sweep({"presets": ["sdac"], "envs": a.envs, "num_seeds": a.num_seeds,
+                   "overrides": [common]}, a.out, **run_kwargs(a))
     paper = (PAPER_TABLE3_ROWS, PAPER_NAMES) if a.with_paper else (None, None)
     print(report.render(a.out, a.report_dir, paper=paper[0], paper_names=paper[1]), end="")
     return 0

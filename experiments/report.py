@@ -37,7 +37,8 @@ def method_label(preset: str, overrides: dict | None) -> str:
     if preset not in presets.names():
         return label_of(preset, ov)
     own = presets.get(preset)
-    kept = {k: v for k, v in ov.items() if k not in SCHEDULE_FIELDS and getattr(own, k, object()) != v}
+    kept = {k: v for k, v in ov.items()
+            if k not in SCHEDULE_FIELDS and getattr(own, k, object()) != v}
     return label_of(preset, kept)
 
 
@@ -108,7 +109,8 @@ class _Collected:
             for run in runs:
                 for r in epoch_rows[(*cell, run)]:
                     if (run, r["seed"]) in want:
-                        by_step.setdefault(int(r["env_steps"]), []).append(float(r["eval_return_mean"]))
+                        by_step.setdefault(int(r["env_steps"]), []).append(
+                            float(r["eval_return_mean"]))
             self.curve[cell] = [(s, *_mean_std(v), len(v)) for s, v in sorted(by_step.items())]
 
 
@@ -148,7 +150,8 @@ def tables(jsonl: str | Iterable[dict], *, paper: Paper | None = None,
                 text = "failed"
             elif cell in c.partial:
                 pts = c.curve.get(cell) or []
-                text = f"running ({_fmt(pts[-1][1], pts[-1][2])} at {pts[-1][0]})" if pts else "running"
+                text = (f"running ({_fmt(pts[-1][1], pts[-1][2])} at {pts[-1][0]})" if pts
+                        else "running")
             else:
                 text = "–"
             cells.append(text)
@@ -169,7 +172,8 @@ def paper_table(paper: Paper, envs: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def curves(jsonl: str | Iterable[dict], out_dir: str, *, envs: Sequence[str] | None = None) -> list[str]:
+def curves(jsonl: str | Iterable[dict], out_dir: str, *,
+           envs: Sequence[str] | None = None) -> list[str]:
     """One learning-curve PNG per env (out_dir/curves_<env>.png): eval return against env steps,
     mean over seeds with a ± std band per method. Returns the paths written."""
     import matplotlib

@@ -83,7 +83,8 @@ def _parse_field(name: str, text: str) -> Any:
 
     fields = {f.name: f for f in dataclasses.fields(ESACConfig)}
     if name not in fields:
-        raise ValueError(f"unknown config field {name!r} in override; known fields: {sorted(fields)}")
+        raise ValueError(f"unknown config field {name!r} in override; known fields: "
+                         f"{sorted(fields)}")
     default = fields[name].default
     try:
         if isinstance(default, bool):
@@ -95,7 +96,8 @@ def _parse_field(name: str, text: str) -> Any:
         if isinstance(default, float):
             return float(text)
     except ValueError as e:
-        raise ValueError(f"override {name}={text!r}: cannot parse as {type(default).__name__} ({e})")
+        raise ValueError(f"override {name}={text!r}: cannot parse as "
+                         f"{type(default).__name__} ({e})")
     return text
 
 
@@ -129,7 +131,8 @@ def read_rows(path: str) -> list[dict]:
             try:
                 rows.append(json.loads(line))
             except json.JSONDecodeError:
-                print(f"[sweep] warning: {path}:{n} is not JSON (truncated?); skipped", file=sys.stderr)
+                print(f"[sweep] warning: {path}:{n} is not JSON (truncated?); skipped",
+                      file=sys.stderr)
     return rows
 
 
@@ -175,7 +178,8 @@ def group_dir(checkpoint_dir: str, base: dict, seeds: Sequence[int] = ()) -> str
     """A group's checkpoint directory: readable label and env, plus a hash of its whole key, its
     evaluation settings and its seeds (runs differing only in num_timesteps or seeds must not
     share one)."""
-    key = json.dumps([group_key(base), base.get("num_evals"), base.get("num_eval_envs"), list(seeds)]).encode()
+    key = json.dumps([group_key(base), base.get("num_evals"), base.get("num_eval_envs"),
+                      list(seeds)]).encode()
     slug = re.sub(r"[^\w.=,-]+", "_", f"{base['label']}_{base['env']}").strip("_")[:80]
     return os.path.join(checkpoint_dir, f"{slug}_{hashlib.sha1(key).hexdigest()[:10]}")
 
@@ -252,8 +256,8 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
             continue
         gdir = group_dir(checkpoint_dir, base, seeds) if checkpoint_dir else None
         restore, run_id = resume_point(gdir, base) if gdir else (None, uuid.uuid4().hex[:12])
-        print(f"[sweep] {i}/{len(groups)} {label} on {env}: {num_seeds} seeds x {num_timesteps} steps"
-              + (f" (resuming {restore})" if restore else ""))
+        print(f"[sweep] {i}/{len(groups)} {label} on {env}: {num_seeds} seeds x {num_timesteps} "
+              "steps" + (f" (resuming {restore})" if restore else ""))
 
         def progress(step: int, m: dict, base=base, run_id=run_id, label=label, env=env) -> None:
             rows = []
@@ -278,7 +282,8 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                                   episode_length=episode_length, num_seeds=num_seeds, seed=seed,
                                   num_evals=num_evals, num_eval_envs=num_eval_envs,
                                   progress_fn=progress,
-                                  checkpoint_logdir=os.path.join(gdir, "checkpoints") if gdir else None,
+                                  checkpoint_logdir=(os.path.join(gdir, "checkpoints")
+                                                     if gdir else None),
                                   restore_checkpoint_path=restore, native_metrics=True)
         except Exception as e:  # one diverged / failed group must not end a long sweep
             traceback.print_exc()
@@ -327,7 +332,8 @@ def common_overrides(p: argparse.ArgumentParser, args: argparse.Namespace) -> di
 def run_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return {"num_timesteps": args.num_timesteps, "num_envs": args.num_envs,
             "episode_length": args.episode_length, "num_evals": args.num_evals,
-            "num_eval_envs": args.num_eval_envs, "seed": args.seed, "checkpoint_dir": args.checkpoint_dir}
+            "num_eval_envs": args.num_eval_envs, "seed": args.seed,
+            "checkpoint_dir": args.checkpoint_dir}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
