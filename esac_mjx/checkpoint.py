@@ -322,13 +322,11 @@ def load_policy(path: str, step: int | None = None, seed_index: int = 0,
     statistics of a normalize_observations run): no training state needed.
     `policy.step` is the checkpoint it came from (see load_params for unreadable ones)."""
     from esac_mjx.agent import Agent
-    from esac_mjx.normalization import RunningStats
-    from esac_mjx.policy import observe
+    from esac_mjx.policy import observe, stats_of
 
     cfg, meta, params = load_params(path, step, seed_index, report)
     agent = Agent(cfg, meta["obs_dim"], meta["action_dim"], total_updates=1)
-    stats = params.get("normalizer")  # a normalising run's statistics, restored as a dict
-    stats = None if stats is None else RunningStats(**stats)
+    stats = stats_of(params)
 
     @jax.jit
     def policy(obs, key):

@@ -31,6 +31,15 @@ def observe(stats: normalization.RunningStats | None, obs: jax.Array) -> jax.Arr
     return obs if stats is None else normalization.normalize(obs, stats)
 
 
+def stats_of(params: dict[str, Any]) -> normalization.RunningStats | None:
+    """The observation statistics in `params` (a normalize_observations run's, as a pytree or as
+    restored from a checkpoint, a dict), or None."""
+    stats = params.get("normalizer")
+    if stats is None or isinstance(stats, normalization.RunningStats):
+        return stats
+    return normalization.RunningStats(**stats)
+
+
 def _one_seed(params: dict[str, Any]) -> dict[str, Any]:
     """params of one seed: as given, or the only slice of a seed axis of 1."""
     n = np.shape(params["log_alpha"])

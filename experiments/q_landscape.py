@@ -118,8 +118,12 @@ def reference_states(agent, params: dict, env, num: int, steps: int, key) -> np.
     the episode's end if it terminates earlier."""
     import jax
 
+    from esac_mjx.policy import observe, stats_of
+    stats = stats_of(params)
+
     def body(st, kk):
-        a = agent.deterministic_action(params["policy"], params["critic"], st.obs[None], kk)[0]
+        o = observe(stats, st.obs[None])
+        a = agent.deterministic_action(params["policy"], params["critic"], o, kk)[0]
         nxt = env.step(st, a)
         return nxt, (st.obs, nxt.done)
 
@@ -132,12 +136,16 @@ def reference_states(agent, params: dict, env, num: int, steps: int, key) -> np.
     return np.asarray(obs)[idx]
 
 
-def critic_values(agent, critic: dict, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """Every critic on every (state, action): (C, S, A)."""
+def critic_values(agent, critic: dict, states: np.ndarray, actions: np.ndarray,
+                  stats=None) -> np.ndarray:
+    """Every critic on every (state, action): (C, S, A); raw `states`, normalised with `stats`
+    (a normalize_observations run's statistics) as in training."""
     import jax
     import jax.numpy as jnp
 
-    s = jnp.broadcast_to(jnp.asarray(states)[:, None], (len(states), len(actions), states.shape[1]))
+    from esac_mjx.policy import observe
+    states = observe(stats, jnp.asarray(states))
+    s = jnp.broadcast_to(states[:, None], (len(states), len(actions), states.shape[1]))
     a = jnp.broadcast_to(jnp.asarray(actions)[None], (len(states),) + actions.shape)
     every = jax.jit(jax.vmap(agent.critic_net.apply, in_axes=(0, None, None)))
     return np.asarray(every(critic, s, a))
@@ -150,12 +158,13 @@ def head_candidates(agent, params: dict, states: np.ndarray, key) -> tuple[np.nd
     import jax.numpy as jnp
 
     from esac_mjx import exploration as xp
+    from esac_mjx.policy import observe, stats_of
 
-    obs = jnp.asarray(states)
+    obs = observe(stats_of(params), jnp.asarray(states))
 
     @jax.jit
     def run(key):
-        cands, _ = agent._candidates(params["policy"], obs, key, agent.cfg.eval_candidates)
+        cands, _ = agent.actor.candidates(params["policy"], obs, key, agent.cfg.eval_candidates)
         score = xp.own_pair_score(agent.critic_net, params["critic"], agent.pairs, obs, cands)
         best = jnp.take_along_axis(cands, jnp.argmax(score, -1)[..., None, None], axis=2)[:, :, 0]
         return cands, best
@@ -268,6 +277,7 @@ def run(a: argparse.Namespace) -> int:
     from esac_mjx import envs
     from esac_mjx.agent import Agent
     from esac_mjx.checkpoint import load_params
+    from esac_mjx.policy import stats_of
 
     cfg, meta, params = load_params(os.path.join(a.run_dir, "checkpoints"))
     if cfg.backbone == "gaussian":
@@ -282,7 +292,8 @@ def run(a: argparse.Namespace) -> int:
     k_roll, k_cand = jax.random.split(key)
     states = reference_states(agent, params, env, a.num_states, a.rollout_steps, k_roll)
     actions = np.random.default_rng(a.seed).uniform(-1.0, 1.0, (a.num_actions, act_dim))
-    qc = critic_values(agent, params["critic"], states, actions.astype(np.float32))  # (C, S, A)
+    qc = critic_values(agent, params["critic"], states, actions.astype(np.float32),
+                       stats_of(params))  # (C, S, A)
     q = qc.mean(0) if a.q == "mean" else qc.min(0)
     lo, hi = q.min(1, keepdims=True), q.max(1, keepdims=True)
     qn = (q - lo) / np.maximum(hi - lo, 1e-12)

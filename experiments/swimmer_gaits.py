@@ -88,12 +88,16 @@ def head_rollouts(agent, params: dict, env, steps: int, pick: str, key) -> dict[
 
     from esac_mjx import exploration as xp
     from esac_mjx.losses import take_heads
+    from esac_mjx.policy import observe, stats_of
 
     K, n = agent.cfg.num_heads, agent.cfg.eval_candidates
     params = jax.tree_util.tree_map(jnp.asarray, params)  # checkpoints load as numpy
+    stats = stats_of(params)
 
     def act(k, obs, kk):
-        cands, _ = agent._candidates(take_heads(params["policy"], k[None]), obs, kk, n)  # (1,1,n,d)
+        obs = observe(stats, obs)  # as the networks took it in training
+        head = take_heads(params["policy"], k[None])
+        cands, _ = agent.actor.candidates(head, obs, kk, n)  # (1, 1, n, d)
         if pick == "own":
             score = xp.own_pair_score(agent.critic_net, params["critic"], agent.pairs[k][None],
                                       obs, cands)

@@ -261,3 +261,52 @@ def test_gait_spectrum_and_local_maxima_on_known_signals():
     z = q_landscape.pca_fit(pts)(pts)
     d = lambda x: np.linalg.norm(x[:, None] - x[None], axis=-1)
     np.testing.assert_allclose(d(z), d(pts), atol=1e-9)
+
+
+def test_landscape_analysis_normalises_states_as_training_did():
+    """A normalize_observations run's critics and heads saw (s - mean) / std: the Q-landscape
+    script feeds them that, from the statistics saved beside the params (a dict on restore)."""
+    from esac_mjx.policy import stats_of
+    from experiments import q_landscape
+
+    agent = Agent(ESACConfig(**TINY), OBS, ACT, 1)
+    params = agent.policy_params(agent.init(jax.random.PRNGKey(0)))
+    r = np.random.default_rng(1)
+    mean, std = r.normal(size=OBS).astype(np.float32), r.uniform(0.5, 2, OBS).astype(np.float32)
+    saved = {"count": np.int32(9), "mean": mean, "summed_variance": std ** 2 * 8, "std": std}
+    states = (r.normal(size=(3, OBS)) * 3 + 1).astype(np.float32)
+    scaled = ((states.astype(np.float64) - mean) / std).astype(np.float32)
+    actions = r.uniform(-1, 1, (5, ACT)).astype(np.float32)
+    stats = stats_of({"normalizer": saved})
+    got = q_landscape.critic_values(agent, params["critic"], states, actions, stats)
+    want = q_landscape.critic_values(agent, params["critic"], scaled, actions)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(want, q_landscape.critic_values(agent, params["critic"], states,
+                                                           actions), atol=1e-3)
+    key = jax.random.PRNGKey(2)
+    got = q_landscape.head_candidates(agent, {**params, "normalizer": saved}, states, key)
+    want = q_landscape.head_candidates(agent, params, scaled, key)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_gait_rollouts_act_per_head_on_normalised_observations():
+    """head_rollouts runs each head alone through an env (here the embedded point mass, so no
+    Playground is needed), on observations normalised with the run's statistics."""
+    from esac_mjx import envs
+    from experiments import swimmer_gaits
+
+    env = envs.make_env("point_mass")
+    obs_dim, act_dim = envs.env_dims(env)
+    agent = Agent(ESACConfig(**TINY), obs_dim, act_dim, 1)
+    params = agent.policy_params(agent.init(jax.random.PRNGKey(0)))
+    moved = {"count": np.int32(2), "mean": np.full(obs_dim, 0.7, np.float32),
+             "summed_variance": np.ones(obs_dim, np.float32), "std": np.ones(obs_dim, np.float32)}
+    key = jax.random.PRNGKey(1)
+    plain = swimmer_gaits.head_rollouts(agent, params, env, 4, "own", key)
+    assert plain["actions"].shape == (3, 4, act_dim) and np.isfinite(plain["returns"]).all()
+    assert not np.allclose(plain["actions"][0], plain["actions"][1])  # heads act apart
+    other = swimmer_gaits.head_rollouts(agent, {**params, "normalizer": moved}, env, 4, "own", key)
+    assert not np.allclose(other["actions"], plain["actions"], atol=1e-4)
+    mean = swimmer_gaits.head_rollouts(agent, params, env, 4, "mean", key)
+    assert np.isfinite(mean["actions"]).all() and not np.allclose(mean["actions"], plain["actions"])
