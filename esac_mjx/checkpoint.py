@@ -117,12 +117,15 @@ def save(m: _Manager, step: int, state: Any, meta: dict[str, Any], policy: Any,
 
 
 def _mismatch(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
+    """The meta entries that differ. A config field the checkpoint lacks (added to ESACConfig
+    after it was written) counts as its default: the run it came from behaved that way."""
     out = []
     for k, v in meta.items():
         if k == "config":
+            was = {**json.loads(json.dumps(dataclasses.asdict(ESACConfig()))), **saved["config"]}
             for f, fv in v.items():
-                if f not in EXECUTION_ONLY and saved["config"].get(f) != fv:
-                    out.append(f"config.{f}: checkpoint {saved['config'].get(f)!r} vs now {fv!r}")
+                if f not in EXECUTION_ONLY and was.get(f) != fv:
+                    out.append(f"config.{f}: checkpoint {was.get(f)!r} vs now {fv!r}")
         elif saved.get(k) != v:
             out.append(f"{k}: checkpoint {saved.get(k)!r} vs now {v!r}")
     return out

@@ -58,6 +58,14 @@ def function_distance(outputs: jax.Array) -> jax.Array:
     return num / jnp.maximum(den, _EPS)
 
 
+def trained_params(policy: Params) -> Params:
+    """The heads' trained weights: without a randomized prior's fixed ones (prior_scale > 0),
+    which differ between heads by construction and never move."""
+    if isinstance(policy, dict) and "prior" in policy:
+        return {k: v for k, v in policy.items() if k != "prior"}
+    return policy
+
+
 def param_distance(stacked_params: Params) -> jax.Array:
     """Mean over pairs k < j of ||theta_k - theta_j||_2 over all leaves, divided by mean_k
     ||theta_k||_2 (paper Fig. 2 right). Differences are taken explicitly per leaf rather than via a
@@ -147,7 +155,7 @@ def probe_diagnostics(agent: Agent, agent_state: AgentState, probe_obs: jax.Arra
     out["diag_head_cosine_state_mean"] = head_cosine(actions, state_mean=True)  # Fig. 4's reading
     out["diag_action_std"] = action_std(actions)
     out["diag_function_distance"] = function_distance(fn_out)
-    out["diag_param_distance"] = param_distance(pol)
+    out["diag_param_distance"] = param_distance(trained_params(pol))
 
     if preds is not None and preds.shape[0] >= 2:
         per_point = jnp.moveaxis(preds, 2, 1)                               # (K, P, Kc, B, n, d)

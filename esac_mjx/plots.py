@@ -223,8 +223,9 @@ def compare(run_dirs: Iterable[str], out: str, metric: str = "eval_return_mean")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from esac_mjx import cli_flags
     p = argparse.ArgumentParser(
-        prog="esac-plot", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        prog="esac-plot", formatter_class=cli_flags.HelpFormatter,
         description="Overlay several esac-train runs' mean ± std (over seeds) return curves.")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
                    help="run directories (with metrics.jsonl)")

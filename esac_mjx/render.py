@@ -181,8 +181,9 @@ def html_fallback(env: Any, states: list[Any], out_path: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from esac_mjx import cli_flags
     p = argparse.ArgumentParser(
-        prog="esac-render", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        prog="esac-render", formatter_class=cli_flags.HelpFormatter,
         description="Render one episode of a run's saved policy (deterministic rule) to a video; "
                     "headless with MUJOCO_GL=egl or osmesa (unset: tries egl, then osmesa). "
                     "Without GL it writes Brax's HTML viewer instead.")

@@ -81,6 +81,12 @@ def test_execution_only_fields_may_change_on_resume():
     assert _mismatch(old, now) == []          # a checkpoint from before the field, other kernel path
     old["config"]["gamma"] = 0.5
     assert _mismatch(old, now) == [f"config.gamma: checkpoint 0.5 vs now {CFG.gamma!r}"]
+    # a checkpoint from before a training field: it ran at the field's default
+    old = {"config": {k: v for k, v in now["config"].items() if k != "normalize_observations"},
+           "env": "point_mass"}
+    assert _mismatch(old, now) == []
+    now["config"]["normalize_observations"] = True
+    assert _mismatch(old, now) == ["config.normalize_observations: checkpoint False vs now True"]
 
 
 def _like_and_meta():

@@ -81,7 +81,9 @@ def test_every_boolean_takes_both_forms():
 
 
 def test_help_states_each_default_once(capsys):
-    for main, parser in ((cli.main, cli.build_parser()), (cli.eval_main, cli.build_eval_parser())):
+    from esac_mjx import render
+    for main, parser in ((cli.main, cli.build_parser()), (cli.eval_main, cli.build_eval_parser()),
+                         (render.main, render.build_parser())):
         with pytest.raises(SystemExit):
             main(["--help"])
         out = capsys.readouterr().out

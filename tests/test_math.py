@@ -314,3 +314,15 @@ def test_replay_ring_wraps_and_samples_filled_rows():
             np.testing.assert_allclose(np.asarray(batch.action[i]), a, rtol=1e-6)
             np.testing.assert_allclose(np.asarray(batch.next_obs[i]), no, rtol=1e-6)
             assert float(batch.terminal[i]) == term
+
+
+def test_polyak_matches_float64_and_keeps_equal_leaves_exact():
+    from esac_mjx.actors import polyak
+    r = np.random.default_rng(5)
+    t = {"w": r.normal(size=(3, 4)).astype(np.float32), "prior": r.normal(size=7).astype(np.float32)}
+    o = {"w": r.normal(size=(3, 4)).astype(np.float32), "prior": t["prior"].copy()}
+    for tau in (0.005, 0.3, 1.0):
+        got = polyak(jax.tree_util.tree_map(jnp.asarray, t), o, tau)
+        want = (1 - tau) * t["w"].astype(np.float64) + tau * o["w"].astype(np.float64)
+        np.testing.assert_allclose(got["w"], want, rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(got["prior"], t["prior"])  # a fixed prior stays bit-exact

@@ -83,10 +83,16 @@ def test_backbone_sharing_and_priors_through_real_updates():
                 assert not np.array_equal(hs[0], hs[1]), f"{path} is equal across heads"
     same = jax.tree_util.tree_map(np.array_equal, st.policy["prior"], st0.policy["prior"])
     assert all(jax.tree_util.tree_leaves(same)), "Adam moved the prior"
-    # The target copy of the prior is Polyak-averaged with equal values: float rounding only.
-    for a, b0 in zip(jax.tree_util.tree_leaves(st.policy_target["prior"]),
-                     jax.tree_util.tree_leaves(st0.policy["prior"])):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b0), rtol=1e-6, atol=1e-7)
+    # The target copy of the prior is Polyak-averaged with equal values: it stays bit-exact.
+    same = jax.tree_util.tree_map(np.array_equal, st.policy_target["prior"], st0.policy["prior"])
+    assert all(jax.tree_util.tree_leaves(same)), "Polyak moved the target's prior"
+    # Parameter distance reads the trained weights only: heads equal but for their priors are at
+    # distance 0, the priors (different per head by construction) do not count.
+    from esac_mjx.diagnostics import param_distance, trained_params
+    tied = {**st.policy, "params": jax.tree_util.tree_map(
+        lambda p: jnp.broadcast_to(p[:1], p.shape), st.policy["params"])}
+    assert float(param_distance(trained_params(tied))) == 0.0
+    assert float(param_distance(tied)) > 0
 
     x = r.normal(size=(5, ACT)).astype(np.float32)
     t, s = r.uniform(size=5).astype(np.float32), r.normal(size=(5, OBS)).astype(np.float32)

@@ -11,7 +11,9 @@ from esac_mjx.types import AgentState, Params, PolicyParams
 
 
 def polyak(target: Params, online: Params, tau: float) -> Params:
-    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+    """(1 - tau) target + tau online, written t + tau (o - t) so that leaves equal in both (a
+    prior's fixed weights) stay bit for bit the same."""
+    return jax.tree_util.tree_map(lambda t, o: t + tau * (o - t), target, online)
 
 
 class Actor(Protocol):
