@@ -10,6 +10,11 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), f"esac-mjx-test-jax-cache-{os.getuid()}"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# Tests run tiny programs, so compiling them costs far more than running them: skip XLA's
+# expensive LLVM passes (measured on 2 cores, a tiny ESAC epoch's init + first epoch + first
+# evaluation: 55 s -> 32 s to compile; running it got slower, 0.03 s -> 0.15 s). An env var so
+# the CLI subprocesses the tests start compile the same way.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import pytest
 
