@@ -25,6 +25,17 @@ TINY_RUN = ["--num-timesteps", "64", "--num-envs", "2", "--num-evals", "2", "--e
             "--batch-size", "8", "--warmup-steps", "16", "--eval-candidates", "4", "--tide-window", "8"]
 
 
+@pytest.fixture
+def optimized_compile():
+    """XLA's full optimisation for a test whose program runs long (a learning run of thousands of
+    iterations), where running, not compiling, is the cost."""
+    import jax
+    was = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", was)
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     from esac_mjx import cli

@@ -138,7 +138,7 @@ def test_training_updates_and_resets(trainer):
 
 
 @pytest.mark.parametrize("preset,steps,threshold", [("quick", 12_000, -40.0), ("quick_sac", 8_000, -25.0)])
-def test_learns_point_mass(preset, steps, threshold):
+def test_learns_point_mass(preset, steps, threshold, optimized_compile):
     # A random policy scores about -80 (and far worse once it drifts off); a learned one -5..-15.
     _, params, m = esac_mjx.train("point_mass", steps, config=presets.get(preset), num_envs=4,
                                   episode_length=100, num_evals=2, num_eval_envs=8,
