@@ -2,7 +2,8 @@ import os
 import tempfile
 
 # Deterministic CPU numerics and few threads: CI has 2 cores.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+os.environ.setdefault("XLA_FLAGS",
+                      "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 # The same programs recur across tests, test workers and the CLI subprocesses they start (e.g. a
 # killed run and its resume): a persistent compilation cache, inherited by the subprocesses,
 # compiles each once (measured: a tiny epoch's first call 32.8 s -> 12.1 s). Keys hash the whole
@@ -20,9 +21,10 @@ import pytest
 
 # One tiny CLI run shared by the run-output and render tests (each training costs a compile).
 TINY_RUN = ["--num-timesteps", "64", "--num-envs", "2", "--num-evals", "2", "--episode-length", "8",
-            "--num-eval-envs", "2", "--num-seeds", "2", "--hidden", "16,16", "--critic-hidden", "16,16",
-            "--num-heads", "2", "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4",
-            "--batch-size", "8", "--warmup-steps", "16", "--eval-candidates", "4", "--tide-window", "8"]
+            "--num-eval-envs", "2", "--num-seeds", "2", "--hidden", "16,16",
+            "--critic-hidden", "16,16", "--num-heads", "2", "--denoise-steps", "4",
+            "--num-particles", "4", "--num-mc", "4", "--batch-size", "8", "--warmup-steps", "16",
+            "--eval-candidates", "4", "--tide-window", "8"]
 
 
 @pytest.fixture

@@ -28,7 +28,8 @@ def make(**over):
 
 def batch(key, n=8):
     k = jax.random.split(key, 4)
-    return Batch(jax.random.normal(k[0], (n, OBS)), jax.random.uniform(k[1], (n, ACT), minval=-1, maxval=1),
+    return Batch(jax.random.normal(k[0], (n, OBS)),
+                 jax.random.uniform(k[1], (n, ACT), minval=-1, maxval=1),
                  jax.random.normal(k[2], (n,)), jax.random.normal(k[3], (n, OBS)),
                  (jnp.arange(n) % 3 == 0).astype(jnp.float32))
 
@@ -75,7 +76,8 @@ def test_act_and_update_run_and_move_params(over):
     moved = lambda x, y: any(not np.allclose(u, v) for u, v in
                              zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y)))
     assert moved(st.critic, st2.critic) and moved(st2.policy, st3.policy)
-    assert moved(st2.critic_target, st3.critic_target) and moved(st2.policy_target, st3.policy_target)
+    assert (moved(st2.critic_target, st3.critic_target)
+            and moved(st2.policy_target, st3.policy_target))
     assert float(st4.log_alpha) != float(st3.log_alpha)
     det = jax.jit(ag.deterministic_action)(st.policy_target, st.critic, obs, jax.random.PRNGKey(1))
     assert det.shape == (E, ACT)
@@ -106,7 +108,8 @@ def test_sac_act_and_update():
     cfg = presets.get("quick_sac", batch_size=8)
     ag = Agent(cfg, OBS, ACT, total_updates=10)
     st = ag.init(jax.random.PRNGKey(0))
-    a, _, _ = ag.act(st, ag.init_explore(jax.random.PRNGKey(1), E), jnp.ones((E, OBS)), jax.random.PRNGKey(2))
+    a, _, _ = ag.act(st, ag.init_explore(jax.random.PRNGKey(1), E), jnp.ones((E, OBS)),
+                     jax.random.PRNGKey(2))
     assert a.shape == (E, ACT)
     st2, m = ag.critic_step(st, batch(jax.random.PRNGKey(3)), jax.random.PRNGKey(4))
     st3, mp = ag.policy_step(st2, batch(jax.random.PRNGKey(3)), jax.random.PRNGKey(5))
@@ -125,7 +128,8 @@ def test_shared_critic_gives_identical_weights_independent_differs():
         q = critics.pair_min_q(ag.critic_net, st.critic, ag.pairs, sK,
                                jnp.broadcast_to(cands, (K, 6, 8, ACT)))
         w = np.asarray(losses.importance_weights(q, 1.0, 5.0))
-        assert np.allclose(w[0], w[1]) and np.allclose(w[1], w[2]) if same else not np.allclose(w[0], w[1])
+        assert (np.allclose(w[0], w[1]) and np.allclose(w[1], w[2]) if same
+                else not np.allclose(w[0], w[1]))
 
 
 def test_eval_reduce_auto_is_min_at_one_head_and_mean_above():

@@ -1,6 +1,7 @@
 """The DDPM and flow (Euler) chains of docs/algorithm.md against numpy float64 references.
 
-As in test_math: the references re-draw the same jax.random numbers and do the arithmetic in numpy."""
+As in test_math: the references re-draw the same jax.random numbers and do the arithmetic in
+numpy."""
 from __future__ import annotations
 
 import jax
@@ -74,7 +75,8 @@ def test_diffusion_sample_exact_predictor_and_trajectory(T):
                                    np.asarray(f(traj.x[i], traj.time[i], s)), rtol=1e-5, atol=1e-5)
     # the first call (n = T-1) sees x_T = 0.5 N(0, I) drawn from the first half of split(key)
     if T - 1 in ns:
-        x_T = 0.5 * np.asarray(jax.random.normal(jax.random.split(jax.random.PRNGKey(T))[0], (3, 2)))
+        x_T = 0.5 * np.asarray(jax.random.normal(jax.random.split(jax.random.PRNGKey(T))[0],
+                                                 (3, 2)))
         np.testing.assert_allclose(np.asarray(traj.x[ns.index(T - 1)]), x_T, rtol=RTOL, atol=ATOL)
 
 
@@ -164,8 +166,10 @@ def test_flow_noise_target_invert():
     t = r.uniform(0.05, 0.95, size=6)
     x = np.asarray(gen.noise(f32(a0), f32(t), f32(eps)))
     np.testing.assert_allclose(x, (1 - t)[:, None] * a0 + t[:, None] * eps, rtol=RTOL, atol=ATOL)
-    np.testing.assert_allclose(np.asarray(gen.target(f32(a0), f32(eps))), eps - a0, rtol=RTOL, atol=ATOL)
-    np.testing.assert_allclose(np.asarray(gen.invert(jnp.asarray(x), f32(t), f32(eps))), a0, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(gen.target(f32(a0), f32(eps))), eps - a0,
+                               rtol=RTOL, atol=ATOL)
+    np.testing.assert_allclose(np.asarray(gen.invert(jnp.asarray(x), f32(t), f32(eps))), a0,
+                               atol=2e-5)
     tt = np.asarray(gen.draw_time(jax.random.PRNGKey(0), (2000,)))
     assert tt.min() > 0.0 and tt.max() <= 1.0
 
@@ -209,7 +213,8 @@ def test_chain_unroll_reaches_the_chain_scan(backbone):
         _, gen = make(6, unroll)
         jaxpr = jax.make_jaxpr(lambda s, k: gen.sample(f, s, k, (3, 2))[0])(jnp.ones((3, 2)),
                                                                            jax.random.PRNGKey(0))
-        scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan" and e.params["length"] == 6]
+        scans = [e for e in jaxpr.jaxpr.eqns
+                 if e.primitive.name == "scan" and e.params["length"] == 6]
         assert [int(e.params["unroll"]) for e in scans] == [want], (unroll, scans)
 
 

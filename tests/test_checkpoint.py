@@ -76,9 +76,10 @@ def test_execution_only_fields_may_change_on_resume():
 
     from esac_mjx.checkpoint import _mismatch
     now = {"config": dataclasses.asdict(CFG.replace(chain_unroll=4)), "env": "point_mass"}
-    old = {"config": {k: v for k, v in now["config"].items() if k != "chain_unroll"}, "env": "point_mass"}
+    old = {"config": {k: v for k, v in now["config"].items() if k != "chain_unroll"},
+           "env": "point_mass"}
     old["config"]["fused_sampling"] = not now["config"]["fused_sampling"]
-    assert _mismatch(old, now) == []          # a checkpoint from before the field, other kernel path
+    assert _mismatch(old, now) == []  # a checkpoint from before the field, other kernel path
     old["config"]["gamma"] = 0.5
     assert _mismatch(old, now) == [f"config.gamma: checkpoint 0.5 vs now {CFG.gamma!r}"]
     # a checkpoint from before a training field: it ran at the field's default
@@ -187,10 +188,11 @@ class NaNAfter(Wrapper):
 
 def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path):
     env = NaNAfter(envs.make_env("point_mass"))
-    with pytest.raises(FloatingPointError, match=r"non-finite .*critic_loss.* epoch 1 \(first at env step 1\d\d\)"):
+    with pytest.raises(FloatingPointError,
+                       match=r"non-finite .*critic_loss.* epoch 1 \(first at env step 1\d\d\)"):
         esac_mjx.train(env, 160, config=CFG, num_envs=2, episode_length=100, num_evals=2,
-                       num_eval_envs=2, checkpoint_logdir=str(tmp_path), eval_env=envs.make_env("point_mass"),
-                       native_metrics=True)
+                       num_eval_envs=2, checkpoint_logdir=str(tmp_path),
+                       eval_env=envs.make_env("point_mass"), native_metrics=True)
     assert sorted(os.listdir(tmp_path)) == ["1"]
 
 
@@ -206,11 +208,11 @@ def test_cli_kill_and_resume(tmp_path):
     run = tmp_path / "run"
     args = [sys.executable, "-m", "esac_mjx.cli", "--logdir", str(run), "--num-timesteps", "400",
             "--num-envs", "2", "--num-evals", "4", "--episode-length", "10", "--num-eval-envs", "2",
-            "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2", "--denoise-steps", "4",
-            "--num-particles", "4", "--num-mc", "4", "--batch-size", "16", "--warmup-steps", "8",
-            "--eval-candidates", "4", "--tide-window", "16", "--no-render"]
-    ref = subprocess.run(args[:4] + [str(tmp_path / "ref")] + args[5:], capture_output=True, text=True,
-                         timeout=600)
+            "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2",
+            "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4", "--batch-size", "16",
+            "--warmup-steps", "8", "--eval-candidates", "4", "--tide-window", "16", "--no-render"]
+    ref = subprocess.run(args[:4] + [str(tmp_path / "ref")] + args[5:], capture_output=True,
+                         text=True, timeout=600)
     assert ref.returncode == 0, ref.stderr[-2000:]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 600
