@@ -19,7 +19,8 @@ def test_every_flag_set_parses():
     flags = " ".join(f for f in xla_flags.FLAG_SETS.values() if f and "command_buffer=" not in f)
     for cb in [f for f in xla_flags.FLAG_SETS.values() if "command_buffer=" in f]:
         env = dict(os.environ, XLA_FLAGS=f"{flags} {cb}")
-        p = subprocess.run([sys.executable, "-c", "import jax.numpy as j; print(float(j.ones(2).sum()))"],
+        p = subprocess.run([sys.executable, "-c",
+                            "import jax.numpy as j; print(float(j.ones(2).sum()))"],
                            env=env, capture_output=True, text=True, timeout=120)
         assert p.returncode == 0 and p.stdout.strip() == "2.0", p.stderr[-500:]
 
@@ -53,30 +54,40 @@ def test_flag_set_names_are_checked():
 def test_scaling_table_per_seed_speedup_and_paper_time():
     from benchmarks import table
     d = {"device": "H", "date": "D"}
-    rows = [{"axis": "seeds", "num_seeds": 1, "num_envs": 5, "env_steps_per_s": 400.0, "iteration_ms": 12.5, **d},
-            {"axis": "seeds", "num_seeds": 5, "num_envs": 5, "env_steps_per_s": 1000.0, "iteration_ms": 25.0, **d},
-            {"axis": "seeds", "num_seeds": 5, "num_envs": 5, "precision": "bf16", "env_steps_per_s": 1250.0,
-             "iteration_ms": 20.0, **d},
-            {"axis": "num_envs", "num_seeds": 1, "num_envs": 64, "env_steps_per_s": 3000.0, "iteration_ms": 21.3, **d},
+    rows = [{"axis": "seeds", "num_seeds": 1, "num_envs": 5, "env_steps_per_s": 400.0,
+             "iteration_ms": 12.5, **d},
+            {"axis": "seeds", "num_seeds": 5, "num_envs": 5, "env_steps_per_s": 1000.0,
+             "iteration_ms": 25.0, **d},
+            {"axis": "seeds", "num_seeds": 5, "num_envs": 5, "precision": "bf16",
+             "env_steps_per_s": 1250.0, "iteration_ms": 20.0, **d},
+            {"axis": "num_envs", "num_seeds": 1, "num_envs": 64, "env_steps_per_s": 3000.0,
+             "iteration_ms": 21.3, **d},
             {"axis": "num_envs", "num_seeds": 1, "num_envs": 4096, "error": "OOM", **d}]
     md = table.scaling_markdown(rows).splitlines()
     cells = [[c.strip() for c in ln.strip("|").split("|")] for ln in md[2:]]
     # per seed 1000/5 = 200; 2.5x the 1-seed row; 200k iterations x 25 ms = 83.3 min
     assert cells[1][5:10] == ["1,000", "200", "2.5", "25", "83.3"], cells[1]
-    assert cells[2][4] == "bf16" and cells[2][7] == "1", cells[2]   # its own baseline: the first bf16 row
-    assert cells[3][7] == "1" and cells[3][9] == ""                  # num_envs axis: no paper time
+    # its own baseline: the first bf16 row
+    assert cells[2][4] == "bf16" and cells[2][7] == "1", cells[2]
+    assert cells[3][7] == "1" and cells[3][9] == ""  # num_envs axis: no paper time
     assert cells[4][-1] == "OOM"
 
 
 def test_table_ratios_stay_within_one_run():
     from benchmarks import table
-    rows = [{"setting": "paper", "method": "raw_mjx", "env_steps_per_s": 3000.0, "device": "H100", "date": "d"},
-            {"setting": "paper", "method": "brax_sac", "env_steps_per_s": 500.0, "device": "H100", "date": "d"},
-            {"setting": "paper", "method": "sac", "env_steps_per_s": 1500.0, "device": "H100", "date": "d"},
-            {"setting": "paper", "method": "sac", "env_steps_per_s": 1500.0, "device": "H200", "date": "d"},
-            {"setting": "paper", "method": "sdac", "error": "Boom | at\nline", "device": "H100", "date": "d"}]
+    rows = [{"setting": "paper", "method": "raw_mjx", "env_steps_per_s": 3000.0, "device": "H100",
+             "date": "d"},
+            {"setting": "paper", "method": "brax_sac", "env_steps_per_s": 500.0, "device": "H100",
+             "date": "d"},
+            {"setting": "paper", "method": "sac", "env_steps_per_s": 1500.0, "device": "H100",
+             "date": "d"},
+            {"setting": "paper", "method": "sac", "env_steps_per_s": 1500.0, "device": "H200",
+             "date": "d"},
+            {"setting": "paper", "method": "sdac", "error": "Boom | at\nline", "device": "H100",
+             "date": "d"}]
     out = table.with_baselines(rows)
-    assert out[2]["vs_raw_mjx"] == pytest.approx(0.5) and out[2]["vs_brax_sac"] == pytest.approx(3.0)
+    assert (out[2]["vs_raw_mjx"] == pytest.approx(0.5)
+            and out[2]["vs_brax_sac"] == pytest.approx(3.0))
     assert "vs_raw_mjx" not in out[3]          # another device: not the same run
     assert "vs_brax_sac" not in out[1]         # no ratio of a baseline to itself
     md = table.markdown(rows)
@@ -99,7 +110,8 @@ def test_counted_flops_match_xla_cost_analysis(part, profile_parts):
 def test_sac_counted_flops_match_xla_cost_analysis(part):
     from benchmarks import profile
     from esac_mjx import envs, presets
-    fn, args, counted = profile.parts(presets.get("quick_sac"), envs.make_env("point_mass"), 3)[part]
+    fn, args, counted = profile.parts(presets.get("quick_sac"), envs.make_env("point_mass"),
+                                      3)[part]
     ca = fn.lower(*args).compile().cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     assert 1.0 <= ca["flops"] / counted <= 1.1, (part, ca["flops"], counted)
@@ -135,8 +147,10 @@ def test_byte_counts_are_the_unfused_traffic_of_the_flop_rows():
         cfg = presets.get("esac_flow", precision=prec)
         rows = cfg.num_heads * cfg.batch_size * cfg.num_mc * cfg.denoise_steps
         got = profile.byte_counts(cfg, 27, 8, 5)["candidate_sampling"]
-        assert got == rows * profile.mlp_bytes(27 + 8 + cfg.time_embed_dim, cfg.hidden, 8, op_bytes=op)
-    assert profile.byte_counts(presets.get("sac"), 27, 8, 5)["act"] == 5 * profile.mlp_bytes(27, (256, 256), 16)
+        assert got == rows * profile.mlp_bytes(27 + 8 + cfg.time_embed_dim, cfg.hidden, 8,
+                                               op_bytes=op)
+    assert (profile.byte_counts(presets.get("sac"), 27, 8, 5)["act"]
+            == 5 * profile.mlp_bytes(27, (256, 256), 16))
 
 
 def test_devices_benchmark_runs_and_compares(tmp_path):
@@ -148,19 +162,20 @@ def test_devices_benchmark_runs_and_compares(tmp_path):
     tiny = ("num_heads=2 hidden=16,16 critic_hidden=16,16 denoise_steps=4 num_particles=4 num_mc=4 "
             "eval_candidates=4 batch_size=8 buffer_size=96 warmup_steps=8 tide_window=16")
     out = tmp_path / "devices.jsonl"
-    devices.main(["--env", "point_mass", "--preset", "quick", "--num-seeds", "2", "--num-timesteps", "96",
-                  "--num-envs", "2", "--epochs", "3", "--episode-length", "10", "--override", tiny,
-                  "--out", str(out)])
+    devices.main(["--env", "point_mass", "--preset", "quick", "--num-seeds", "2",
+                  "--num-timesteps", "96", "--num-envs", "2", "--epochs", "3",
+                  "--episode-length", "10", "--override", tiny, "--out", str(out)])
     (row,) = [json.loads(x) for x in open(out)]
     assert row["num_devices"] == 1 and len(row["eval_return"]) == 2 and row["env_steps_per_s"] > 0
     assert row["env_steps_per_seed"] == 96
     same = devices.compare(row, row, 1e-4)
     assert same["same_per_seed"] and same["speedup_wall"] == pytest.approx(1.0)
-    off = {**row, "eval_return": [row["eval_return"][0], row["eval_return"][1] + 10.0], "wall_s": row["wall_s"] / 2,
-           "env_steps_per_s": 3 * row["env_steps_per_s"]}
+    off = {**row, "eval_return": [row["eval_return"][0], row["eval_return"][1] + 10.0],
+           "wall_s": row["wall_s"] / 2, "env_steps_per_s": 3 * row["env_steps_per_s"]}
     diff = devices.compare(row, off, 1e-4)
     assert not diff["same_per_seed"] and diff["max_abs_diff_eval_return"] == pytest.approx(10.0)
-    assert diff["speedup_wall"] == pytest.approx(2.0) and diff["speedup_steady"] == pytest.approx(3.0)
+    assert (diff["speedup_wall"] == pytest.approx(2.0)
+            and diff["speedup_steady"] == pytest.approx(3.0))
     with pytest.raises(SystemExit, match="--num-seeds 3 must be a multiple of the 2 local devices"):
         devices.check_seeds(3, 2)
 
@@ -170,8 +185,8 @@ def test_overheads_rows(tmp_path):
 
     from benchmarks import overheads
     out = tmp_path / "o.jsonl"
-    assert overheads.main(["--env", "point_mass", "--num-envs", "2", "--iters", "4", "--batch-size", "8",
-                           "--out", str(out)]) == 0
+    assert overheads.main(["--env", "point_mass", "--num-envs", "2", "--iters", "4",
+                           "--batch-size", "8", "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     assert [(r["part"], r["variant"]) for r in rows] == [
         ("env_step", "skip_idle_reset"), ("env_step", "always_reset"), ("env_step", "reset_pool"),
@@ -180,18 +195,20 @@ def test_overheads_rows(tmp_path):
 
 
 def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
-    """On CPU the sweep runs the interpreted kernel: every block size and column tile must compute the XLA path's
-    function (tf32 here is exact f32 on CPU; bf16 within its rounding)."""
+    """On CPU the sweep runs the interpreted kernel: every block size and column tile must compute
+    the XLA path's function (tf32 here is exact f32 on CPU; bf16 within its rounding)."""
     import json
 
     from benchmarks import kernel_sweep
     out = tmp_path / "k.jsonl"
-    assert kernel_sweep.main(["--rows", "40", "--fan-in", "11", "--out-dim", "3", "--block-rows", "16,32",
-                              "--col-tiles", "64,0", "--num-warps", "8", "--tile-loops", "1,0", "--chain-steps", "3", "--out", str(out)]) == 0
+    assert kernel_sweep.main(["--rows", "40", "--fan-in", "11", "--out-dim", "3",
+                              "--block-rows", "16,32", "--col-tiles", "64,0", "--num-warps", "8",
+                              "--tile-loops", "1,0", "--chain-steps", "3", "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     fused = [r for r in rows if r.get("path") == "pallas"]
     assert [(r["precision"], r["col_tile"], r["tile_loop"], r["block_rows"]) for r in fused] == [
-        (p, c, lp, b) for p in ("bf16", "tf32") for c, lp in ((64, True), (64, False), (0, False)) for b in (16, 32)]
+        (p, c, lp, b) for p in ("bf16", "tf32") for c, lp in ((64, True), (64, False), (0, False))
+        for b in (16, 32)]
     assert all(r["max_abs_diff"] < (1e-4 if r["precision"] == "tf32" else 5e-2) for r in fused)
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
 
