@@ -14,9 +14,12 @@ def test_defaults_follow_spec():
     c = ESACConfig()
     assert (c.num_heads, c.backbone, c.exploration, c.num_particles, c.num_mc, c.denoise_steps) == \
         (5, "flow", "tide", 32, 64, 20)
-    assert (c.redq_subset, c.tide_beta0, c.tide_window, c.ucb_beta, c.warmup_steps) == (2, 2.0, 4096, 1.0, 30000)
-    assert (c.batch_size, c.buffer_size, c.policy_delay, c.alpha_delay, c.reward_scale) == (256, 10**6, 2, 250, 0.2)
-    assert (c.gamma, c.tau, c.hidden, c.lr, c.lr_final, c.alpha_lr) == (0.99, 0.005, (256, 256, 256), 3e-4, 3e-5, 7e-3)
+    assert (c.redq_subset, c.tide_beta0, c.tide_window, c.ucb_beta, c.warmup_steps) == \
+        (2, 2.0, 4096, 1.0, 30000)
+    assert (c.batch_size, c.buffer_size, c.policy_delay, c.alpha_delay, c.reward_scale) == \
+        (256, 10**6, 2, 250, 0.2)
+    assert (c.gamma, c.tau, c.hidden, c.lr, c.lr_final, c.alpha_lr) == \
+        (0.99, 0.005, (256, 256, 256), 3e-4, 3e-5, 7e-3)
     assert c.tide_points == (0, 5, 10, 15)
     assert presets.get("sdac").num_heads == 1 and presets.get("sdac").num_critics == 2
 
@@ -52,7 +55,8 @@ def test_help_lists_every_field(capsys):
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     out = capsys.readouterr().out
-    for name in ("--num-heads", "--tide-window", "--policy-candidates", "--hidden", "--redq-subset"):
+    for name in ("--num-heads", "--tide-window", "--policy-candidates", "--hidden",
+                 "--redq-subset"):
         assert name in out
 
 

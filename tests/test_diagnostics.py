@@ -53,7 +53,8 @@ def ref_function_distance(o):
 def ref_param_distance(tree):
     leaves = jax.tree_util.tree_leaves(tree)
     K = leaves[0].shape[0]
-    theta = [np.concatenate([np.asarray(x[k], np.float64).ravel() for x in leaves]) for k in range(K)]
+    theta = [np.concatenate([np.asarray(x[k], np.float64).ravel() for x in leaves])
+             for k in range(K)]
     num = np.mean([np.linalg.norm(theta[k] - theta[j]) for k, j in ref_pairs(K)])
     return num / np.mean([np.linalg.norm(t) for t in theta])
 
@@ -69,7 +70,8 @@ def ref_action_std_per_dim(a):
 
 
 def ref_critic_distance(q):
-    return np.mean([np.linalg.norm(q[i] - q[j]) / np.sqrt(q.shape[1]) for i, j in ref_pairs(q.shape[0])])
+    return np.mean([np.linalg.norm(q[i] - q[j]) / np.sqrt(q.shape[1])
+                    for i, j in ref_pairs(q.shape[0])])
 
 
 def test_metrics_match_numpy_reference():
@@ -93,7 +95,8 @@ def test_identical_and_single_heads():
     np.testing.assert_allclose(dg.head_cosine(same), 1.0, rtol=1e-6)
     assert float(dg.function_distance(same)) == 0.0
     assert float(dg.action_std(same)) == 0.0
-    tree = {"w": jnp.repeat(jnp.ones((1, 3, 2)), 4, 0), "b": jnp.repeat(jnp.full((1, 2), -2.0), 4, 0)}
+    tree = {"w": jnp.repeat(jnp.ones((1, 3, 2)), 4, 0),
+            "b": jnp.repeat(jnp.full((1, 2), -2.0), 4, 0)}
     assert float(dg.param_distance(tree)) == 0.0
     assert float(dg.critic_distance(jnp.repeat(one[:, :, 0], 3, axis=0))) == 0.0
     # K = 1: defined values, not NaN from an empty mean over pairs
@@ -135,7 +138,8 @@ def _setup(name, seeds=2):
 def _probe_fn(name):
     """One jitted per-seed probe_diagnostics per config, shared by the tests (compiles dominate)."""
     ag = _setup(name)[1]
-    return jax.jit(lambda s, o, a, k, i: dg.probe_diagnostics(ag, s, o, a, k, init_critic_distance=i))
+    return jax.jit(lambda s, o, a, k, i: dg.probe_diagnostics(ag, s, o, a, k,
+                                                              init_critic_distance=i))
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
@@ -146,7 +150,8 @@ def test_probe_diagnostics_finite_and_vmap_equals_per_seed(name):
     batched = jax.jit(jax.vmap(fn))(st, obs, act, keys, init)
     has_delta = not ag.gaussian and cfg.num_heads >= 2
     want = {"diag_critic_distance", "diag_critic_distance_ratio", "diag_head_cosine",
-            "diag_head_cosine_state_mean", "diag_action_std", "diag_function_distance", "diag_param_distance"}
+            "diag_head_cosine_state_mean", "diag_action_std", "diag_function_distance",
+            "diag_param_distance"}
     if has_delta:
         want |= {"diag_delta_traj", "diag_delta_0", "diag_delta_ratio"}
     assert set(batched) == want
