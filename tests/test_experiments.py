@@ -21,7 +21,8 @@ from experiments import capacity, exploration_ablation, main_table, report, swee
 
 # buffer_size 48 < 64 keeps the replay below the diagnostics probe size (one compile fewer).
 TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=2, denoise_steps=4, num_particles=4,
-            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=48, warmup_steps=8, tide_window=16)
+            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=48, warmup_steps=8,
+            tide_window=16)
 RUN = dict(num_timesteps=64, num_envs=2, episode_length=8, num_evals=2, num_eval_envs=2, seed=0)
 GRID = {"presets": ["quick"], "envs": ["point_mass"], "num_seeds": 2, "overrides": [TINY]}
 
@@ -45,11 +46,12 @@ def test_sweep_rows(swept):
     epochs = [r for r in rows if not r["final"]]
     finals = [r for r in rows if r["final"]]
     assert len(epochs) == 4 and len(finals) == 2
-    assert sorted((r["seed"], r["env_steps"]) for r in epochs) == [(0, 32), (0, 64), (1, 32), (1, 64)]
+    assert (sorted((r["seed"], r["env_steps"]) for r in epochs)
+            == [(0, 32), (0, 64), (1, 32), (1, 64)])
     assert sorted(r["seed"] for r in finals) == [0, 1]
     for r in rows:
-        assert {"preset", "env", "overrides", "seed", "env_steps", "eval_return_mean", "wall_time_s",
-                "num_timesteps", "device", "date"} <= set(r)
+        assert {"preset", "env", "overrides", "seed", "env_steps", "eval_return_mean",
+                "wall_time_s", "num_timesteps", "device", "date"} <= set(r)
         assert r["preset"] == "quick" and r["env"] == "point_mass" and r["num_timesteps"] == 64
         assert r["overrides"]["hidden"] == [16, 16]
         assert r["device"] == str(jax.devices()[0].device_kind)
@@ -74,7 +76,8 @@ def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
     full = sweep.run_sweep(grid, str(out), **run)
     assert not [r for r in full if "error" in r], full
     epochs = [r for r in full if not r["final"]]
-    assert all(math.isfinite(r["diag_head_cosine"]) and math.isfinite(r["diag_critic_distance_ratio"])
+    assert all(math.isfinite(r["diag_head_cosine"])
+               and math.isfinite(r["diag_critic_distance_ratio"])
                for r in epochs), epochs[0]
     (gdir,) = os.listdir(tmp_path / "ck")
     with open(tmp_path / "ck" / gdir / "group.json") as f:  # found by its overrides, not its name
@@ -102,11 +105,13 @@ def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
     from experiments import collapse
     cdir = tmp_path / "collapse"
     cdir.mkdir()
-    (cdir / "diag.jsonl").write_text(json.dumps({"mode": "shared", "seed": 0, "env_steps": 64}) + "\n")
+    (cdir / "diag.jsonl").write_text(json.dumps({"mode": "shared", "seed": 0, "env_steps": 64})
+                                     + "\n")
     assert collapse.main(["--plot-only", "--out-dir", str(cdir), "--independent-from", str(out),
                           str(tmp_path / "ck" / gdir)]) == 0
     got = lines(cdir / "diag.jsonl")
-    assert got[0]["mode"] == "shared" and [r["mode"] for r in got[1:]] == ["independent"] * len(epochs)
+    assert (got[0]["mode"] == "shared"
+            and [r["mode"] for r in got[1:]] == ["independent"] * len(epochs))
     assert [(r["seed"], r["env_steps"], r["diag_head_cosine"]) for r in got[1:]] == [
         (r["seed"], r["env_steps"], r["diag_head_cosine"]) for r in epochs]
     from esac_mjx import envs
@@ -120,7 +125,8 @@ def test_report_table_and_curves(swept, tmp_path):
     table = report.tables(out)
     assert "| method | point_mass |" in table and "**" in table and " ± " in table
     label = sweep.label_of("quick", TINY)
-    with_paper = report.tables(out, paper={"Q": {"point_mass": (-3.03, 0.87)}}, paper_names={label: "Q"})
+    with_paper = report.tables(out, paper={"Q": {"point_mass": (-3.03, 0.87)}},
+                               paper_names={label: "Q"})
     assert "| Q (paper) | -3.03 ± 0.87 |" in with_paper
     paths = report.curves(out, str(tmp_path))
     assert paths == [str(tmp_path / "curves_point_mass.png")]
@@ -133,7 +139,8 @@ def test_report_marks_best_and_missing():
         return {"preset": label, "env": env, "overrides": {}, "label": label, "seed": seed,
                 "env_steps": 10, "eval_return_mean": ret, "num_timesteps": 10, "num_envs": 1,
                 "episode_length": 5, "run_id": label, "final": final}
-    rows = [row("a", "x", 0, 1.0), row("a", "x", 1, 3.0), row("b", "x", 0, 5.0), row("b", "y", 0, -1.0)]
+    rows = [row("a", "x", 0, 1.0), row("a", "x", 1, 3.0), row("b", "x", 0, 5.0),
+            row("b", "y", 0, -1.0)]
     t = report.tables(rows).splitlines()
     assert t[2] == "| a | 2.00 ± 1.00 | – |"
     assert t[3] == "| b | **5.00 ± 0.00** (n=1) | **-1.00 ± 0.00** (n=1) |"
@@ -147,15 +154,19 @@ def _final_row(preset: str, overrides: dict, ret: float = 1.0) -> dict:
 
 
 def test_report_paper_row_ignores_schedule_and_default_overrides():
-    rows = [_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),   # the paper's method
-            _final_row("esac_flow", {"exploration": "ucb"}),                          # another method
-            _final_row("sdac", {"hidden": [512, 512, 512]})]                          # another network
+    # the paper's method, another method, another network
+    rows = [_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}),
+            _final_row("esac_flow", {"exploration": "ucb"}),
+            _final_row("sdac", {"hidden": [512, 512, 512]})]
     paper = {"ESAC (FM)": {"ant": (5646, 1001)}, "SDAC": {"ant": (798, 190)}}
     t = report.tables(rows, paper=paper, paper_names={"esac_flow": "ESAC (FM)", "sdac": "SDAC"})
     assert t.count("(paper)") == 1
-    assert "| esac_flow (exploration=tide updates_per_step=4) | **1.00 ± 0.00** |\n| ESAC (FM) (paper) |" in t
-    assert report.method_label("brax_sac", {"updates_per_step": 4}) == "brax_sac (updates_per_step=4)"
-    assert report.method_label("esac_flow", {"updates_per_step": 4, "lr": 1e-3}) == "esac_flow (lr=0.001)"
+    assert ("| esac_flow (exploration=tide updates_per_step=4) | **1.00 ± 0.00** |\n"
+            "| ESAC (FM) (paper) |") in t
+    assert (report.method_label("brax_sac", {"updates_per_step": 4})
+            == "brax_sac (updates_per_step=4)")
+    assert (report.method_label("esac_flow", {"updates_per_step": 4, "lr": 1e-3})
+            == "esac_flow (lr=0.001)")
 
 
 def test_parse_override():
@@ -230,7 +241,8 @@ def test_paper_table3_transcribed_and_shown_under_our_rules():
     t3 = exploration_ablation.PAPER_TABLE3
     t = report.tables([_final_row("esac_flow", {"exploration": "tide", "updates_per_step": 4}, 2.0),
                        _final_row("esac_flow", {"exploration": "ucb"})],
-                      paper=exploration_ablation.PAPER_TABLE3_ROWS, paper_names=exploration_ablation.PAPER_NAMES)
+                      paper=exploration_ablation.PAPER_TABLE3_ROWS,
+                      paper_names=exploration_ablation.PAPER_NAMES)
     assert "| ESAC (FM), tide (paper) | 5733 |" in t and "| ESAC (FM), ucb (paper) | 4357 |" in t
     envs = ("ant", "walker2d", "hopper", "humanoid", "halfcheetah")
     assert set(t3) == {(e, b) for e in envs for b in ("diffusion", "flow")}
@@ -260,10 +272,12 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
     # The GPU recipe runs the two critic modes as two processes into one directory, then plots.
     from experiments import collapse
     # K = 3: at K = 2 the circular pairs (0,1), (1,0) are the shared pair, so the modes coincide.
-    over = ["hidden=16,16", "critic_hidden=16,16", "num_heads=3", "denoise_steps=2", "num_particles=4",
-            "num_mc=4", "eval_candidates=4", "batch_size=8", "buffer_size=128", "warmup_steps=8"]
-    base = ["--env", "point_mass", "--preset", "quick", "--num-timesteps", "128", "--num-seeds", "2",
-            "--num-envs", "4", "--num-evals", "2", "--episode-length", "8", "--out-dir", str(tmp_path)]
+    over = ["hidden=16,16", "critic_hidden=16,16", "num_heads=3", "denoise_steps=2",
+            "num_particles=4", "num_mc=4", "eval_candidates=4", "batch_size=8", "buffer_size=128",
+            "warmup_steps=8"]
+    base = ["--env", "point_mass", "--preset", "quick", "--num-timesteps", "128",
+            "--num-seeds", "2", "--num-envs", "4", "--num-evals", "2", "--episode-length", "8",
+            "--out-dir", str(tmp_path)]
     for o in over:
         base += ["--override", o]
     with pytest.raises(SystemExit, match="diag.jsonl"):
@@ -281,29 +295,36 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
     import shutil
     shutil.rmtree(tmp_path / "ck" / "shared" / "checkpoints" / "2")
     os.remove(tmp_path / "cands_shared.npy")
-    (tmp_path / "diag.jsonl").write_text("".join(json.dumps(r) + "\n" for r in first if r["env_steps"] == 64))
+    (tmp_path / "diag.jsonl").write_text("".join(json.dumps(r) + "\n" for r in first
+                                                 if r["env_steps"] == 64))
     collapse.main(base + ck + ["--modes", "shared"])
     again = lines(tmp_path / "diag.jsonl")
-    assert [(r["seed"], r["env_steps"]) for r in again] == [(r["seed"], r["env_steps"]) for r in first]
-    np.testing.assert_allclose([r["diag_head_cosine"] for r in again], [r["diag_head_cosine"] for r in first],
-                               rtol=1e-4)
+    assert ([(r["seed"], r["env_steps"]) for r in again]
+            == [(r["seed"], r["env_steps"]) for r in first])
+    np.testing.assert_allclose([r["diag_head_cosine"] for r in again],
+                               [r["diag_head_cosine"] for r in first], rtol=1e-4)
     assert (tmp_path / "cands_shared.npy").exists()
     collapse.main(base + ["--modes", "independent"])
     rows = lines(tmp_path / "diag.jsonl")
-    assert {(r["mode"], r["seed"]) for r in rows} == {(m, s) for m in collapse.MODES for s in (0, 1)}
-    assert all(math.isfinite(r["diag_head_cosine"]) for r in rows if r["env_steps"] >= 64)  # probe: 64 states
+    assert ({(r["mode"], r["seed"]) for r in rows}
+            == {(m, s) for m in collapse.MODES for s in (0, 1)})
+    # probe: 64 states
+    assert all(math.isfinite(r["diag_head_cosine"]) for r in rows if r["env_steps"] >= 64)
     from esac_mjx import envs
     act_dim = envs.env_dims(envs.make_env("point_mass"))[1]
     for m in collapse.MODES:
         c = np.load(tmp_path / f"cands_{m}.npy")
         assert c.shape == (3, 4, act_dim)  # K heads x N candidates x action dims
-    final = {m: [r["diag_function_distance"] for r in rows if r["mode"] == m and r["env_steps"] == 128]
+    final = {m: [r["diag_function_distance"] for r in rows
+                 if r["mode"] == m and r["env_steps"] == 128]
              for m in collapse.MODES}
     assert final["shared"] != final["independent"]  # the mode reached the trainer
     table = (tmp_path / "summary.md").read_text().splitlines()
     assert [ln.split(" | ")[:2] for ln in table[2:]] == [
-        ["| shared (n=2)", "64"], ["| shared (n=2)", "128"], ["| independent (n=2)", "64"], ["| independent (n=2)", "128"]]
-    cos = np.mean([r["diag_head_cosine"] for r in rows if r["mode"] == "independent" and r["env_steps"] == 128])
+        ["| shared (n=2)", "64"], ["| shared (n=2)", "128"], ["| independent (n=2)", "64"],
+        ["| independent (n=2)", "128"]]
+    cos = np.mean([r["diag_head_cosine"] for r in rows
+                   if r["mode"] == "independent" and r["env_steps"] == 128])
     assert table[-1].split(" | ")[3].startswith(f"{cos:.3g} ± ")
     os.remove(tmp_path / "pca.png")
     assert collapse.main(base + ["--plot-only"]) == 0 and (tmp_path / "pca.png").exists()
