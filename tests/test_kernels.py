@@ -59,10 +59,12 @@ def policy_sized_layers():
     """Kernels and biases of the Ant policy MLP, 51 -> 256 -> 256 -> 256 -> 8 (values irrelevant
     to lowering)."""
     dims = [51, 256, 256, 256, 8]
-    return [jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])], [jnp.ones((b,)) for b in dims[1:]]
+    return ([jnp.ones((a, b)) for a, b in zip(dims[:-1], dims[1:])],
+            [jnp.ones((b,)) for b in dims[1:]])
 
 
-@pytest.mark.parametrize("compute_dtype,col_tile", [(jnp.bfloat16, 64), (jnp.float32, 64), (jnp.bfloat16, 0)])
+@pytest.mark.parametrize("compute_dtype,col_tile",
+                         [(jnp.bfloat16, 64), (jnp.float32, 64), (jnp.bfloat16, 0)])
 def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
     """Cross-lowering on this CPU machine runs Pallas' whole GPU lowering (not the PTX compile):
     the policy-sized kernel must become a Triton call. jax's default GPU backend (Mosaic GPU)
@@ -70,7 +72,8 @@ def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
     ks, bs = policy_sized_layers()
     f = lambda x, k, b: kernels.fused_mlp(x, k, b, compute_dtype=compute_dtype, col_tile=col_tile,
                                           interpret=False)
-    text = jax.jit(f).trace(jnp.ones((1024, 51)), ks, bs).lower(lowering_platforms=("cuda",)).as_text()
+    text = jax.jit(f).trace(jnp.ones((1024, 51)), ks, bs).lower(
+        lowering_platforms=("cuda",)).as_text()
     assert "xla.gpu.triton" in text
 
 
@@ -87,14 +90,16 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
         (ir,) = triton_ir(lambda x_: kernels.fused_mlp(x_, ks, bs, col_tile=tile, tile_loop=loop,
                                                        interpret=False), x)
         assert ir.count("tt.dot") == dots and "tt.func" in ir
-        assert ("scf.for" in ir) == loop  # looped tiles: 2 dots in one loop body, not 4 x 2 unrolled
+        # looped tiles: 2 dots in one loop body, not 4 x 2 unrolled
+        assert ("scf.for" in ir) == loop
     for nw in (4, 8):
-        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, num_warps=nw, interpret=False)).trace(x).lower(
-            lowering_platforms=("cuda",)).as_text()
+        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, num_warps=nw, interpret=False)
+                       ).trace(x).lower(lowering_platforms=("cuda",)).as_text()
         assert re.findall(r"num_warps = (\d+) : i32", text) == [str(nw)]
     # looped f32 tiles pipeline over 1 stage (3 would need 394 KB of shared memory), bf16 over 3
     for cd, stages in ((jnp.float32, 1), (jnp.bfloat16, 3)):
-        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, compute_dtype=cd, tile_loop=True, interpret=False)
+        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, compute_dtype=cd, tile_loop=True,
+                                                    interpret=False)
                        ).trace(x).lower(lowering_platforms=("cuda",)).as_text()
         assert re.findall(r"num_stages = (\d+) : i32", text) == [str(stages)]
 
@@ -109,8 +114,8 @@ def test_fused_training_epoch_lowers_for_cuda_with_triton_kernels(monkeypatch):
     from esac_mjx import envs
     from esac_mjx.train import make_train, seed_keys
     cfg = presets.get("quick", fused_sampling=True, precision="bf16", hidden=(64, 64))
-    tr = make_train(cfg, envs.make_env("point_mass"), num_envs=2, episode_length=10, num_timesteps=200,
-                    num_eval_envs=2)
+    tr = make_train(cfg, envs.make_env("point_mass"), num_envs=2, episode_length=10,
+                    num_timesteps=200, num_eval_envs=2)
     ts = tr.init(seed_keys(0, 1))
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     text = tr._epoch.trace(ts, 2).lower(lowering_platforms=("cuda",)).as_text()
@@ -123,7 +128,8 @@ def test_policy_forward_fused_equals_apply_under_vmap():
     plain = PolicyNet(cfg.hidden, 2, "mish", cfg.time_embed_dim, 20.0, "tf32", False)
     fused = plain.clone(fused=True)
     k = jax.random.split(jax.random.PRNGKey(3), 4)
-    x, t, s = jax.random.normal(k[0], (3, 5, 2)), jax.random.uniform(k[1], (3, 5)), jax.random.normal(k[2], (3, 5, 4))
+    x, t, s = (jax.random.normal(k[0], (3, 5, 2)), jax.random.uniform(k[1], (3, 5)),
+               jax.random.normal(k[2], (3, 5, 4)))
     params = jax.vmap(lambda kk: plain.init(kk, x[0], t[0], s[0]))(jax.random.split(k[3], 3))
     a = jax.vmap(lambda p, *i: policy_forward(plain, p, *i))(params, x, t, s)
     b = jax.vmap(lambda p, *i: policy_forward(fused, p, *i))(params, x, t, s)
@@ -143,7 +149,8 @@ def test_fused_sampling_agent_acts_like_plain():
         if fused:  # the policy loss samples its candidates through the kernel inside value_and_grad
             batch = Batch(obs, jnp.zeros((2, 2)), jnp.ones(2), obs, jnp.zeros(2))
             st2, m = jax.jit(ag.policy_step)(st, batch, jax.random.PRNGKey(5))
-            plain_st, pm = jax.jit(Agent(base, 4, 2, 100).policy_step)(st, batch, jax.random.PRNGKey(5))
+            plain_st, pm = jax.jit(Agent(base, 4, 2, 100).policy_step)(st, batch,
+                                                                       jax.random.PRNGKey(5))
             np.testing.assert_allclose(float(m["policy_loss"]), float(pm["policy_loss"]), rtol=1e-4)
     np.testing.assert_allclose(out[1][0], out[0][0], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-4, atol=1e-5)
