@@ -59,11 +59,13 @@ def test_redq_target_matches_numpy():
     terminal = (r.random(B) < 0.4).astype(np.float64)
     terminal[:2] = [1.0, 0.0]
     subset = np.array([3, 1])
-    got = losses.redq_target(f32(q_next), jnp.asarray(subset), f32(reward), f32(terminal), 0.2, 0.99)
+    got = losses.redq_target(f32(q_next), jnp.asarray(subset), f32(reward), f32(terminal), 0.2,
+                             0.99)
     want = 0.2 * reward + 0.99 * (1.0 - terminal) * np.minimum(q_next[3], q_next[1])
     np.testing.assert_allclose(np.asarray(got), want, rtol=RTOL, atol=ATOL)
     # terminal rows carry no bootstrap at all
-    np.testing.assert_allclose(np.asarray(got)[terminal == 1], 0.2 * reward[terminal == 1], rtol=RTOL)
+    np.testing.assert_allclose(np.asarray(got)[terminal == 1], 0.2 * reward[terminal == 1],
+                               rtol=RTOL)
 
 
 # ----------------------------------------------------------------------------- 3. weights
@@ -160,8 +162,8 @@ def test_noise_entropy_and_alpha_loss():
         def loss(la):
             return losses.alpha_loss(la, losses.noise_entropy(la, d, 0.1), target)
 
-        np.testing.assert_allclose(float(loss(jnp.float32(log_alpha))), -log_alpha * (target - H_ref),
-                                   rtol=RTOL, atol=1e-5)
+        np.testing.assert_allclose(float(loss(jnp.float32(log_alpha))),
+                                   -log_alpha * (target - H_ref), rtol=RTOL, atol=1e-5)
         # H is held constant: d/dlog_alpha = -(target - H), not -(target - H) + log_alpha * d
         g = float(jax.grad(loss)(jnp.float32(log_alpha)))
         np.testing.assert_allclose(g, -(target - H_ref), rtol=RTOL, atol=1e-5)
@@ -180,7 +182,7 @@ def test_alpha_equilibrium():
     assert float(g(jnp.float32(math.log(0.2)))) < 0
 
 
-# ----------------------------------------------------------------------------- 10. policy loss depends on Q
+# --------------------------------------------------------------------- 10. policy loss depends on Q
 POLICY_OBS, POLICY_D = 3, 2
 
 
@@ -199,9 +201,10 @@ def policy_loss_setup(backbone: str, candidates: str):
     @jax.jit
     def value_and_grad(policy_params, critic_params):
         def f(p):
-            return losses.generative_policy_loss(p, cfg=cfg, gen=gen, policy_net=pnet, critic_net=cnet,
-                                                 critic_params=critic_params, s=s,
-                                                 alpha=jnp.float32(0.5), key=jax.random.PRNGKey(3))[0]
+            return losses.generative_policy_loss(p, cfg=cfg, gen=gen, policy_net=pnet,
+                                                 critic_net=cnet, critic_params=critic_params, s=s,
+                                                 alpha=jnp.float32(0.5),
+                                                 key=jax.random.PRNGKey(3))[0]
         return jax.value_and_grad(f)(policy_params)
 
     def grad_and_loss(critic_params):  # one compilation per (backbone, candidates)
@@ -245,11 +248,13 @@ def test_policy_gradient_depends_on_critic(backbone, candidates):
 def test_bootstrap_mask_modes():
     key = jax.random.PRNGKey(11)
     K, B, p = 3, 20, 0.8
-    np.testing.assert_array_equal(np.asarray(losses.bootstrap_mask(key, "none", p, K, B)), np.ones((K, B)))
+    np.testing.assert_array_equal(np.asarray(losses.bootstrap_mask(key, "none", p, K, B)),
+                                  np.ones((K, B)))
     scal = np.asarray(losses.bootstrap_mask(key, "scalar", p, K, B))
     bern = np64(jax.random.bernoulli(key, p, (K, B)))
     assert scal.shape == (K, B)
-    np.testing.assert_allclose(scal, np.broadcast_to(bern.mean(1, keepdims=True), (K, B)), rtol=RTOL)
+    np.testing.assert_allclose(scal, np.broadcast_to(bern.mean(1, keepdims=True), (K, B)),
+                               rtol=RTOL)
     np.testing.assert_allclose(scal * B, np.round(scal * B), atol=1e-4)  # a mean of B bits
     big = np.asarray(losses.bootstrap_mask(jax.random.PRNGKey(12), "per_sample", p, 4, 20000))
     assert set(np.unique(big)) <= {0.0, 1.0}
@@ -319,7 +324,8 @@ def test_replay_ring_wraps_and_samples_filled_rows():
 def test_polyak_matches_float64_and_keeps_equal_leaves_exact():
     from esac_mjx.actors import polyak
     r = np.random.default_rng(5)
-    t = {"w": r.normal(size=(3, 4)).astype(np.float32), "prior": r.normal(size=7).astype(np.float32)}
+    t = {"w": r.normal(size=(3, 4)).astype(np.float32),
+         "prior": r.normal(size=7).astype(np.float32)}
     o = {"w": r.normal(size=(3, 4)).astype(np.float32), "prior": t["prior"].copy()}
     for tau in (0.005, 0.3, 1.0):
         got = polyak(jax.tree_util.tree_map(jnp.asarray, t), o, tau)

@@ -19,7 +19,8 @@ from esac_mjx.validation import check_train_args
 TINY = dict(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_particles=4,
             num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000, warmup_steps=16,
             alpha_delay=3, tide_window=16)
-ARGS = dict(num_timesteps=64, num_envs=2, episode_length=20, num_seeds=1, num_evals=1, num_eval_envs=2)
+ARGS = dict(num_timesteps=64, num_envs=2, episode_length=20, num_seeds=1, num_evals=1,
+            num_eval_envs=2)
 INSTALL = r"pip install -e '\.\[playground\]'"
 
 
@@ -42,7 +43,8 @@ def no_playground(monkeypatch):
 
 
 def _fail(*_, **__):
-    raise AssertionError("got past argument checks: the error must come before building or compiling")
+    raise AssertionError("got past argument checks: the error must come before building or "
+                         "compiling")
 
 
 # ------------------------------------------------------------------ without the extra
@@ -94,7 +96,8 @@ def test_needed_download_that_fails_is_a_clear_error(pg, monkeypatch):
 
     monkeypatch.setattr(mjx_env, "ensure_menagerie_exists", offline)  # what an offline machine gets
     name = "playground:" + pg.registry.locomotion.ALL_ENVS[0]
-    for build in (lambda: check_train_args(environment=name, config=presets.get("quick", **TINY), **ARGS),
+    for build in (lambda: check_train_args(environment=name, config=presets.get("quick", **TINY),
+                                           **ARGS),
                   lambda: envs.make_env(name)):
         with pytest.raises(RuntimeError, match=r"needs a download.*offline.*playground:CheetahRun"):
             build()
@@ -105,7 +108,8 @@ def test_dims_and_flat_observations(pg):
     assert isinstance(cheetah, playground.PlaygroundEnv)
     assert cheetah.env.mjx_model.impl.value == "jax"  # MJX, not Playground's default Warp
     assert envs.env_dims(cheetah) == (17, 6) and cheetah.observation_size == 17
-    assert (cheetah.episode_length, cheetah.action_repeat, cheetah.dt) == (1000, 1, pytest.approx(0.01))
+    assert ((cheetah.episode_length, cheetah.action_repeat, cheetah.dt)
+            == (1000, 1, pytest.approx(0.01)))
     assert cheetah.sys.mj_model.nu == 6
 
     base = pg.registry.load("CartpoleBalance", config_overrides={"impl": "jax"})
@@ -152,7 +156,8 @@ def test_dict_observations_impl_and_instances(pg):
                                    atol=1e-6)
     with pytest.raises(ValueError, match=r"obs_key='state' given, but .* one observation array"):
         playground.PlaygroundEnv("CartpoleBalance", base, obs_key="state")
-    with pytest.raises(ValueError, match=r"impl='cuda' is not allowed; choose one of \['jax', 'warp'\]"):
+    with pytest.raises(ValueError,
+                       match=r"impl='cuda' is not allowed; choose one of \['jax', 'warp'\]"):
         playground.make("playground:CartpoleBalance", impl="cuda")
     if importlib.util.find_spec("mujoco_warp") is None:
         with pytest.raises(ImportError, match=r"impl='warp' needs MuJoCo Warp"):
@@ -186,8 +191,9 @@ def test_restarts_come_from_a_pool_of_resets(pg):
 
 
 def test_trains_one_tiny_epoch(pg):
-    _, params, m = esac_mjx.train("playground:CartpoleBalance", 64, config=presets.get("quick", **TINY),
-                                  num_envs=2, episode_length=20, num_evals=1, num_eval_envs=2,
+    _, params, m = esac_mjx.train("playground:CartpoleBalance", 64,
+                                  config=presets.get("quick", **TINY), num_envs=2,
+                                  episode_length=20, num_evals=1, num_eval_envs=2,
                                   native_metrics=True)
     assert m["nonfinite"] == [] and m["env_steps"] == 64 and m["grad_steps"] > 0
     assert np.all(np.isfinite(m["eval_return_mean"])) and np.all(np.isfinite(m["critic_loss"]))

@@ -1,4 +1,5 @@
-"""The `precision` switch computes the same function as a float64 numpy MLP, within its tolerance."""
+"""The `precision` switch computes the same function as a float64 numpy MLP, within its
+tolerance."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +17,8 @@ def _numpy_mlp(params, x):
     names = sorted(layers, key=lambda n: int(n.split("_")[-1]))
     h = np.asarray(x, np.float64)
     for i, n in enumerate(names):
-        h = h @ np.asarray(layers[n]["kernel"], np.float64) + np.asarray(layers[n]["bias"], np.float64)
+        h = (h @ np.asarray(layers[n]["kernel"], np.float64)
+             + np.asarray(layers[n]["bias"], np.float64))
         if i < len(names) - 1:
             h = h * np.tanh(np.log1p(np.exp(h)))
     return h
@@ -29,7 +31,8 @@ def mlp_case():
     return x, params, _numpy_mlp(params, x)
 
 
-@pytest.mark.parametrize("precision,rtol", [("float32", 1e-5), ("tf32", 1e-5), ("bf16", 3e-2), ("bf16_act", 5e-2)])
+@pytest.mark.parametrize("precision,rtol",
+                         [("float32", 1e-5), ("tf32", 1e-5), ("bf16", 3e-2), ("bf16_act", 5e-2)])
 def test_mlp_precision_matches_float64(mlp_case, precision, rtol):
     x, params, ref = mlp_case
     out = MLP(HIDDEN, 6, "mish", precision).apply(params, x)
@@ -55,7 +58,8 @@ def test_bf16_act_keeps_hidden_activations_in_bf16(mlp_case):
     assert not np.array_equal(np.asarray(act, np.float64), bf)
     def layer_dtypes(prec):
         _, inter = MLP(HIDDEN, 6, "mish", prec).apply(params, x, capture_intermediates=True)
-        return [inter["intermediates"][f"Dense_{i}"]["__call__"][0].dtype for i in range(len(HIDDEN) + 1)]
+        return [inter["intermediates"][f"Dense_{i}"]["__call__"][0].dtype
+                for i in range(len(HIDDEN) + 1)]
     assert layer_dtypes("bf16_act") == [jnp.bfloat16, jnp.bfloat16, jnp.float32]
     assert layer_dtypes("bf16") == [jnp.float32] * 3
 
