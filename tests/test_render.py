@@ -61,13 +61,15 @@ def test_no_gl_writes_brax_html(run, tmp_path):
                   WAYLAND_DISPLAY=None)
     assert res.returncode == 0, res.stderr[-2000:]
     line = res.stdout.strip().splitlines()[-1]
-    assert line.startswith("[esac-render] GL unavailable (MUJOCO_GL='glfw': ") and "Error" in line, line
+    assert (line.startswith("[esac-render] GL unavailable (MUJOCO_GL='glfw': ")
+            and "Error" in line), line
     html = out.with_suffix(".html")
     assert "wrote the Brax HTML viewer of point_mass / quick" in line and str(html) in line
     assert not out.exists()
     text = html.read_text()
     assert 'id="brax-viewer"' in text and "new Viewer(" in text
-    system = json.loads(zlib.decompress(base64.b64decode(re.search(r'var system = "([^"]+)"', text)[1])))
+    system = json.loads(zlib.decompress(base64.b64decode(
+        re.search(r'var system = "([^"]+)"', text)[1])))
     assert len(system["states"]["x"]) == LENGTH  # one viewer state per env step
 
 
@@ -104,7 +106,8 @@ def _frame_count(path: str) -> int:
 
 def _frames(t: int = 5) -> np.ndarray:
     # Distinct frames: Pillow would merge identical consecutive GIF frames.
-    return (np.arange(t, dtype=np.uint8)[:, None, None, None] * 40 + np.zeros((t, 16, 24, 3), np.uint8))
+    return (np.arange(t, dtype=np.uint8)[:, None, None, None] * 40
+            + np.zeros((t, 16, 24, 3), np.uint8))
 
 
 def test_gif_when_no_mp4_encoder(tmp_path, monkeypatch):

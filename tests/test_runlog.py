@@ -26,10 +26,12 @@ def test_run_dir_outputs(run, capsys):
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["cli"]["num_seeds"] == 2 and cfg["command"].startswith("esac-train --logdir")
     rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 4 and sorted((r["epoch"], r["seed"]) for r in rows) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert len(rows) == 4 and (sorted((r["epoch"], r["seed"]) for r in rows)
+                               == [(0, 0), (0, 1), (1, 0), (1, 1)])
     assert all(isinstance(r["eval_return_mean"], float) and r["nonfinite"] == [] for r in rows)
     for s in (0, 1):
-        assert any(f.startswith("events.out.tfevents") for f in os.listdir(run / "tb" / f"seed_{s}"))
+        assert any(f.startswith("events.out.tfevents")
+                   for f in os.listdir(run / "tb" / f"seed_{s}"))
     for name in ("returns.png", "diagnostics.png", "throughput.png"):
         assert _png(run / "plots" / name), name
     summary = (run / "summary.md").read_text()
@@ -67,7 +69,8 @@ def test_esac_eval(run, capsys):
 
 
 def test_plotting_never_crashes_training(tmp_path, monkeypatch):
-    log = runlog.RunLog(str(tmp_path / "r"), num_seeds=1, num_timesteps=10, tensorboard=False, quiet=True)
+    log = runlog.RunLog(str(tmp_path / "r"), num_seeds=1, num_timesteps=10, tensorboard=False,
+                        quiet=True)
     monkeypatch.setattr(plots, "plot_run", lambda *a, **k: 1 / 0)
     with pytest.warns(RuntimeWarning, match="plotting failed"):
         log.log(10, {"env_steps": 10, "epoch": 0, "eval_return_mean": np.array([1.0]),
@@ -80,7 +83,10 @@ def test_split_seeds_and_progress_line(tmp_path):
          "vec": np.zeros((2, 3))}
     rows = runlog.split_seeds(m, 2)
     assert rows[1] == {"a": 2.0, "n": 3, "names": ["x", "y"], "none": None, "vec": [0.0, 0.0, 0.0]}
-    log = runlog.RunLog(str(tmp_path), num_seeds=2, num_timesteps=100, tensorboard=False, plots=False)
-    log.session_epochs = [{"step": 50, "time": 0.0, "rate": 1.0}, {"step": 75, "time": 10.0, "rate": 1.0}]
-    line = log.progress_line(75, {"eval_return_mean": np.array([1.0, 3.0]), "env_steps_per_s": 9.0}, now=10.0)
+    log = runlog.RunLog(str(tmp_path), num_seeds=2, num_timesteps=100, tensorboard=False,
+                        plots=False)
+    log.session_epochs = [{"step": 50, "time": 0.0, "rate": 1.0},
+                          {"step": 75, "time": 10.0, "rate": 1.0}]
+    line = log.progress_line(75, {"eval_return_mean": np.array([1.0, 3.0]),
+                                  "env_steps_per_s": 9.0}, now=10.0)
     assert "75%" in line and "2.00 ± 1.00" in line and "ETA 0:10" in line

@@ -31,7 +31,8 @@ print("SAME")
 
 def test_four_devices_equal_one():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900)
+    r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
+                       timeout=900)
     assert r.returncode == 0 and "SAME" in r.stdout, (r.stdout[-2000:], r.stderr[-3000:])
 
 
@@ -77,4 +78,5 @@ def test_two_processes_equal_one(tmp_path):
     a, b = _returns(tmp_path / "multi"), _returns(tmp_path / "single")
     assert len(a) == 2 * 4 and [x[:2] for x in a] == [x[:2] for x in b]
     for x, y in zip(a, b):
-        assert abs(x[2] - y[2]) <= 1e-4 * max(1.0, abs(y[2])) and abs(x[3] - y[3]) <= 1e-4 * max(1.0, abs(y[3])), (x, y)
+        assert (abs(x[2] - y[2]) <= 1e-4 * max(1.0, abs(y[2]))
+                and abs(x[3] - y[3]) <= 1e-4 * max(1.0, abs(y[3]))), (x, y)

@@ -89,8 +89,8 @@ def test_update_delays_of_one_need_no_conditional(trainer):
         tr.init(seed_keys(0, 1)), 2).lower().as_text()))
     assert trainer.cfg.policy_delay > 1 and trainer.cfg.alpha_delay > 1
     assert count(trainer) == 4
-    sac = make_train(presets.get("quick_sac"), envs.make_env("point_mass"), num_envs=2, episode_length=10,
-                     num_timesteps=400, num_eval_envs=2)
+    sac = make_train(presets.get("quick_sac"), envs.make_env("point_mass"), num_envs=2,
+                     episode_length=10, num_timesteps=400, num_eval_envs=2)
     assert sac.cfg.policy_delay == sac.cfg.alpha_delay == 1
     assert count(sac) == 2
 
@@ -137,7 +137,8 @@ def test_training_updates_and_resets(trainer):
     assert 0 < int(ts.seeds.replay.size[0]) <= trainer.capacity
 
 
-@pytest.mark.parametrize("preset,steps,threshold", [("quick", 12_000, -40.0), ("quick_sac", 8_000, -25.0)])
+@pytest.mark.parametrize("preset,steps,threshold",
+                         [("quick", 12_000, -40.0), ("quick_sac", 8_000, -25.0)])
 def test_learns_point_mass(preset, steps, threshold, optimized_compile):
     # A random policy scores about -80 (and far worse once it drifts off); a learned one -5..-15.
     _, params, m = esac_mjx.train("point_mass", steps, config=presets.get(preset), num_envs=4,
@@ -161,10 +162,12 @@ def test_skipping_idle_resets_is_the_same_function():
             c, tr, done, fin = envs.step(env, c, a, k, 3, skip_idle_reset=skip)
             return c, (c.state.obs, tr.next_obs, done, fin)
         c = envs.reset(env, jax.random.PRNGKey(0), 3)
-        return jax.jit(lambda c: jax.lax.scan(body, c, (acts, jax.random.split(jax.random.PRNGKey(2), 7))))(c)[1]
+        return jax.jit(lambda c: jax.lax.scan(
+            body, c, (acts, jax.random.split(jax.random.PRNGKey(2), 7))))(c)[1]
 
     a, b = rollout(True), rollout(False)
-    assert 0 < float(a[2].sum()) < 7 * 3 and not (a[2].sum(1) > 0).all()  # some steps end no episode
+    # some steps end no episode
+    assert 0 < float(a[2].sum()) < 7 * 3 and not (a[2].sum(1) > 0).all()
     for x, y in zip(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -183,7 +186,8 @@ def test_reset_pool_restarts_from_pool_states():
             c, tr, done, _ = envs.step(env, c, a, k, 3, pool=pool)
             return c, (c.state.obs, c.state.pipeline_state.q, done)
         c = envs.reset(env, jax.random.PRNGKey(0), 3)
-        return jax.jit(lambda c: jax.lax.scan(body, c, (acts, jax.random.split(jax.random.PRNGKey(2), 7))))(c)[1]
+        return jax.jit(lambda c: jax.lax.scan(
+            body, c, (acts, jax.random.split(jax.random.PRNGKey(2), 7))))(c)[1]
 
     (obs, q, done), (obs0, _, done0) = rollout(pool), rollout(None)
     np.testing.assert_array_equal(np.asarray(done), np.asarray(done0))
