@@ -280,6 +280,19 @@ def saved_steps(run_dir: str) -> list[int]:
     return sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
 
 
+def _local_target(path: str, step: int) -> Any:
+    """The saved params' shapes and dtypes on this process's first device: a checkpoint written
+    on other devices (a GPU, several hosts) then loads here too; without a target orbax asks for
+    the devices it was saved from."""
+    import orbax.checkpoint as ocp
+    saved = ocp.StandardCheckpointer().metadata(os.path.join(os.path.abspath(path), str(step),
+                                                             "policy"))
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree_util.tree_map(
+        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device),
+        getattr(saved, "item_metadata", saved))
+
+
 def load_params(path: str, step: int | None = None, seed_index: int = 0,
                 report: Callable[[str], None] | None = print
                 ) -> tuple[ESACConfig, dict[str, Any], dict[str, Any]]:
@@ -302,7 +315,7 @@ def load_params(path: str, step: int | None = None, seed_index: int = 0,
                     cfg = ESACConfig(**{k: tuple(v) if isinstance(v, list) else v
                                         for k, v in meta["config"].items() if k in fields})
                     params = mgr.restore(s, args=ocp.args.Composite(
-                        policy=ocp.args.StandardRestore()))["policy"]
+                        policy=ocp.args.StandardRestore(_local_target(path, s))))["policy"]
                     params = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
             except Exception as e:  # noqa: BLE001 - corrupt or partial
                 if step is not None:

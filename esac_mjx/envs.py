@@ -1,6 +1,7 @@
-"""Environments: Brax's MJX envs by name, one embedded MJX task, MuJoCo Playground's envs as
-`playground:<Name>` (optional extra, see `esac_mjx.playground`), and the vectorised env step with
-auto-reset that keeps the true next observation (truncation bootstraps, termination does not)."""
+"""Environments: Brax's MJX envs by name, one embedded MJX task (and its plain-JAX twin for fast
+smoke runs), MuJoCo Playground's envs as `playground:<Name>` (optional extra, see
+`esac_mjx.playground`), and the vectorised env step with auto-reset that keeps the true next
+observation (truncation bootstraps, termination does not)."""
 from __future__ import annotations
 
 import contextlib
@@ -13,7 +14,7 @@ import jax.numpy as jnp
 
 BRAX_ENVS = ("ant", "halfcheetah", "hopper", "walker2d", "humanoid", "reacher", "pusher",
              "inverted_pendulum", "inverted_double_pendulum")
-EMBEDDED_ENVS = ("point_mass",)
+EMBEDDED_ENVS = ("point_mass", "point_mass_jax")
 PLAYGROUND_PREFIX = "playground:"   # + a Playground env name, e.g. playground:CheetahRun
 # Duck-typed, not a base class: a `brax.envs.Env` or `playground.PlaygroundEnv` (reset, step,
 # action_size; optionally auto_reset), and its batched `brax.envs.State`.
@@ -38,12 +39,18 @@ _POINT_MASS_XML = """
 """
 
 
+class Joints(NamedTuple):
+    """What esac-render reads from a pipeline state: joint positions and velocities."""
+    q: jax.Array
+    qd: jax.Array
+
+
 def known_envs() -> list[str]:
     return list(EMBEDDED_ENVS + BRAX_ENVS + (PLAYGROUND_PREFIX + "<Name>",))
 
 
 def default_episode_length(name: str) -> int:
-    """Time limit when none is given: 100 for the embedded toy task (its episodes are short by
+    """Time limit when none is given: 100 for the embedded toy tasks (their episodes are short by
     design), else 1000, Brax's and Playground's episode length for their suites (and the
     paper's)."""
     return 100 if name in EMBEDDED_ENVS else 1000
@@ -91,6 +98,64 @@ def _point_mass_cls():
     return PointMass
 
 
+def _point_mass_jax_cls():
+    from brax.envs.base import Env as BraxEnv
+    from brax.envs.base import State
+
+    class PointMassJax(BraxEnv):
+        """point_mass's task and dynamics in plain JAX, without MJX: MuJoCo's Euler step of the
+        damped slide joints (damping integrated implicitly, as MuJoCo does), 5 substeps per
+        action. Its observations follow point_mass's to float32 rounding from the same key and
+        actions (tests/test_envs.py); its programs compile ~2x faster, for smoke runs and CI.
+        esac-render draws it with point_mass's MuJoCo model."""
+
+        MASS, DAMPING, GEAR, DT, FRAMES = 0.3, 1.0, 5.0, 0.02, 5
+
+        @property
+        def observation_size(self) -> int:
+            return 4
+
+        @property
+        def action_size(self) -> int:
+            return 2
+
+        @property
+        def backend(self) -> str:
+            return "jax"
+
+        @property
+        def dt(self) -> float:
+            return self.DT * self.FRAMES
+
+        @functools.cached_property
+        def sys(self) -> Any:
+            """point_mass's model (for rendering), built on first use: concrete arrays even
+            when that use is inside a jit trace."""
+            from brax.io import mjcf
+            with jax.ensure_compile_time_eval():
+                return mjcf.loads(_POINT_MASS_XML)
+
+        def reset(self, rng: jax.Array) -> State:
+            k1, k2 = jax.random.split(rng)   # the same draws as point_mass's reset
+            q = jax.random.uniform(k1, (2,), minval=-1.0, maxval=1.0)
+            qd = 0.1 * jax.random.normal(k2, (2,))
+            z = jnp.zeros(())
+            return State(Joints(q, qd), jnp.concatenate([q, qd]), z, z, {})
+
+        def step(self, state: State, action: jax.Array) -> State:
+            q, qd = state.pipeline_state
+            force = self.GEAR * jnp.clip(action, -1.0, 1.0)
+            inertia = self.MASS + self.DT * self.DAMPING   # implicit damping
+            for _ in range(self.FRAMES):
+                qd = qd + self.DT * (force - self.DAMPING * qd) / inertia
+                q = q + self.DT * qd
+            reward = -jnp.linalg.norm(q) - 0.01 * jnp.sum(action**2)
+            return state.replace(pipeline_state=Joints(q, qd),
+                                 obs=jnp.concatenate([q, qd]), reward=reward)
+
+    return PointMassJax
+
+
 @contextlib.contextmanager
 def _model_on_local_device():
     """MJX's put_model defaults to jax.devices()[0], which in a multi-process run belongs to
@@ -123,6 +188,8 @@ def make_env(environment: Env | str, backend: str = "mjx", *, obs_key: str | Non
 
 
 def _make_named(environment: str, backend: str, obs_key: str | None = None) -> Env:
+    if environment == "point_mass_jax":
+        return _point_mass_jax_cls()()
     if environment in EMBEDDED_ENVS:
         return _point_mass_cls()(backend=backend)
     if environment in BRAX_ENVS:

@@ -32,7 +32,15 @@ def merge(*parts: dict[str, Mean]) -> dict[str, Mean]:
 def cond_or_zeros(pred: jax.Array, fn: Callable[[Any], tuple[Any, Any]], carry: Any
                   ) -> tuple[Any, Any]:
     """fn(carry) -> (carry, out) where pred holds, else (carry, zeros shaped like out), as one
-    lax.cond (jax.eval_shape gives the skip branch fn's output structure)."""
-    _, shape = jax.eval_shape(fn, carry)
-    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
-    return jax.lax.cond(pred, fn, lambda c: (c, zeros), carry)
+    lax.cond. fn is traced once, to a jaxpr that gives the skip branch its output structure and
+    that the taken branch replays: tracing it again for lax.cond would double the cost of every
+    nested cond_or_zeros at each level (the learning step holds three)."""
+    closed, shape = jax.make_jaxpr(fn, return_shape=True)(carry)
+    out_tree = jax.tree_util.tree_structure(shape)
+    zeros = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shape[1])
+
+    def taken(c):
+        flat = jax.core.eval_jaxpr(closed.jaxpr, closed.consts, *jax.tree_util.tree_leaves(c))
+        return jax.tree_util.tree_unflatten(out_tree, flat)
+
+    return jax.lax.cond(pred, taken, lambda c: (c, zeros), carry)

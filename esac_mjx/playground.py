@@ -28,6 +28,8 @@ from typing import Any
 import flax.struct
 import jax
 
+from esac_mjx.envs import Joints
+
 PREFIX = "playground:"
 INSTALL = "install with pip install -e '.[playground]'"
 EXAMPLE = "playground:CheetahRun"
@@ -132,13 +134,6 @@ def from_instance(env: Any, *, obs_key: str | None = None, pool_size: int = 1024
     return PlaygroundEnv(type(env).__name__, env, pool_size=pool_size, obs_key=obs_key)
 
 
-@flax.struct.dataclass
-class Pipeline:
-    """What esac-render reads from a Brax `pipeline_state`: joint positions and velocities."""
-    q: jax.Array
-    qd: jax.Array
-
-
 @functools.cache
 def _state_cls():
     from mujoco_playground import State
@@ -149,8 +144,8 @@ def _state_cls():
         `pipeline_state` (q, qd from `data`), for code that renders Brax states."""
 
         @property
-        def pipeline_state(self) -> Pipeline:
-            return Pipeline(self.data.qpos, self.data.qvel)
+        def pipeline_state(self) -> Joints:
+            return Joints(self.data.qpos, self.data.qvel)
 
     return PlaygroundState
 

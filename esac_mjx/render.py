@@ -174,6 +174,11 @@ def render_video(env: Any, states: list[Any], out_path: str, width: int = 480, h
 def html_fallback(env: Any, states: list[Any], out_path: str) -> str:
     """Brax's HTML viewer of the episode, written next to out_path with an .html suffix."""
     from brax.io import html
+    if not hasattr(states[0], "x"):  # joints only (point_mass_jax): MJX gives the body poses
+        import jax
+        from brax.mjx import pipeline
+        poses = jax.jit(pipeline.init)
+        states = [poses(env.sys, s.q, s.qd) for s in states]
     path = os.path.splitext(out_path)[0] + ".html"
     with open(path, "w") as fh:
         fh.write(html.render(env.sys, states))

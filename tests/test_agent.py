@@ -265,7 +265,7 @@ def test_stochastic_policy_noise_is_independent_of_the_chains():
     out = []
     for noise in (0.0, scale):
         tr = make_train(presets.get("quick", **over, noise_scale=noise),
-                        envs.make_env("point_mass"), num_envs=2, episode_length=10,
+                        envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                         num_timesteps=100, num_eval_envs=2)
         st = tr.agent.init(jax.random.PRNGKey(0))
         params = {"policy": jax.tree_util.tree_map(jnp.zeros_like, st.policy_target),

@@ -110,7 +110,7 @@ def test_counted_flops_match_xla_cost_analysis(part, profile_parts):
 def test_sac_counted_flops_match_xla_cost_analysis(part):
     from benchmarks import profile
     from esac_mjx import envs, presets
-    fn, args, counted = profile.parts(presets.get("quick_sac"), envs.make_env("point_mass"),
+    fn, args, counted = profile.parts(presets.get("quick_sac"), envs.make_env("point_mass_jax"),
                                       3)[part]
     ca = fn.lower(*args).compile().cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
@@ -122,7 +122,7 @@ def profile_parts():
     from benchmarks import profile
     from esac_mjx import envs, presets
     cfg = presets.get("quick", chain_unroll=4, batch_size=32, num_mc=8)
-    return profile.parts(cfg, envs.make_env("point_mass"), 3)
+    return profile.parts(cfg, envs.make_env("point_mass_jax"), 3)
 
 
 def test_step_flops_adds_the_update_share():
@@ -162,7 +162,7 @@ def test_devices_benchmark_runs_and_compares(tmp_path):
     tiny = ("num_heads=2 hidden=16,16 critic_hidden=16,16 denoise_steps=4 num_particles=4 num_mc=4 "
             "eval_candidates=4 batch_size=8 buffer_size=96 warmup_steps=8 tide_window=16")
     out = tmp_path / "devices.jsonl"
-    devices.main(["--env", "point_mass", "--preset", "quick", "--num-seeds", "2",
+    devices.main(["--env", "point_mass_jax", "--preset", "quick", "--num-seeds", "2",
                   "--num-timesteps", "96", "--num-envs", "2", "--epochs", "3",
                   "--episode-length", "10", "--override", tiny, "--out", str(out)])
     (row,) = [json.loads(x) for x in open(out)]
@@ -185,7 +185,7 @@ def test_overheads_rows(tmp_path):
 
     from benchmarks import overheads
     out = tmp_path / "o.jsonl"
-    assert overheads.main(["--env", "point_mass", "--num-envs", "2", "--iters", "4",
+    assert overheads.main(["--env", "point_mass_jax", "--num-envs", "2", "--iters", "4",
                            "--batch-size", "8", "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     assert [(r["part"], r["variant"]) for r in rows] == [
@@ -221,7 +221,7 @@ def test_prepare_all_compiles_ahead_and_keeps_errors_per_method():
 
     from benchmarks import throughput
     from esac_mjx import envs
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     tiny = {"num_envs": 2, "updates_per_step": 1, "batch_size": 8, "iters": 3}
     small = {"hidden": (16, 16), "critic_hidden": (16, 16)}
     done = throughput.prepare_all({"ok": (env, "quick_sac", small, tiny),

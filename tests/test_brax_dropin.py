@@ -148,12 +148,12 @@ def test_action_repeat_and_domain_randomization_step_as_written():
     env = envs.make_env("point_mass")
     key = jax.random.PRNGKey(4)
     act = jnp.array([0.7, -0.3])
-    st = env.reset(key)
+    st = jax.jit(env.reset)(key)
     rep = envs.ActionRepeat(env, 3)
     out = jax.jit(rep.step)(st, act)
-    ref, reward = st, 0.0
+    ref, reward, step = st, 0.0, jax.jit(env.step)
     for _ in range(3):
-        ref = env.step(ref, act)
+        ref = step(ref, act)
         reward += float(ref.reward)
     np.testing.assert_allclose(np.asarray(out.obs), np.asarray(ref.obs), rtol=1e-5, atol=1e-6)
     assert float(out.reward) == pytest.approx(reward, rel=1e-5)
@@ -180,7 +180,7 @@ def test_action_repeat_and_domain_randomization_step_as_written():
         manual.unwrapped.sys = env.sys.tree_replace({"dof_damping": damping})
         s_i = jax.tree_util.tree_map(lambda x: x[idx == i], sts)
         s_i = s_i.replace(info={})
-        want = jax.vmap(manual.step, in_axes=(0, None))(s_i, act)
+        want = jax.jit(jax.vmap(manual.step, in_axes=(0, None)))(s_i, act)
         np.testing.assert_allclose(np.asarray(nxt.obs)[idx == i], np.asarray(want.obs), rtol=1e-5,
                                    atol=1e-6)
     assert float(np.abs(np.asarray(env.sys.dof_damping) - 1.0).max()) == 0.0  # swapped back

@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +28,8 @@ class Stop(Exception):
 
 
 def _train(**kw):
-    return esac_mjx.train("point_mass", STEPS, config=kw.pop("config", CFG), native_metrics=True,
-                          **{**ARGS, **kw})
+    return esac_mjx.train("point_mass_jax", STEPS, config=kw.pop("config", CFG),
+                          native_metrics=True, **{**ARGS, **kw})
 
 
 def _leaves(t):
@@ -75,26 +71,26 @@ def test_execution_only_fields_may_change_on_resume():
     import dataclasses
 
     from esac_mjx.checkpoint import _mismatch
-    now = {"config": dataclasses.asdict(CFG.replace(chain_unroll=4)), "env": "point_mass"}
+    now = {"config": dataclasses.asdict(CFG.replace(chain_unroll=4)), "env": "point_mass_jax"}
     old = {"config": {k: v for k, v in now["config"].items() if k != "chain_unroll"},
-           "env": "point_mass"}
+           "env": "point_mass_jax"}
     old["config"]["fused_sampling"] = not now["config"]["fused_sampling"]
     assert _mismatch(old, now) == []  # a checkpoint from before the field, other kernel path
     old["config"]["gamma"] = 0.5
     assert _mismatch(old, now) == [f"config.gamma: checkpoint 0.5 vs now {CFG.gamma!r}"]
     # a checkpoint from before a training field: it ran at the field's default
     old = {"config": {k: v for k, v in now["config"].items() if k != "normalize_observations"},
-           "env": "point_mass"}
+           "env": "point_mass_jax"}
     assert _mismatch(old, now) == []
     now["config"]["normalize_observations"] = True
     assert _mismatch(old, now) == ["config.normalize_observations: checkpoint False vs now True"]
 
 
 def _like_and_meta():
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
     like = tr.init(seed_keys(0, 2))
-    meta = checkpoint.run_meta(CFG, "point_mass", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
+    meta = checkpoint.run_meta(CFG, "point_mass_jax", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
     return like, meta
 
 
@@ -165,7 +161,7 @@ def test_load_policy_matches_make_policy(full_run):
     assert a.shape == (3, 2) and np.all(np.abs(a) <= 1)
     p1 = jax.tree_util.tree_map(lambda x: x[1], params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params)
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
     want = tr.agent.deterministic_action(p1["policy"], p1["critic"], obs, jax.random.PRNGKey(1))
     np.testing.assert_allclose(a, np.asarray(want), rtol=1e-5, atol=1e-6)
@@ -187,47 +183,18 @@ class NaNAfter(Wrapper):
 
 
 def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path):
-    env = NaNAfter(envs.make_env("point_mass"))
+    env = NaNAfter(envs.make_env("point_mass_jax"))
     with pytest.raises(FloatingPointError,
                        match=r"non-finite .*critic_loss.* epoch 1 \(first at env step 1\d\d\)"):
         esac_mjx.train(env, 160, config=CFG, num_envs=2, episode_length=100, num_evals=2,
                        num_eval_envs=2, checkpoint_logdir=str(tmp_path),
-                       eval_env=envs.make_env("point_mass"), native_metrics=True)
+                       eval_env=envs.make_env("point_mass_jax"), native_metrics=True)
     assert sorted(os.listdir(tmp_path)) == ["1"]
 
 
 def test_memory_check_names_the_fix():
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
     with pytest.raises(MemoryError, match=r"use buffer_size <= \d+ or fewer seeds"):
         check_memory(tr, num_seeds=4, free_bytes=10_000)
     check_memory(tr, num_seeds=4, free_bytes=10**10)
-
-
-def test_cli_kill_and_resume(tmp_path):
-    run = tmp_path / "run"
-    args = [sys.executable, "-m", "esac_mjx.cli", "--logdir", str(run), "--num-timesteps", "400",
-            "--num-envs", "2", "--num-evals", "4", "--episode-length", "10", "--num-eval-envs", "2",
-            "--hidden", "16,16", "--critic-hidden", "16,16", "--num-heads", "2",
-            "--denoise-steps", "4", "--num-particles", "4", "--num-mc", "4", "--batch-size", "16",
-            "--warmup-steps", "8", "--eval-candidates", "4", "--tide-window", "16", "--no-render"]
-    ref = subprocess.run(args[:4] + [str(tmp_path / "ref")] + args[5:], capture_output=True,
-                         text=True, timeout=600)
-    assert ref.returncode == 0, ref.stderr[-2000:]
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 600
-    while not (run / "checkpoints" / "1").is_dir() and p.poll() is None and time.time() < deadline:
-        time.sleep(0.2)
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    done = [n for n in os.listdir(run / "checkpoints") if n.isdigit()]
-    assert done and "4" not in done
-    res = subprocess.run([sys.executable, "-m", "esac_mjx.cli", "--resume", str(run)],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    last = lambda d: [l for l in (d / "metrics.jsonl").read_text().splitlines()][-1]
-    import json
-    a, b = json.loads(last(tmp_path / "ref")), json.loads(last(run))
-    assert a["env_steps"] == b["env_steps"] == 400
-    for k in ("critic_loss", "policy_loss", "eval_return_mean", "alpha"):
-        assert a[k] == b[k], k

@@ -113,7 +113,7 @@ def texts_of(dest: str) -> str:
 
 def _record(**cli_over) -> dict:
     cfg = presets.get("quick", num_heads=2, hidden=(16, 16))
-    return {"cli": {"env": "point_mass", "preset": "quick", "num_timesteps": 64, "num_envs": 2,
+    return {"cli": {"env": "point_mass_jax", "preset": "quick", "num_timesteps": 64, "num_envs": 2,
                     "episode_length": 8, "num_seeds": 1, "seed": 0, "num_evals": 2,
                     "num_eval_envs": 2, "no_checkpoint": False, **cli_over},
             "overrides": {"num_heads": 2, "hidden": [16, 16]},

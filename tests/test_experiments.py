@@ -24,7 +24,7 @@ TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=2, denoise_steps=
             num_mc=4, eval_candidates=4, batch_size=16, buffer_size=48, warmup_steps=8,
             tide_window=16)
 RUN = dict(num_timesteps=64, num_envs=2, episode_length=8, num_evals=2, num_eval_envs=2, seed=0)
-GRID = {"presets": ["quick"], "envs": ["point_mass"], "num_seeds": 2, "overrides": [TINY]}
+GRID = {"presets": ["quick"], "envs": ["point_mass_jax"], "num_seeds": 2, "overrides": [TINY]}
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_sweep_rows(swept):
     for r in rows:
         assert {"preset", "env", "overrides", "seed", "env_steps", "eval_return_mean",
                 "wall_time_s", "num_timesteps", "device", "date"} <= set(r)
-        assert r["preset"] == "quick" and r["env"] == "point_mass" and r["num_timesteps"] == 64
+        assert r["preset"] == "quick" and r["env"] == "point_mass_jax" and r["num_timesteps"] == 64
         assert r["overrides"]["hidden"] == [16, 16]
         assert r["device"] == str(jax.devices()[0].device_kind)
         assert math.isfinite(r["eval_return_mean"])
@@ -116,20 +116,20 @@ def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
         (r["seed"], r["env_steps"], r["diag_head_cosine"]) for r in epochs]
     from esac_mjx import envs
     assert np.load(cdir / "cands_independent.npy").shape == (
-        TINY["num_heads"], TINY["num_particles"], envs.env_dims(envs.make_env("point_mass"))[1])
+        TINY["num_heads"], TINY["num_particles"], envs.env_dims(envs.make_env("point_mass_jax"))[1])
     assert (cdir / "pca.png").exists() and "independent (n=2)" in (cdir / "summary.md").read_text()
 
 
 def test_report_table_and_curves(swept, tmp_path):
     out, _ = swept
     table = report.tables(out)
-    assert "| method | point_mass |" in table and "**" in table and " ± " in table
+    assert "| method | point_mass_jax |" in table and "**" in table and " ± " in table
     label = sweep.label_of("quick", TINY)
-    with_paper = report.tables(out, paper={"Q": {"point_mass": (-3.03, 0.87)}},
+    with_paper = report.tables(out, paper={"Q": {"point_mass_jax": (-3.03, 0.87)}},
                                paper_names={label: "Q"})
     assert "| Q (paper) | -3.03 ± 0.87 |" in with_paper
     paths = report.curves(out, str(tmp_path))
-    assert paths == [str(tmp_path / "curves_point_mass.png")]
+    assert paths == [str(tmp_path / "curves_point_mass_jax.png")]
     with open(paths[0], "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
@@ -184,7 +184,8 @@ def test_table_clis_refuse_a_bad_override_before_training(tmp_path, capsys):
     out = tmp_path / "t.jsonl"
     for cli in (main_table, exploration_ablation):
         with pytest.raises(SystemExit):
-            cli.main(["--envs", "point_mass", "--override", "updates_per_step=4 no_such_field=1",
+            cli.main(["--envs", "point_mass_jax",
+                      "--override", "updates_per_step=4 no_such_field=1",
                       "--out", str(out), "--num-timesteps", "64"])
         assert "unknown config field 'no_such_field'" in capsys.readouterr().err
     assert not out.exists()
@@ -257,7 +258,7 @@ def test_paper_table3_transcribed_and_shown_under_our_rules():
 
 
 def test_resume_needs_every_seed_and_survives_a_torn_line(tmp_path):
-    base = {"preset": "quick", "env": "point_mass", "overrides": {"hidden": [16, 16]},
+    base = {"preset": "quick", "env": "point_mass_jax", "overrides": {"hidden": [16, 16]},
             "num_timesteps": 64, "num_envs": 2, "episode_length": 8}
     path = tmp_path / "r.jsonl"
     path.write_text(json.dumps({**base, "seed": 0, "final": True}) + "\n" + '{"preset": "qu')
@@ -275,7 +276,7 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
     over = ["hidden=16,16", "critic_hidden=16,16", "num_heads=3", "denoise_steps=2",
             "num_particles=4", "num_mc=4", "eval_candidates=4", "batch_size=8", "buffer_size=128",
             "warmup_steps=8"]
-    base = ["--env", "point_mass", "--preset", "quick", "--num-timesteps", "128",
+    base = ["--env", "point_mass_jax", "--preset", "quick", "--num-timesteps", "128",
             "--num-seeds", "2", "--num-envs", "4", "--num-evals", "2", "--episode-length", "8",
             "--out-dir", str(tmp_path)]
     for o in over:
@@ -311,7 +312,7 @@ def test_collapse_modes_in_separate_processes_share_one_out_dir(tmp_path):
     # probe: 64 states
     assert all(math.isfinite(r["diag_head_cosine"]) for r in rows if r["env_steps"] >= 64)
     from esac_mjx import envs
-    act_dim = envs.env_dims(envs.make_env("point_mass"))[1]
+    act_dim = envs.env_dims(envs.make_env("point_mass_jax"))[1]
     for m in collapse.MODES:
         c = np.load(tmp_path / f"cands_{m}.npy")
         assert c.shape == (3, 4, act_dim)  # K heads x N candidates x action dims

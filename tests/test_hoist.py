@@ -206,7 +206,7 @@ def test_training_epoch_with_and_without_the_hoist():
     got = []
     for hoist in (False, True):
         tr = make_train(presets.get("quick", hoist_first_layer=hoist, **tiny),
-                        envs.make_env("point_mass"), num_envs=2, episode_length=10,
+                        envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                         num_timesteps=400, num_eval_envs=2)
         ts, m = tr.epoch(tr.init(seed_keys(5, 1)), 16)
         got.append(jax.device_get((ts, m)))
@@ -239,7 +239,7 @@ def test_hoisted_counts_match_xla_cost_analysis(part):
     from benchmarks import profile
     from esac_mjx import envs
     cfg = presets.get("quick", chain_unroll=4, batch_size=32, num_mc=8, hoist_first_layer=True)
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     fn, args, counted = profile.parts(cfg, env, 3)[part]
     ca = fn.lower(*args).compile().cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca

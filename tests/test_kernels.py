@@ -114,7 +114,7 @@ def test_fused_training_epoch_lowers_for_cuda_with_triton_kernels(monkeypatch):
     from esac_mjx import envs
     from esac_mjx.train import make_train, seed_keys
     cfg = presets.get("quick", fused_sampling=True, precision="bf16", hidden=(64, 64))
-    tr = make_train(cfg, envs.make_env("point_mass"), num_envs=2, episode_length=10,
+    tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                     num_timesteps=200, num_eval_envs=2)
     ts = tr.init(seed_keys(0, 1))
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")

@@ -56,7 +56,7 @@ def _save(directory, step, trainer, ts, meta):
 def run(tmp_path_factory):
     """The 4-epoch run (its last state also checkpointed), and the trainer that does not
     normalise, with the same networks."""
-    env = OffsetEnv(envs.make_env("point_mass"))
+    env = OffsetEnv(envs.make_env("point_mass_jax"))
     trainer = make_train(CFG, env, **KW)
     meta = checkpoint.run_meta(CFG, env, 2, 10, 1, 3, KW["num_timesteps"], 4, 2)
     ts, metrics = _epochs(trainer, trainer.init(seed_keys(3, 1)), EPOCHS)

@@ -302,7 +302,7 @@ def test_gait_rollouts_act_per_head_on_normalised_observations():
     from esac_mjx import envs
     from experiments import swimmer_gaits
 
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     obs_dim, act_dim = envs.env_dims(env)
     agent = Agent(ESACConfig(**TINY), obs_dim, act_dim, 1)
     params = agent.policy_params(agent.init(jax.random.PRNGKey(0)))

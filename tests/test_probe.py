@@ -18,7 +18,7 @@ ENVS, WARM_ITERS = 4, 50
 
 
 def test_probe_drawn_across_buffer_fixed_and_checkpointed(tmp_path):
-    tr = make_train(CFG, envs.make_env("point_mass"), num_envs=ENVS, episode_length=10,
+    tr = make_train(CFG, envs.make_env("point_mass_jax"), num_envs=ENVS, episode_length=10,
                     num_timesteps=400, num_eval_envs=2)
     ts = tr.init(seed_keys(3, 2))
     index = np.asarray(ts.seeds.probe.index)
@@ -47,7 +47,8 @@ def test_probe_drawn_across_buffer_fixed_and_checkpointed(tmp_path):
     np.testing.assert_array_equal(np.asarray(ts.seeds.probe.obs), obs)
     np.testing.assert_array_equal(np.asarray(ts.seeds.probe.action), act)
 
-    meta = checkpoint.run_meta(CFG, "point_mass", ENVS, 10, 2, 3, 400, tr.obs_dim, tr.action_dim)
+    meta = checkpoint.run_meta(CFG, "point_mass_jax", ENVS, 10, 2, 3, 400, tr.obs_dim,
+                               tr.action_dim)
     params = {"policy": ts.seeds.agent.policy_target}
     for with_replay in (True, False):
         d = tmp_path / f"ck_{with_replay}"

@@ -64,7 +64,7 @@ def test_no_gl_writes_brax_html(run, tmp_path):
     assert (line.startswith("[esac-render] GL unavailable (MUJOCO_GL='glfw': ")
             and "Error" in line), line
     html = out.with_suffix(".html")
-    assert "wrote the Brax HTML viewer of point_mass / quick" in line and str(html) in line
+    assert "wrote the Brax HTML viewer of point_mass_jax / quick" in line and str(html) in line
     assert not out.exists()
     text = html.read_text()
     assert 'id="brax-viewer"' in text and "new Viewer(" in text

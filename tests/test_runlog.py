@@ -57,7 +57,7 @@ def test_esac_plot_two_runs(run, tmp_path, capsys):
     out = tmp_path / "cmp.png"
     assert plots.main([str(run), str(other), "--out", str(out)]) == 0
     assert _png(out) and "cmp.png" in capsys.readouterr().out
-    assert plots.run_label(str(other)) == "point_mass/sac"
+    assert plots.run_label(str(other)) == "point_mass_jax/sac"
     assert plots.main([str(tmp_path / "missing"), "--out", str(out)]) == 2
 
 

@@ -1,42 +1,15 @@
-"""Seeds sharded over devices give the same results as on one device (forced host devices)."""
+"""Seeds sharded over devices and processes give the same results as on one device (forced host
+devices, jax.distributed over CPU processes)."""
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
 
-SCRIPT = r"""
-import jax, numpy as np
-from esac_mjx import envs, presets
-from esac_mjx.train import make_train, seed_keys
-assert len(jax.devices()) == 4, jax.devices()
-cfg = presets.get("quick", num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
-                  num_particles=4, num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000,
-                  warmup_steps=8, alpha_delay=3, tide_window=16)
-tr = make_train(cfg, envs.make_env("point_mass"), num_envs=2, episode_length=10, num_timesteps=200,
-                num_eval_envs=2)
-out = {}
-for name, devs in (("four", jax.devices()), ("one", jax.devices()[:1])):
-    ts = tr.init(seed_keys(0, 4), devices=devs)
-    ts, m = tr.epoch(ts, 10)
-    ts, m = tr.epoch(ts, 10)
-    out[name] = (ts, m, tr.evaluate(ts, seed_keys(5, 4)))
-    print(name, len(ts.seeds.agent.log_alpha.sharding.device_set))
-assert len(out["four"][0].seeds.agent.log_alpha.sharding.device_set) == 4
-for a, b in zip(jax.tree_util.tree_leaves(out["four"]), jax.tree_util.tree_leaves(out["one"])):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-print("SAME")
-"""
+import jax
+import numpy as np
 
-
-def test_four_devices_equal_one():
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    r = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
-                       timeout=900)
-    assert r.returncode == 0 and "SAME" in r.stdout, (r.stdout[-2000:], r.stderr[-3000:])
-
-
-TINY = ["--env", "point_mass", "--preset", "quick", "--num-timesteps", "96", "--num-envs", "2",
+TINY = ["--env", "point_mass_jax", "--preset", "quick", "--num-timesteps", "96", "--num-envs", "2",
         "--episode-length", "12", "--num-seeds", "4", "--num-evals", "2", "--num-eval-envs", "2",
         "--warmup-steps", "16", "--batch-size", "8", "--buffer-size", "96", "--num-heads", "2",
         "--hidden", "16,16", "--critic-hidden", "16,16", "--denoise-steps", "4",
@@ -51,8 +24,9 @@ def _returns(run_dir):
 
 
 def test_two_processes_equal_one(tmp_path):
-    """jax.distributed over 2 CPU processes x 2 devices: the CLI's 4-seed run (checkpoints
-    included) matches the same run in one process with 4 devices; only process 0 writes the log."""
+    """jax.distributed over 2 CPU processes x 2 devices: the CLI's 4-seed run (its metrics rows
+    and every seed's checkpointed parameters) matches the same run in one process on one device;
+    only process 0 writes the log."""
     import socket
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -68,9 +42,8 @@ def test_two_processes_equal_one(tmp_path):
     # under pytest -n 4 plus other load: "CoordinationServiceError ... duration: 29.99s"). This
     # takes one of the competing processes away; it does not make the test immune to heavy load.
     outs = [p.communicate(timeout=900) for p in procs]
-    env4 = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    single = subprocess.run([*cmd, "--logdir", str(tmp_path / "single")], env=env4,
-                            capture_output=True, text=True, timeout=900)
+    single = subprocess.run([*cmd, "--logdir", str(tmp_path / "single")], capture_output=True,
+                            text=True, timeout=900)
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, (out[-2000:], err[-3000:])
     assert single.returncode == 0, single.stderr[-3000:]
@@ -80,3 +53,11 @@ def test_two_processes_equal_one(tmp_path):
     for x, y in zip(a, b):
         assert (abs(x[2] - y[2]) <= 1e-4 * max(1.0, abs(y[2]))
                 and abs(x[3] - y[3]) <= 1e-4 * max(1.0, abs(y[3]))), (x, y)
+    from esac_mjx import checkpoint
+    for seed in range(4):
+        multi_params, single_params = (
+            checkpoint.load_params(str(tmp_path / d / "checkpoints"), seed_index=seed)[2]
+            for d in ("multi", "single"))
+        for x, y in zip(jax.tree_util.tree_leaves(multi_params),
+                        jax.tree_util.tree_leaves(single_params), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)

@@ -35,7 +35,7 @@ class CountingEnv(Wrapper):
 
 @pytest.fixture(scope="module")
 def trainer():
-    env = CountingEnv(envs.make_env("point_mass"))
+    env = CountingEnv(envs.make_env("point_mass_jax"))
     return make_train(presets.get("quick", **TINY), env, num_envs=2, episode_length=10,
                       num_timesteps=400, num_eval_envs=2)
 
@@ -89,7 +89,7 @@ def test_update_delays_of_one_need_no_conditional(trainer):
         tr.init(seed_keys(0, 1)), 2).lower().as_text()))
     assert trainer.cfg.policy_delay > 1 and trainer.cfg.alpha_delay > 1
     assert count(trainer) == 4
-    sac = make_train(presets.get("quick_sac"), envs.make_env("point_mass"), num_envs=2,
+    sac = make_train(presets.get("quick_sac"), envs.make_env("point_mass_jax"), num_envs=2,
                      episode_length=10, num_timesteps=400, num_eval_envs=2)
     assert sac.cfg.policy_delay == sac.cfg.alpha_delay == 1
     assert count(sac) == 2
@@ -137,11 +137,13 @@ def test_training_updates_and_resets(trainer):
     assert 0 < int(ts.seeds.replay.size[0]) <= trainer.capacity
 
 
-@pytest.mark.parametrize("preset,steps,threshold",
-                         [("quick", 12_000, -40.0), ("quick_sac", 8_000, -25.0)])
-def test_learns_point_mass(preset, steps, threshold, optimized_compile):
+# ESAC on the plain-JAX twin (the same task, cheaper to compile and step); SAC through MJX.
+@pytest.mark.parametrize("env,preset,steps,threshold",
+                         [("point_mass_jax", "quick", 8_000, -40.0),
+                          ("point_mass", "quick_sac", 6_000, -25.0)])
+def test_learns_point_mass(env, preset, steps, threshold, optimized_compile):
     # A random policy scores about -80 (and far worse once it drifts off); a learned one -5..-15.
-    _, params, m = esac_mjx.train("point_mass", steps, config=presets.get(preset), num_envs=4,
+    _, params, m = esac_mjx.train(env, steps, config=presets.get(preset), num_envs=4,
                                   episode_length=100, num_evals=2, num_eval_envs=8,
                                   native_metrics=True)
     assert float(m["eval_return_mean"][0]) > threshold, m["eval_return_mean"]
@@ -152,7 +154,7 @@ def test_skipping_idle_resets_is_the_same_function():
     """envs.step(skip_idle_reset=True) draws restart states only on steps where an episode ends;
     the default (drawn every step) must give the same rollout. Episodes of 3 steps over 7 steps
     include both kinds of step."""
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     _, d = envs.env_dims(env)
     acts = jax.random.uniform(jax.random.PRNGKey(1), (7, 3, d), minval=-1, maxval=1)
 
@@ -175,7 +177,7 @@ def test_skipping_idle_resets_is_the_same_function():
 def test_reset_pool_restarts_from_pool_states():
     """envs.step(pool=...) restarts finished episodes from the pool's states and leaves running
     ones as the default step does. Episodes of 3 steps: steps 1-2 run on, step 3 restarts all."""
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     _, d = envs.env_dims(env)
     pool = jax.jit(lambda k: envs.reset_pool(env, k, 4))(jax.random.PRNGKey(5))
     acts = jax.random.uniform(jax.random.PRNGKey(1), (7, 3, d), minval=-1, maxval=1)
@@ -206,7 +208,7 @@ def test_trainer_restarts_from_the_seeds_fixed_reset_pool():
     """With cfg.reset_pool_size = P, restarts come from P reset states drawn from the seed's fixed
     reset_key: the first observation of every later episode in the replay, over two epochs, is
     one of them (and the fixed pool is why the epoch-split test holds with the pool on)."""
-    env = envs.make_env("point_mass")
+    env = envs.make_env("point_mass_jax")
     tr = make_train(presets.get("quick", **{**TINY, "reset_pool_size": 3}), env, num_envs=2,
                     episode_length=4, num_timesteps=400, num_eval_envs=1)
     ts = tr.init(seed_keys(0, 1))
