@@ -282,7 +282,7 @@ def saved_steps(run_dir: str) -> list[int]:
 
 def _local_target(path: str, step: int) -> Any:
     """The saved params' shapes and dtypes on this process's first device: a checkpoint written
-    on other devices (a GPU, several hosts) then loads here too; without a target orbax asks for
+    sharded over other devices (several hosts) then loads here too; without a target orbax asks for
     the devices it was saved from."""
     import orbax.checkpoint as ocp
     saved = ocp.StandardCheckpointer().metadata(os.path.join(os.path.abspath(path), str(step),

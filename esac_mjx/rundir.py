@@ -28,6 +28,7 @@ LOCK_NAME = ".lock"
 RUN_ENTRIES = ("config.json", "metrics.jsonl", "summary.md", "tb", "plots", "checkpoints",
                "wandb", "MUJOCO_LOG.TXT")
 # Left behind by a write that a kill or a full disk cut short.
+TMP_MARK = ".orbax-checkpoint-tmp"   # in the name of a checkpoint directory still being written
 TEMP_PATTERNS = ("*.tmp", "checkpoints/*.orbax-checkpoint-tmp*",
                  "checkpoints/*/*.orbax-checkpoint-tmp*")
 _DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO}
@@ -240,11 +241,13 @@ class _DropOrbax(logging.Filter):
 
 
 class _DropDiskErrors(logging.Filter):
-    """asyncio's 'Future exception was never retrieved' of a write that hit a full disk."""
+    """asyncio's 'Future exception was never retrieved' of a write that hit a full disk, or of
+    one that was still pending into the same checkpoint's temporary directory when that was
+    removed after the failure (TensorStore: NOT_FOUND)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        return exc is None or disk_error(exc) is None
+        return exc is None or (disk_error(exc) is None and TMP_MARK not in str(exc))
 
 
 _FILTER = _DropOrbax()

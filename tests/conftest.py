@@ -1,4 +1,5 @@
 import os
+import shutil
 import tempfile
 
 # Deterministic CPU numerics and few threads: CI has 2 cores.
@@ -42,12 +43,25 @@ def optimized_compile():
 
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
+    """The run directory of one TINY_RUN training, shared by every test worker (read only): the
+    first worker to ask trains it while the others wait on a lock."""
+    import fcntl
+
     from esac_mjx import cli
-    d = tmp_path_factory.mktemp("tiny") / "run"
-    here = os.getcwd()
-    os.chdir(d.parent)  # MuJoCo writes MUJOCO_LOG.TXT (a compiler warning) into the cwd
-    try:
-        assert cli.main(["--logdir", str(d), "--quiet", *TINY_RUN]) == 0
-    finally:
-        os.chdir(here)
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the workers' common base
+    d, done = root / "tiny_run" / "run", root / "tiny_run" / "done"
+    with open(root / "tiny_run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(d.parent, ignore_errors=True)  # a worker's failed attempt
+            d.parent.mkdir()
+            here = os.getcwd()
+            os.chdir(d.parent)  # MuJoCo writes MUJOCO_LOG.TXT (a compiler warning) into the cwd
+            try:
+                assert cli.main(["--logdir", str(d), "--quiet", *TINY_RUN]) == 0
+            finally:
+                os.chdir(here)
+            done.touch()
     return d

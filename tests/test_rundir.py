@@ -4,6 +4,7 @@ written, the lock (with a real kill -9), --overwrite, corrupt checkpoints and lo
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -261,3 +262,16 @@ def test_unit_lock_changes_and_rows(tiny_run, tmp_path):
         raise ValueError("wrapped") from err
     except ValueError as e:
         assert rundir.disk_error(e) is err
+
+
+def test_noise_of_an_abandoned_checkpoint_write_is_dropped():
+    def record(exc: BaseException) -> logging.LogRecord:
+        return logging.LogRecord("asyncio", logging.ERROR, __file__, 1,
+                                 "Future exception was never retrieved", None,
+                                 (type(exc), exc, None))
+    drop = rundir._DropDiskErrors()
+    pending = ValueError('NOT_FOUND: Error writing "x" at local file "/r/checkpoints/'
+                         '2.orbax-checkpoint-tmp/state.orbax-checkpoint-tmp/d/1"')
+    assert not drop.filter(record(pending))
+    assert not drop.filter(record(OSError(28, "No space left on device")))
+    assert drop.filter(record(ValueError("NOT_FOUND: /r/checkpoints/2/state")))  # a real error

@@ -130,9 +130,10 @@ def test_evaluation_and_epoch_split_do_not_change_training(trainer):
 
 
 def test_training_updates_and_resets(trainer):
-    ts, (m,) = run(trainer, 1, 1, lengths=(30,))
+    ts, (m0, m) = run(trainer, 1, 1, lengths=(10, 20))  # the epoch programs other tests use
     assert int(ts.env_steps) == 60 and int(ts.grad_steps) == 60 // 2 - 8 // 2 + 1
-    assert m["train_episodes"][0] >= 4  # episode_length 10 over 30 iterations of 2 envs
+    # episode_length 10 over 30 iterations of 2 envs
+    assert m0["train_episodes"][0] + m["train_episodes"][0] >= 4
     assert np.isfinite(m["critic_loss"]).all() and m["policy_loss"][0] != 0.0
     assert 0 < int(ts.seeds.replay.size[0]) <= trainer.capacity
 
