@@ -27,10 +27,9 @@ from typing import Any
 LOCK_NAME = ".lock"
 RUN_ENTRIES = ("config.json", "metrics.jsonl", "summary.md", "tb", "plots", "checkpoints",
                "wandb", "MUJOCO_LOG.TXT")
-# Left behind by a write that a kill or a full disk cut short.
 TMP_MARK = ".orbax-checkpoint-tmp"   # in the name of a checkpoint directory still being written
-TEMP_PATTERNS = ("*.tmp", "checkpoints/*.orbax-checkpoint-tmp*",
-                 "checkpoints/*/*.orbax-checkpoint-tmp*")
+# Left behind by a write that a kill or a full disk cut short.
+TEMP_PATTERNS = ("*.tmp", f"checkpoints/*{TMP_MARK}*", f"checkpoints/*/*{TMP_MARK}*")
 _DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO}
 
 
@@ -211,7 +210,7 @@ def disk_message(err: OSError, run_dir: str, last_checkpoint: str | None,
     """One line: what could not be written, the free space there (`free`, measured before the
     temporary files went), the last good checkpoint."""
     # a checkpoint's file inside orbax's temporary directory: name the checkpoint
-    path = re.sub(r"(\d+)[.]orbax-checkpoint-tmp.*$", r"\1", str(err.filename or ""))
+    path = re.sub(r"(\d+)" + re.escape(TMP_MARK) + ".*$", r"\1", str(err.filename or ""))
     where = f"cannot write {path!r}" if path else f"cannot write to {run_dir!r}"
     free = free or free_space(run_dir)
     last = (f"the last good checkpoint is {last_checkpoint}; free some space, then "
@@ -226,7 +225,7 @@ def disk_failure(err: OSError, run_dir: str) -> str:
     gone = remove_temp_files(run_dir)
     if err.filename is None:  # name the checkpoint whose temporary directory was left
         err = OSError(err.errno, err.strerror, next(
-            (p for p in gone if p.endswith(".orbax-checkpoint-tmp")), None))
+            (p for p in gone if p.endswith(TMP_MARK)), None))
     atexit.register(remove_temp_files, run_dir, 1.0)
     ckpt = os.path.join(run_dir, "checkpoints")
     steps = sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) if os.path.isdir(ckpt) else []
