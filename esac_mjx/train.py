@@ -77,6 +77,7 @@ class Trainer:
         self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one))
         self._diagnose = jax.jit(jax.vmap(self._diagnose_one))
+        self._init: dict[jax.sharding.Sharding, Callable] = {}
 
     # ---------------------------------------------------------------- init
     def init_seed(self, key: jax.Array) -> SeedState:
@@ -99,8 +100,10 @@ class Trainer:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
         every device, or the most that divide the seed count evenly)."""
         sharding = seed_sharding(seed_keys.shape[0], devices)
+        if sharding not in self._init:
+            self._init[sharding] = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)
         # numpy in: every process passes the same keys, which jit then treats as replicated
-        seeds = jax.jit(jax.vmap(self.init_seed), out_shardings=sharding)(np.asarray(seed_keys))
+        seeds = self._init[sharding](np.asarray(seed_keys))
         zero = jnp.zeros((), jnp.int32)
         return _placed(TrainState(seeds, zero, jnp.copy(zero)), sharding)
 
@@ -394,16 +397,18 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
                   max_replay_size=max_replay_size, min_replay_size=min_replay_size,
                   normalize_observations=normalize_observations))
     cfg, num_timesteps, episode_length = plan.config, plan.num_timesteps, plan.episode_length
-    trainer = make_train(cfg, plan.env, num_envs=num_envs, episode_length=episode_length,
-                         num_timesteps=num_timesteps, num_eval_envs=num_eval_envs,
-                         eval_env=plan.eval_env)
+    sizes = dict(num_envs=num_envs, episode_length=episode_length, num_timesteps=num_timesteps,
+                 num_eval_envs=num_eval_envs)
+    named = (isinstance(environment, str) and isinstance(eval_env, (str, type(None)))
+             and wrap_env_fn is None and randomization_fn is None)
+    key = ((environment, eval_env, action_repeat, wrap_env, obs_key, deterministic_eval, cfg,
+            tuple(sizes.items())) if named else None)
+    trainer, make_policy, evaluator = _reusable(
+        key, lambda: _build(cfg, plan.env, plan.eval_env, deterministic_eval, **sizes))
     check_memory(trainer, num_seeds)
     meta = checkpoint.run_meta(cfg, environment, num_envs, episode_length, num_seeds, seed,
                                num_timesteps, trainer.obs_dim, trainer.action_dim)
     ts = trainer.init(seed_keys(seed, num_seeds), brax_compat.local_devices(max_devices_per_host))
-    make_policy = policy_factory(trainer)
-    make_policy.config = cfg
-    evaluator = brax_compat.Evaluator(trainer, make_policy, deterministic_eval)
 
     def report(native: Metrics | None, ep: int) -> Metrics:
         """What progress_fn gets: the trainer's metrics, or Brax's with their own evaluation (on
@@ -453,6 +458,40 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
         metrics = _evaluation(trainer, ts, num_epochs - 1, seed, num_seeds)
         metrics = report(metrics, num_epochs - 1)
     return make_policy, hosts.to_host(params_of(trainer, ts)), metrics
+
+
+# The trainers of the last few train() calls whose envs were given by name (built here, so no
+# caller can change them between calls): a repeated call with the same arguments (the next seed
+# of a sweep, a resume, a notebook cell run again) reuses their compiled programs instead of
+# tracing and compiling them again.
+_REUSABLE: dict[tuple, tuple[Trainer, Callable, Any]] = {}
+_REUSABLE_MAX = 4
+
+
+def _reusable(key: tuple | None, build: Callable[[], tuple[Trainer, Callable, Any]]
+              ) -> tuple[Trainer, Callable, Any]:
+    try:
+        hash(key)
+    except TypeError:  # a config restored from JSON may hold lists
+        key = None
+    if key is None:
+        return build()
+    built = _REUSABLE.pop(key, None) or build()
+    _REUSABLE[key] = built  # the most recent last
+    while len(_REUSABLE) > _REUSABLE_MAX:
+        _REUSABLE.pop(next(iter(_REUSABLE)))
+    return built
+
+
+def _build(cfg: ESACConfig, env: Any, eval_env: Any, deterministic_eval: bool,
+           **sizes: int) -> tuple[Trainer, Callable, Any]:
+    """A trainer, its make_policy (carrying the effective config) and Brax's evaluator."""
+    from esac_mjx import brax_compat
+
+    trainer = make_train(cfg, env, eval_env=eval_env, **sizes)
+    make_policy = policy_factory(trainer)
+    make_policy.config = cfg
+    return trainer, make_policy, brax_compat.Evaluator(trainer, make_policy, deterministic_eval)
 
 
 def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds: int) -> Metrics:

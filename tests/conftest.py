@@ -20,11 +20,12 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import pytest
 
-# One tiny CLI run shared by the run-output and render tests (each training costs a compile), on
-# the plain-JAX twin of point_mass (the same task; its programs compile ~2x faster than MJX's).
+# One tiny CLI run shared by the run-output, render and sharding tests (each training costs a
+# compile), on the plain-JAX twin of point_mass (the same task; its programs compile ~2x faster
+# than MJX's). Four seeds, so the sharding test can split them over 2 processes x 2 devices.
 TINY_RUN = ["--env", "point_mass_jax", "--num-timesteps", "64", "--num-envs", "2",
             "--num-evals", "2", "--episode-length", "8", "--num-eval-envs", "2",
-            "--num-seeds", "2", "--hidden", "16,16",
+            "--num-seeds", "4", "--hidden", "16,16",
             "--critic-hidden", "16,16", "--num-heads", "2", "--denoise-steps", "4",
             "--num-particles", "4", "--num-mc", "4", "--batch-size", "8", "--warmup-steps", "16",
             "--eval-candidates", "4", "--tide-window", "8"]

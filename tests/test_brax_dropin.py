@@ -145,19 +145,21 @@ def test_training_wrappers_are_taken_apart_and_refused_where_they_cannot_be():
 
 
 def test_action_repeat_and_domain_randomization_step_as_written():
-    env = envs.make_env("point_mass")
     key = jax.random.PRNGKey(4)
     act = jnp.array([0.7, -0.3])
-    st = jax.jit(env.reset)(key)
-    rep = envs.ActionRepeat(env, 3)
+    twin = envs.make_env("point_mass_jax")  # ActionRepeat is the same for any env
+    st = jax.jit(twin.reset)(key)
+    rep = envs.ActionRepeat(twin, 3)
     out = jax.jit(rep.step)(st, act)
-    ref, reward, step = st, 0.0, jax.jit(env.step)
+    ref, reward, step = st, 0.0, jax.jit(twin.step)
     for _ in range(3):
         ref = step(ref, act)
         reward += float(ref.reward)
     np.testing.assert_allclose(np.asarray(out.obs), np.asarray(ref.obs), rtol=1e-5, atol=1e-6)
     assert float(out.reward) == pytest.approx(reward, rel=1e-5)
-    assert rep.dt == pytest.approx(3 * env.dt)
+    assert rep.dt == pytest.approx(3 * twin.dt)
+
+    env = envs.make_env("point_mass")  # domain randomisation swaps MJX models
 
     factors = np.array([0.25, 1.0, 8.0])
 
@@ -174,15 +176,20 @@ def test_action_repeat_and_domain_randomization_step_as_written():
     assert set(idx) == {0, 1, 2}   # 16 draws of 3 models
     nxt = jax.jit(jax.vmap(dr.step, in_axes=(0, None)))(sts, act)
     assert np.array_equal(np.asarray(nxt.info[dr.MODEL_KEY]), idx)
-    for i in range(3):   # the same step on an env whose damping is set by hand
-        manual = envs.make_env("point_mass")
-        damping = env.sys.dof_damping * factors[i]
+    manual = envs.make_env("point_mass")
+
+    @jax.jit
+    def step_with(damping, s):  # the same step on an env whose damping is set by hand
         manual.unwrapped.sys = env.sys.tree_replace({"dof_damping": damping})
-        s_i = jax.tree_util.tree_map(lambda x: x[idx == i], sts)
-        s_i = s_i.replace(info={})
-        want = jax.jit(jax.vmap(manual.step, in_axes=(0, None)))(s_i, act)
-        np.testing.assert_allclose(np.asarray(nxt.obs)[idx == i], np.asarray(want.obs), rtol=1e-5,
-                                   atol=1e-6)
+        try:
+            return jax.vmap(manual.step, in_axes=(0, None))(s, act)
+        finally:
+            manual.unwrapped.sys = env.sys
+
+    for i in range(3):
+        want = step_with(env.sys.dof_damping * factors[i], sts.replace(info={}))
+        np.testing.assert_allclose(np.asarray(nxt.obs)[idx == i], np.asarray(want.obs)[idx == i],
+                                   rtol=1e-5, atol=1e-6)
     assert float(np.abs(np.asarray(env.sys.dof_damping) - 1.0).max()) == 0.0  # swapped back
 
 

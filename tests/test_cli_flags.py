@@ -240,9 +240,9 @@ def test_new_run_from_config_file_with_wandb(tiny_run, tmp_path, fake_wandb, mon
     assert rec["cli"] == {**saved["cli"], "seed": 3, "no_checkpoint": True}
     assert rec["from_config"] == str(tiny_run / "config.json") and rec["resumes"] == []
     rows = [json.loads(line) for line in (new / "metrics.jsonl").read_text().splitlines()]
-    assert {r["seed"] for r in rows} == {3, 4} and not (new / "checkpoints").exists()
+    assert {r["seed"] for r in rows} == {3, 4, 5, 6} and not (new / "checkpoints").exists()
     assert len(fake_wandb.runs) == saved["cli"]["num_seeds"]
-    for run, s in zip(fake_wandb.runs, (3, 4)):
+    for run, s in zip(fake_wandb.runs, (3, 4, 5, 6), strict=True):
         assert run.kw["mode"] == "offline" and run.kw["project"] == "esac-mjx"
         assert run.kw["dir"] == str(new) and run.kw["config"]["seed"] == s
         assert run.kw["config"]["hidden"] == saved["config"]["hidden"]

@@ -84,9 +84,9 @@ def test_cli_rejects_bad_value(capsys, tmp_path):
 def test_cli_tiny_run_writes_outputs(tiny_run):
     d = tiny_run
     cfg = json.loads((d / "config.json").read_text())
-    assert cfg["config"]["hidden"] == [16, 16] and cfg["cli"]["num_seeds"] == 2
+    assert cfg["config"]["hidden"] == [16, 16] and cfg["cli"]["num_seeds"] == 4
     rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 4 and {r["seed"] for r in rows} == {0, 1}
+    assert len(rows) == 8 and {r["seed"] for r in rows} == {0, 1, 2, 3}
     assert rows[-1]["env_steps"] == 64 and "eval_return_mean" in rows[-1] and "tide_rho" in rows[-1]
     assert 0 < rows[-1]["diag_head_cosine"] <= 1 and rows[-1]["diag_critic_distance_ratio"] > 0
     assert os.path.isdir(d / "checkpoints")

@@ -46,8 +46,8 @@ def test_bad_run_dirs_fail_clearly(run, tmp_path, capsys):
     (bare / "config.json").write_text((run / "config.json").read_text())
     assert render.main([str(bare)]) == 2
     assert "no checkpoint under" in capsys.readouterr().err
-    assert render.main([str(run), "--seed-index", "3"]) == 2
-    assert "out of range: the run has 2 seed(s)" in capsys.readouterr().err
+    assert render.main([str(run), "--seed-index", "4"]) == 2
+    assert "out of range: the run has 4 seed(s)" in capsys.readouterr().err
     assert render.main([str(run), "--step", "7"]) == 2
     assert "no checkpoint step 7; kept: [1, 2]" in capsys.readouterr().err
     assert not list(tmp_path.rglob("rollout.*"))

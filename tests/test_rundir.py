@@ -125,7 +125,8 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path):
                       "--quiet", *TINY_RUN, cwd=tmp_path)
     assert rc == 0, err[-3000:]
     rows = _rows(run)  # only the new run's rows, all of its checkpoints saved
-    assert sorted((r["epoch"], r["seed"]) for r in rows) == [(0, 1), (0, 2), (1, 1), (1, 2)]
+    assert (sorted((r["epoch"], r["seed"]) for r in rows)
+            == [(e, s) for e in (0, 1) for s in (1, 2, 3, 4)])
     assert sorted(os.listdir(run / "checkpoints")) == ["1", "2"]
     meta = json.loads((run / "checkpoints" / "2" / "meta" / "metadata").read_text())
     assert meta["seed"] == 1 and "Skipping save" not in err
@@ -150,7 +151,7 @@ def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path):
     # esac-eval on garbage meta in the newest checkpoint: skipped with one line.
     bad_meta = _copy(tiny_run, tmp_path / "bad_meta")
     (bad_meta / "checkpoints" / "2" / "meta" / "metadata").write_text("garbage")
-    procs = [_start("--resume", str(corrupt), "--quiet", cwd=tmp_path),
+    procs = [_start("--resume", str(corrupt), "--quiet", "--no-render", cwd=tmp_path),
              _start("--resume", str(lost), "--quiet", "--no-render", cwd=tmp_path),
              _start(str(bad_meta), "--episodes", "2", cwd=tmp_path, module="eval")]
     (rc_c, out_c, err_c), (rc_l, out_l, err_l), (rc_e, out_e, err_e) = [_finish(p) for p in procs]

@@ -24,12 +24,12 @@ def _png(path) -> bool:
 
 def test_run_dir_outputs(run, capsys):
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["cli"]["num_seeds"] == 2 and cfg["command"].startswith("esac-train --logdir")
+    assert cfg["cli"]["num_seeds"] == 4 and cfg["command"].startswith("esac-train --logdir")
     rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 4 and (sorted((r["epoch"], r["seed"]) for r in rows)
-                               == [(0, 0), (0, 1), (1, 0), (1, 1)])
+    assert (sorted((r["epoch"], r["seed"]) for r in rows)
+            == [(e, s) for e in (0, 1) for s in range(4)])
     assert all(isinstance(r["eval_return_mean"], float) and r["nonfinite"] == [] for r in rows)
-    for s in (0, 1):
+    for s in range(4):
         assert any(f.startswith("events.out.tfevents")
                    for f in os.listdir(run / "tb" / f"seed_{s}"))
     for name in ("returns.png", "diagnostics.png", "throughput.png"):

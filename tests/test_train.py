@@ -138,14 +138,17 @@ def test_training_updates_and_resets(trainer):
     assert 0 < int(ts.seeds.replay.size[0]) <= trainer.capacity
 
 
-# ESAC on the plain-JAX twin (the same task, cheaper to compile and step); SAC through MJX.
-@pytest.mark.parametrize("env,preset,steps,threshold",
-                         [("point_mass_jax", "quick", 8_000, -40.0),
-                          ("point_mass", "quick_sac", 6_000, -25.0)])
-def test_learns_point_mass(env, preset, steps, threshold, optimized_compile):
-    # A random policy scores about -80 (and far worse once it drifts off); a learned one -5..-15.
-    _, params, m = esac_mjx.train(env, steps, config=presets.get(preset), num_envs=4,
-                                  episode_length=100, num_evals=2, num_eval_envs=8,
+# On the plain-JAX twin of point_mass (its dynamics are MJX's to float32 rounding: test_envs).
+@pytest.mark.parametrize("preset,over,steps,threshold",
+                         [("quick", dict(batch_size=64), 8_000, -40.0),
+                          ("quick_sac", {}, 6_000, -25.0)])
+def test_learns_point_mass(preset, over, steps, threshold, request):
+    # A random policy scores about -80, an untrained deterministic one (it drifts off) about
+    # -3000, a learned one -5..-25.
+    if preset == "quick":  # its updates, not its compile, are the cost
+        request.getfixturevalue("optimized_compile")
+    _, params, m = esac_mjx.train("point_mass_jax", steps, config=presets.get(preset, **over),
+                                  num_envs=4, episode_length=100, num_evals=2, num_eval_envs=8,
                                   native_metrics=True)
     assert float(m["eval_return_mean"][0]) > threshold, m["eval_return_mean"]
     assert jax.tree_util.tree_leaves(params["policy"])[0].shape[0] == 1  # seed axis kept
