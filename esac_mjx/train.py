@@ -433,7 +433,8 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
     try:
         for ep in range(start_epoch, num_epochs):
             length = min(epoch_len, trainer.num_iterations - ep * epoch_len)
-            metrics, ts = _run_epoch(trainer, ts, length, ep, seed, num_seeds, t_start)
+            metrics, ts = _run_epoch(trainer, ts, length, ep, seed, num_seeds, t_start,
+                                     evaluate=native_metrics)
             if trainer.probe_ready(ts):
                 d = trainer.diagnose(ts, init_critic, trainer.probe_batch(ts),
                                      _eval_keys(seed + 7, num_seeds, ep))
@@ -455,7 +456,7 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
     if not metrics and restore_checkpoint_path:
         # Restored at the end (a run stopped after its last checkpoint, before its caller had the
         # metrics): the last epoch's evaluation again, on that epoch's own key stream.
-        metrics = _evaluation(trainer, ts, num_epochs - 1, seed, num_seeds)
+        metrics = _evaluation(trainer, ts, num_epochs - 1, seed, num_seeds, native_metrics)
         metrics = report(metrics, num_epochs - 1)
     return make_policy, hosts.to_host(params_of(trainer, ts)), metrics
 
@@ -494,16 +495,20 @@ def _build(cfg: ESACConfig, env: Any, eval_env: Any, deterministic_eval: bool,
     return trainer, make_policy, brax_compat.Evaluator(trainer, make_policy, deterministic_eval)
 
 
-def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds: int) -> Metrics:
-    """Epoch `ep`'s evaluation (on that epoch's own key stream) and step counters."""
-    returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
-    return {"epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps),
-            "eval_return_mean": returns.mean(axis=1), "eval_return_std": returns.std(axis=1)}
+def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds: int,
+                evaluate: bool = True) -> Metrics:
+    """Step counters and epoch `ep`'s evaluation (on that epoch's own key stream); not
+    `evaluate`: the counters alone (Brax's metrics come from Brax's own evaluation)."""
+    out = {"epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps)}
+    if evaluate:
+        returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
+        out.update(eval_return_mean=returns.mean(axis=1), eval_return_std=returns.std(axis=1))
+    return out
 
 
 def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int, num_seeds: int,
-               t_start: float) -> tuple[Metrics, TrainState]:
-    """One compiled epoch, then evaluation and host-side metrics."""
+               t_start: float, evaluate: bool) -> tuple[Metrics, TrainState]:
+    """One compiled epoch, then evaluation (if `evaluate`) and host-side metrics."""
     t0 = time.time()
     g0 = int(ts.grad_steps)
     ts, m = trainer.epoch(ts, length)
@@ -511,7 +516,7 @@ def _run_epoch(trainer: Trainer, ts: TrainState, length: int, ep: int, seed: int
     dt = time.time() - t0
     metrics = {k: np.asarray(v) for k, v in m.items()}
     first_bad = int(np.min(metrics.pop("first_nonfinite_iter")))
-    metrics.update(_evaluation(trainer, ts, ep, seed, num_seeds))
+    metrics.update(_evaluation(trainer, ts, ep, seed, num_seeds, evaluate))
     metrics.update({
         "env_steps_per_s": length * trainer.num_envs / dt,
         "updates_per_s": (int(ts.grad_steps) - g0) / dt,

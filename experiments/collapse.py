@@ -168,12 +168,13 @@ def main(argv=None) -> int:
                     "restore_checkpoint_path": restore}
             print(f"{mode}: " + (f"resuming {restore}" if restore else f"checkpoints in {mdir}"),
                   flush=True)
-        env = envs.make_env(a.env)
-        mp, params, _ = esac_mjx.train(env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
+        # by name: a repeated call (a resume) reuses the trainer of the last one
+        mp, params, _ = esac_mjx.train(a.env, a.num_timesteps, config=cfg, num_envs=a.num_envs,
                                        episode_length=a.episode_length, num_seeds=a.num_seeds,
                                        num_evals=a.num_evals, progress_fn=progress,
                                        native_metrics=True, **ckpt)
-        save_candidates(a.out_dir, mode, env, cfg, jax.tree_util.tree_map(lambda x: x[0], params))
+        seed0 = jax.tree_util.tree_map(lambda x: x[0], params)
+        save_candidates(a.out_dir, mode, envs.make_env(a.env), cfg, seed0)
         plot_dir(a.out_dir)  # after each mode, so a run cut short still leaves its figures
     return 0
 

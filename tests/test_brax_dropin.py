@@ -81,7 +81,10 @@ def _check_reports(seen, x_data, steps):
     assert not [k for k in last if not k.startswith(("eval/", "training/"))]
 
 
-def test_brax_notebook_cell_unchanged_with_action_repeat_and_randomization():
+def test_brax_notebook_cell_unchanged_with_action_repeat_and_randomization(monkeypatch):
+    from esac_mjx.train import Trainer
+    native_evals = []  # Brax's metrics come from Brax's evaluation alone, not a second one
+    monkeypatch.setattr(Trainer, "evaluate", lambda *a: native_evals.append(a))
     env = envs.make_env("point_mass")
     factors = jnp.array([0.5, 1.0, 4.0])
 
@@ -94,7 +97,7 @@ def test_brax_notebook_cell_unchanged_with_action_repeat_and_randomization():
         esac_mjx.train, env, action_repeat=2, randomization_fn=randomization_fn)
     # Brax counts: 128 env steps = 64 actions of 2 env steps; evals at 0 and after 2 epochs.
     _check_reports(seen, x_data, [0, 64, 128])
-    assert metrics == seen[-1]
+    assert metrics == seen[-1] and native_evals == []
     # point_mass never terminates: every episode is the time limit, in Brax's (env-step) units
     assert [m["eval/avg_episode_length"] for m in seen] == [40.0] * 3
     assert seen[-1]["training/env_steps"] == 128.0 and seen[-1]["training/grad_steps"] > 0
