@@ -1,7 +1,8 @@
 """A CLI run's outputs beside config.json and checkpoints/: metrics.jsonl (one row per epoch per
 seed), TensorBoard event files (tb/seed_<n>/, step = env steps), optionally Weights & Biases runs
-(one per seed, the same keys and steps, files under wandb/), plots/*.png redrawn after each
-evaluation, a progress line per epoch, and summary.md at the end.
+(one per seed, the same keys and steps, files under wandb/), plots/*.png redrawn after an
+evaluation at most once every `plot_every_s` seconds and at the end, a progress line per epoch,
+and summary.md at the end.
 
 Everything here works on the host-side metrics that `train` hands to `progress_fn` (numpy arrays
 with a leading seed axis, or scalars): it never touches a device array, so it adds no host sync.
@@ -77,12 +78,16 @@ class RunLog:
                  tensorboard: bool = True, plots: bool = True, resumed: bool = False,
                  prefix: str = "[esac-train]",
                  saved_metrics: dict[int, dict[str, Any]] | None = None,
-                 notes: Sequence[tuple[str, str]] = (), wandb: dict[str, Any] | None = None):
+                 notes: Sequence[tuple[str, str]] = (), wandb: dict[str, Any] | None = None,
+                 plot_every_s: float = 60.0):
         """`saved_metrics` ({checkpoint step: the epoch metrics it was saved with}) lets a resumed
         run rebuild rows that a kill cut off after their checkpoint; `notes` are extra
         (name, value) rows of the summary table; `wandb`, keywords of `wandb.init` (e.g.
         project, mode), turns on W&B logging: one run per seed, its config the config.json's
-        config and cli (with that seed), grouped by the run directory's name."""
+        config and cli (with that seed), grouped by the run directory's name. Drawing the plots
+        takes seconds of the host's time, during which training waits: they are redrawn once
+        `plot_every_s` seconds have passed since the last drawing (or since the start), and at
+        `finish`."""
         self.run_dir, self.num_seeds, self.seed = run_dir, num_seeds, seed
         self.num_timesteps, self.command = num_timesteps, command
         self.quiet, self.resumed = quiet, resumed
@@ -99,7 +104,8 @@ class RunLog:
         self.session_epochs: list[dict[str, Any]] = []  # this process's epochs: step, time, rate
         self.t0 = time.time()
         self._warned: set[str] = set()
-        self.plots = plots
+        self.plots, self.plot_every_s = plots, plot_every_s
+        self._drawn = (self.t0, len(self.rows))  # when, and with how many rows
         self._tensorboard_on = tensorboard
         self.writers: list[Any] | None = None
         self._wandb_init = wandb
@@ -172,7 +178,7 @@ class RunLog:
         rate = metrics.get("env_steps_per_s")
         self.session_epochs.append({"step": int(step), "time": now,
                                     "rate": float(rate) if rate is not None else float("nan")})
-        if self.plots:
+        if self.plots and now - self._drawn[0] >= self.plot_every_s:
             self.redraw()
         if not self.quiet:
             print(self.progress_line(int(step), metrics, now), flush=True)
@@ -237,6 +243,7 @@ class RunLog:
 
     def redraw(self) -> list[str]:
         """plots/returns.png, diagnostics.png, throughput.png from every row so far."""
+        self._drawn = (time.time(), len(self.rows))
         try:
             from esac_mjx import plots
             return plots.plot_run(self.rows, self.plots_dir, self.title)
@@ -316,7 +323,10 @@ class RunLog:
         return "\n".join(lines) + "\n"
 
     def finish(self, status: str = "finished") -> str:
-        """Write summary.md (also after an error: `status` says so); close TensorBoard and W&B."""
+        """Draw the plots (if rows came since the last drawing) and write summary.md (also after
+        an error: `status` says so); close TensorBoard and W&B."""
+        if self.plots and self._drawn[1] != len(self.rows):
+            self.redraw()
         if self.writers:
             for w in self.writers:
                 try:

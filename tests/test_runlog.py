@@ -70,12 +70,32 @@ def test_esac_eval(run, capsys):
 
 def test_plotting_never_crashes_training(tmp_path, monkeypatch):
     log = runlog.RunLog(str(tmp_path / "r"), num_seeds=1, num_timesteps=10, tensorboard=False,
-                        quiet=True)
+                        quiet=True, plot_every_s=0)
     monkeypatch.setattr(plots, "plot_run", lambda *a, **k: 1 / 0)
     with pytest.warns(RuntimeWarning, match="plotting failed"):
         log.log(10, {"env_steps": 10, "epoch": 0, "eval_return_mean": np.array([1.0]),
                      "env_steps_per_s": 5.0})
     assert "1.00 ± 0.00" in open(log.finish()).read()
+
+
+def test_plots_redrawn_at_most_every_plot_every_s_and_at_finish(tmp_path, monkeypatch):
+    drawn, clock = [], [1000.0]
+    monkeypatch.setattr(plots, "plot_run", lambda rows, *a, **k: drawn.append(len(rows)) or [])
+    monkeypatch.setattr(runlog.time, "time", lambda: clock[0])
+    log = runlog.RunLog(str(tmp_path / "r"), num_seeds=1, num_timesteps=40, tensorboard=False,
+                        quiet=True, plot_every_s=60)
+    for t, epoch, want in ((1010, 0, []), (1061, 1, [2]), (1070, 2, [2]), (1150, 3, [2, 4])):
+        clock[0] = t
+        log.log(10 * (epoch + 1), {"env_steps": 10 * (epoch + 1), "epoch": epoch,
+                                   "eval_return_mean": np.array([1.0]), "env_steps_per_s": 5.0})
+        assert drawn == want, (t, drawn)
+    log.finish()
+    assert drawn == [2, 4]  # nothing new since the last drawing
+    log = runlog.RunLog(str(tmp_path / "s"), num_seeds=1, num_timesteps=10, tensorboard=False,
+                        quiet=True)
+    log.log(10, {"env_steps": 10, "epoch": 0, "eval_return_mean": np.array([1.0])})
+    log.finish()
+    assert drawn == [2, 4, 1]  # a run shorter than plot_every_s: drawn once, at the end
 
 
 def test_split_seeds_and_progress_line(tmp_path):
