@@ -105,15 +105,16 @@ def test_thompson_acts_with_each_envs_own_head():
 
 
 def test_sac_act_and_update():
-    cfg = presets.get("quick_sac", batch_size=8)
+    cfg = presets.get("quick_sac", batch_size=8, hidden=(16, 16), critic_hidden=(16, 16))
     ag = Agent(cfg, OBS, ACT, total_updates=10)
-    st = ag.init(jax.random.PRNGKey(0))
-    a, _, _ = ag.act(st, ag.init_explore(jax.random.PRNGKey(1), E), jnp.ones((E, OBS)),
-                     jax.random.PRNGKey(2))
-    assert a.shape == (E, ACT)
-    st2, m = ag.critic_step(st, batch(jax.random.PRNGKey(3)), jax.random.PRNGKey(4))
-    st3, mp = ag.policy_step(st2, batch(jax.random.PRNGKey(3)), jax.random.PRNGKey(5))
-    assert np.isfinite(float(mp["policy_loss"])) and np.isfinite(float(mp["log_prob"]))
+    st = jax.jit(ag.init)(jax.random.PRNGKey(0))  # jitted: eager dispatch costs far more here
+    a, _, _ = jax.jit(ag.act)(st, ag.init_explore(jax.random.PRNGKey(1), E), jnp.ones((E, OBS)),
+                              jax.random.PRNGKey(2))
+    assert a.shape == (E, ACT) and bool(jnp.all(jnp.abs(a) <= 1.0))
+    st2, m = jax.jit(ag.critic_step)(st, batch(jax.random.PRNGKey(3)), jax.random.PRNGKey(4))
+    st3, mp = jax.jit(ag.policy_step)(st2, batch(jax.random.PRNGKey(3)), jax.random.PRNGKey(5))
+    assert np.isfinite(float(m["critic_loss"])) and np.isfinite(float(mp["policy_loss"]))
+    assert np.isfinite(float(mp["log_prob"]))
 
 
 def test_shared_critic_gives_identical_weights_independent_differs():
