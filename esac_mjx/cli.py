@@ -200,8 +200,8 @@ def _run(args: argparse.Namespace, command: str, run_dir: str, cfg: ESACConfig, 
     import jax
 
     from esac_mjx import checkpoint, hosts
+    from esac_mjx.loop import train
     from esac_mjx.runlog import RunLog
-    from esac_mjx.train import train
 
     main_process = hosts.is_main()
     ckpt_dir = os.path.join(run_dir, "checkpoints")

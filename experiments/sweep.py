@@ -220,7 +220,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
     import jax
 
     from esac_mjx import envs, presets
-    from esac_mjx.train import train
+    from esac_mjx.loop import train
     from esac_mjx.validation import check_train_args
 
     num_seeds = int(grid.get("num_seeds", 1))

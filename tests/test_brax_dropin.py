@@ -249,7 +249,7 @@ def test_esac_train_run_log_gets_the_trainer_metrics():
 # ------------------------------------------------------------------ refusals
 def test_refusals_come_before_anything_is_built(monkeypatch):
     monkeypatch.setattr(brax_compat, "prepare_env", _fail)
-    monkeypatch.setattr(sys.modules["esac_mjx.train"], "make_train", _fail)
+    monkeypatch.setattr(sys.modules["esac_mjx.loop"], "make_train", _fail)
     run = functools.partial(esac_mjx.train, "point_mass", 64, 20, num_envs=2, num_evals=1,
                             config=TINY)
     cases = [

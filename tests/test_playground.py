@@ -56,7 +56,7 @@ def test_missing_extra_fails_clearly_before_compiling(no_playground, monkeypatch
     with pytest.raises(ImportError, match=INSTALL):
         check_train_args(environment="playground:CheetahRun", config=cfg, **ARGS)
     monkeypatch.setattr(envs, "make_env", _fail)
-    monkeypatch.setattr(sys.modules["esac_mjx.train"], "make_train", _fail)
+    monkeypatch.setattr(sys.modules["esac_mjx.loop"], "make_train", _fail)
     with pytest.raises(ImportError, match=INSTALL):
         esac_mjx.train("playground:CheetahRun", 64, config=cfg, num_envs=2, episode_length=20,
                        num_evals=1, num_eval_envs=2)
