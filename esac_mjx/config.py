@@ -140,6 +140,13 @@ class ESACConfig:
         """K critics, but twin critics when K = 1 (SDAC)."""
         return max(self.num_heads, 2)
 
+    def __post_init__(self):
+        # Widths may come as lists (a config.json read back): held as the declared tuples, so a
+        # config stays hashable and equal to the one it was saved from.
+        for name in ("hidden", "critic_hidden"):
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
+
     @property
     def chain_scan_unroll(self) -> int:
         """chain_unroll as the chains' lax.scan gets it: at most T (a full unroll)."""

@@ -104,3 +104,10 @@ def test_cli_refuses_abbreviations_and_leaves_no_stub(capsys, tmp_path):
     assert "num_envs=0" in capsys.readouterr().err and not stub.exists()
     assert cli.main(["--num-evals", "99", "--num-timesteps", "8", "--logdir", str(stub)]) == 2
     assert "num_evals=99" in capsys.readouterr().err and not stub.exists()
+
+
+def test_widths_given_as_lists_are_held_as_tuples():
+    """A config rebuilt from config.json (lists) equals, and hashes as, the one saved."""
+    listed, declared = presets.get("quick", hidden=[16, 16]), presets.get("quick", hidden=(16, 16))
+    assert listed == declared and hash(listed) == hash(declared) and listed.hidden == (16, 16)
+    assert ESACConfig(critic_hidden=[8]).critic_hidden == (8,)
