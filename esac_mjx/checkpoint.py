@@ -312,8 +312,7 @@ def load_params(path: str, step: int | None = None, seed_index: int = 0,
                 with quiet_failures():
                     meta = _read_meta(mgr, s)
                     fields = {f.name for f in dataclasses.fields(ESACConfig)}
-                    cfg = ESACConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                        for k, v in meta["config"].items() if k in fields})
+                    cfg = ESACConfig(**{k: v for k, v in meta["config"].items() if k in fields})
                     params = mgr.restore(s, args=ocp.args.Composite(
                         policy=ocp.args.StandardRestore(_local_target(path, s))))["policy"]
                     params = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)

@@ -141,11 +141,11 @@ class ESACConfig:
         return max(self.num_heads, 2)
 
     def __post_init__(self):
-        # Widths may come as lists (a config.json read back): held as the declared tuples, so a
-        # config stays hashable and equal to the one it was saved from.
-        for name in ("hidden", "critic_hidden"):
-            if isinstance(getattr(self, name), list):
-                object.__setattr__(self, name, tuple(getattr(self, name)))
+        # Sequences may come as lists (a config.json read back): held as tuples, so a config
+        # stays hashable and equal to the one it was saved from.
+        for f in dataclasses.fields(self):
+            if isinstance(getattr(self, f.name), list):
+                object.__setattr__(self, f.name, tuple(getattr(self, f.name)))
 
     @property
     def chain_scan_unroll(self) -> int:
