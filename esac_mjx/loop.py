@@ -13,9 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx import diagnostics, hosts
+from esac_mjx import brax_compat, checkpoint, diagnostics, hosts
 from esac_mjx.config import ESACConfig
 from esac_mjx.train import Trainer, TrainState, make_train, params_of, policy_factory, seed_keys
+from esac_mjx.validation import check_memory
 
 Metrics = dict[str, Any]
 
@@ -61,9 +62,6 @@ def train(environment: Any, num_timesteps: int, episode_length: int = 1000, *,
     evaluation, none at step 0, and the trainer's own metric dict (numpy arrays with a seed axis,
     as metrics.jsonl has them) for progress_fn and the return; None (default): True when
     progress_fn is the method of an object that asks for it (`RunLog.native_metrics`)."""
-    from esac_mjx import brax_compat, checkpoint
-    from esac_mjx.validation import check_memory
-
     brax_compat.refuse(unsupported, [p for p in inspect.signature(train).parameters
                                      if p != "unsupported"])
     native_metrics = brax_compat.wants_native(native_metrics, progress_fn)
@@ -154,10 +152,6 @@ _REUSABLE_MAX = 4
 
 def _reusable(key: tuple | None, build: Callable[[], tuple[Trainer, Callable, Any]]
               ) -> tuple[Trainer, Callable, Any]:
-    try:
-        hash(key)
-    except TypeError:  # a config restored from JSON may hold lists
-        key = None
     if key is None:
         return build()
     built = _REUSABLE.pop(key, None) or build()
@@ -170,8 +164,6 @@ def _reusable(key: tuple | None, build: Callable[[], tuple[Trainer, Callable, An
 def _build(cfg: ESACConfig, env: Any, eval_env: Any, deterministic_eval: bool,
            **sizes: int) -> tuple[Trainer, Callable, Any]:
     """A trainer, its make_policy (carrying the effective config) and Brax's evaluator."""
-    from esac_mjx import brax_compat
-
     trainer = make_train(cfg, env, eval_env=eval_env, **sizes)
     make_policy = policy_factory(trainer)
     make_policy.config = cfg
