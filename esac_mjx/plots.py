@@ -73,12 +73,19 @@ def mean_std(vals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------- drawing
-def _figure(nrows: int = 1, ncols: int = 1, size: tuple[float, float] = (7.0, 4.5)):
+def _figure(nrows: int = 1, ncols: int = 1, size: tuple[float, float] = (7.0, 4.5),
+            suptitle: bool = False):
+    """A figure with fixed margins in inches: matplotlib's constrained layout measures every
+    text again on each draw, which doubled the time of a 12-panel diagnostics figure (~6 s)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=size, layout="constrained")
+    w, h = size
+    fig = Figure(figsize=size)
     FigureCanvasAgg(fig)
+    top = 0.35 + (0.35 if suptitle else 0.0)
+    fig.subplots_adjust(left=0.75 / w, right=1 - 0.2 / w, bottom=0.55 / h, top=1 - top / h,
+                        wspace=0.35, hspace=0.6 if nrows > 1 else 0.2)
     axes = fig.subplots(nrows, ncols, squeeze=False)
     return fig, axes
 
@@ -140,7 +147,7 @@ def plot_diagnostics(rows: Rows, path: str, title: str = "") -> str | None:
         return None
     ncols = min(3, len(keys))
     nrows = -(-len(keys) // ncols)
-    fig, axes = _figure(nrows, ncols, size=(4.2 * ncols, 3.0 * nrows))
+    fig, axes = _figure(nrows, ncols, size=(4.2 * ncols, 3.0 * nrows), suptitle=bool(title))
     for i, ax in enumerate(axes.flat):
         if i >= len(keys):
             ax.set_visible(False)
