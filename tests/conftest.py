@@ -11,7 +11,7 @@ os.environ.setdefault("XLA_FLAGS",
 # program, so entries from older code are simply never hit.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), f"esac-mjx-test-jax-cache-{os.getuid()}"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # Tests run tiny programs, so compiling them costs far more than running them: skip XLA's
 # expensive LLVM passes (measured on 2 cores, a tiny ESAC epoch's init + first epoch + first
 # evaluation: 55 s -> 32 s to compile; running it got slower, 0.03 s -> 0.15 s). An env var so

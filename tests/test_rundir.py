@@ -1,6 +1,8 @@
-"""What esac-train does with its run directory, in real subprocesses: refusals before anything is
-written, the lock (with a real kill -9), --overwrite, corrupt checkpoints and lost metrics rows on
---resume, and a real full disk (a small tmpfs, where root may mount one)."""
+"""What esac-train does with its run directory: refusals before anything is written (exit code 2,
+one line; two from a real `python -m esac_mjx.cli` process), the lock (a real second process, a
+real kill -9), --overwrite, corrupt checkpoints and lost metrics rows on --resume, and a real full
+disk (a small tmpfs, where root may mount one). Runs that need no process of their own run in
+this one, where they reuse the trainer this test worker built for TINY_RUN."""
 from __future__ import annotations
 
 import json
@@ -28,12 +30,9 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": path}
 
 
-def _start(*args: str, cwd: Path, module: str = "esac_mjx.cli") -> subprocess.Popen:
-    code = ("import sys; from esac_mjx.cli import eval_main; sys.exit(eval_main(sys.argv[1:]))"
-            if module == "eval" else None)
-    cmd = [sys.executable, "-c", code, *args] if code else [sys.executable, "-m", module, *args]
-    return subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+def _start(*args: str, cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "esac_mjx.cli", *args], cwd=cwd, env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _finish(p: subprocess.Popen) -> tuple[int, str, str]:
@@ -46,8 +45,16 @@ def _finish(p: subprocess.Popen) -> tuple[int, str, str]:
     return p.returncode, out, err
 
 
-def _run(*args: str, cwd: Path, module: str = "esac_mjx.cli") -> tuple[int, str, str]:
-    return _finish(_start(*args, cwd=cwd, module=module))
+def _here(capfd, *args: str, module: str = "esac_mjx.cli") -> tuple[int, str, str]:
+    """esac-train (or esac-eval) in this process: (exit code, stdout, stderr)."""
+    main = cli.eval_main if module == "eval" else cli.main
+    capfd.readouterr()
+    try:
+        rc = main(list(args))
+    except SystemExit as e:  # argparse's refusals
+        rc = e.code
+    out, err = capfd.readouterr()
+    return rc, out, err
 
 
 def _rows(d: Path) -> list[dict]:
@@ -68,7 +75,7 @@ def _snapshot(d: Path) -> dict[str, bytes]:
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
-def test_refused_before_anything_is_written(tiny_run, tmp_path):
+def test_refused_before_anything_is_written(tiny_run, tmp_path, capfd, monkeypatch):
     run = _copy(tiny_run, tmp_path / "run")
     (tmp_path / "a_file").write_text("")
     before = _snapshot(run)
@@ -85,9 +92,14 @@ def test_refused_before_anything_is_written(tiny_run, tmp_path):
         "invalid": (["--num-envs", "0", "--logdir", str(tmp_path / "never"), *TINY_RUN[:2]],
                     ["num_envs=0"]),
     }
-    procs = {k: _start(*a, "--no-render", cwd=tmp_path) for k, (a, _) in cases.items()}
-    for name, p in procs.items():
-        rc, _, err = _finish(p)
+    real = {"reuse", "prefix"}  # argparse's refusal and ours, from real processes
+    procs = {k: _start(*a, "--no-render", cwd=tmp_path) for k, (a, _) in cases.items()
+             if k in real}
+    monkeypatch.chdir(tmp_path)
+    done = {k: _here(capfd, *a, "--no-render") for k, (a, _) in cases.items()
+            if k not in real}
+    done.update({k: _finish(p) for k, p in procs.items()})
+    for name, (rc, _, err) in done.items():
         assert rc == 2, (name, err[-2000:])
         lines = _errors(err)
         assert len(lines) == 1, (name, lines)
@@ -98,7 +110,8 @@ def test_refused_before_anything_is_written(tiny_run, tmp_path):
     assert not os.path.exists("/proc/esac-x")
 
 
-def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path):
+def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path, capfd,
+                                                              monkeypatch):
     run = _copy(tiny_run, tmp_path / "run")
     first = _start("--logdir", str(run), "--overwrite", "--seed", "1", "--no-render", *TINY_RUN,
                    cwd=tmp_path)
@@ -112,8 +125,8 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path):
                 pass
             time.sleep(0.2)
         assert first.poll() is None, "the first run ended before it could be observed"
-        rc, _, err = _run("--logdir", str(run), "--overwrite", "--no-render", *TINY_RUN,
-                          cwd=tmp_path)
+        monkeypatch.chdir(tmp_path)
+        rc, _, err = _here(capfd, "--logdir", str(run), "--overwrite", "--no-render", *TINY_RUN)
         assert rc == 2 and f"pid {first.pid}" in _errors(err)[0], err[-2000:]
         assert json.loads((run / "config.json").read_text())["cli"]["seed"] == 1  # not cleared
     finally:
@@ -121,8 +134,8 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path):
         first.wait(timeout=60)
     # The killed process's lock file is still there, but its flock died with it.
     assert (run / rundir.LOCK_NAME).exists()
-    rc, _, err = _run("--logdir", str(run), "--overwrite", "--seed", "1", "--no-render",
-                      "--quiet", *TINY_RUN, cwd=tmp_path)
+    rc, _, err = _here(capfd, "--logdir", str(run), "--overwrite", "--seed", "1", "--no-render",
+                       "--quiet", *TINY_RUN)
     assert rc == 0, err[-3000:]
     rows = _rows(run)  # only the new run's rows, all of its checkpoints saved
     assert (sorted((r["epoch"], r["seed"]) for r in rows)
@@ -139,7 +152,8 @@ def _truncate_state(step_dir: Path) -> None:
                 fh.truncate(10)
 
 
-def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path):
+def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path, capfd,
+                                                          monkeypatch):
     ref_rows = _rows(tiny_run)
     # A truncated state file in the newest checkpoint (its rows were written: they must go).
     corrupt = _copy(tiny_run, tmp_path / "corrupt")
@@ -151,10 +165,10 @@ def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path):
     # esac-eval on garbage meta in the newest checkpoint: skipped with one line.
     bad_meta = _copy(tiny_run, tmp_path / "bad_meta")
     (bad_meta / "checkpoints" / "2" / "meta" / "metadata").write_text("garbage")
-    procs = [_start("--resume", str(corrupt), "--quiet", "--no-render", cwd=tmp_path),
-             _start("--resume", str(lost), "--quiet", "--no-render", cwd=tmp_path),
-             _start(str(bad_meta), "--episodes", "2", cwd=tmp_path, module="eval")]
-    (rc_c, out_c, err_c), (rc_l, out_l, err_l), (rc_e, out_e, err_e) = [_finish(p) for p in procs]
+    monkeypatch.chdir(tmp_path)
+    rc_c, out_c, err_c = _here(capfd, "--resume", str(corrupt), "--quiet", "--no-render")
+    rc_l, out_l, err_l = _here(capfd, "--resume", str(lost), "--quiet", "--no-render")
+    rc_e, out_e, err_e = _here(capfd, str(bad_meta), "--episodes", "2", module="eval")
 
     assert rc_c == 0, err_c[-3000:]
     assert _errors(err_c) == []
@@ -218,9 +232,10 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(d)], capture_output=True, timeout=60)
 
 
-def test_full_disk_is_one_line_and_leaves_no_temp_files(small_disk, tmp_path):
+def test_full_disk_is_one_line_and_leaves_no_temp_files(small_disk, tmp_path, capfd, monkeypatch):
     run = small_disk / "run"
-    rc, out, err = _run("--logdir", str(run), "--no-render", "--quiet", *TINY_RUN, cwd=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    rc, out, err = _here(capfd, "--logdir", str(run), "--no-render", "--quiet", *TINY_RUN)
     assert rc == 1, (out[-2000:], err[-3000:])
     lines = _errors(err)
     assert len(lines) == 1 and "MiB free" in lines[0] and str(small_disk) in lines[0], lines
