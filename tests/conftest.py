@@ -31,6 +31,23 @@ TINY_RUN = ["--env", "point_mass_jax", "--num-timesteps", "64", "--num-envs", "2
             "--eval-candidates", "4", "--tide-window", "8"]
 
 
+# One tiny trainer config and size set for the in-process trainer tests (trainer, hoist and
+# checkpoint tests): one set of programs, compiled once per test worker (`tiny_trainer`) and
+# found in the persistent cache by every other trainer built the same way.
+TINY = dict(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_particles=4,
+            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000, warmup_steps=8,
+            alpha_delay=3, tide_window=16)
+TINY_SIZES = dict(num_envs=2, episode_length=10, num_timesteps=80, num_eval_envs=2)
+
+
+@pytest.fixture(scope="session")
+def tiny_trainer():
+    """A Trainer of TINY on point_mass_jax at TINY_SIZES, shared by a test worker's tests."""
+    from esac_mjx import envs, presets
+    from esac_mjx.train import make_train
+    return make_train(presets.get("quick", **TINY), envs.make_env("point_mass_jax"), **TINY_SIZES)
+
+
 @pytest.fixture
 def optimized_compile():
     """XLA's full optimisation for a test whose program runs long (a learning run of thousands of

@@ -10,17 +10,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Wrapper
+from conftest import TINY, TINY_SIZES
 
 import esac_mjx
 from esac_mjx import checkpoint, envs, presets
-from esac_mjx.train import make_train, seed_keys
+from esac_mjx.train import seed_keys
 from esac_mjx.validation import check_memory
 
-CFG = presets.get("quick", num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
-                  num_particles=4, num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000,
-                  warmup_steps=8, alpha_delay=3, tide_window=16)
-ARGS = dict(num_envs=2, episode_length=10, num_evals=2, num_eval_envs=2, num_seeds=2)
-STEPS = 80
+CFG = presets.get("quick", **TINY)
+ARGS = dict(num_envs=TINY_SIZES["num_envs"], episode_length=TINY_SIZES["episode_length"],
+            num_evals=2, num_eval_envs=TINY_SIZES["num_eval_envs"], num_seeds=2)
+STEPS = TINY_SIZES["num_timesteps"]
 
 
 class Stop(Exception):
@@ -86,15 +86,13 @@ def test_execution_only_fields_may_change_on_resume():
     assert _mismatch(old, now) == ["config.normalize_observations: checkpoint False vs now True"]
 
 
-def _like_and_meta():
-    env = envs.make_env("point_mass_jax")
-    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+def _like_and_meta(tr):
     like = tr.init(seed_keys(0, 2))
     meta = checkpoint.run_meta(CFG, "point_mass_jax", 2, 10, 2, 0, STEPS, tr.obs_dim, tr.action_dim)
     return like, meta
 
 
-def test_corrupt_latest_is_moved_aside(full_run, tmp_path, capsys):
+def test_corrupt_latest_is_moved_aside(full_run, tmp_path, capsys, tiny_trainer):
     d, _, _ = full_run
     shutil.copytree(d, tmp_path / "c")
     state_dir = tmp_path / "c" / "2" / "state"
@@ -102,7 +100,7 @@ def test_corrupt_latest_is_moved_aside(full_run, tmp_path, capsys):
         for f in files:
             with open(os.path.join(root, f), "wb") as fh:
                 fh.write(b"garbage")
-    like, meta = _like_and_meta()
+    like, meta = _like_and_meta(tiny_trainer)
     _, step = checkpoint.restore(str(tmp_path / "c"), like, meta)
     out = capsys.readouterr()
     assert step == 1 and out.out.count("\n") == 1 and "moved it aside" in out.out, out
@@ -117,14 +115,15 @@ def _save_packed(path, step, packed, meta):
     m.close()
 
 
-def test_leaves_keyed_by_name_and_older_layouts(full_run, tmp_path, monkeypatch):
+def test_leaves_keyed_by_name_and_older_layouts(full_run, tmp_path, monkeypatch,
+                                                 tiny_trainer):
     d, _, _ = full_run
     import orbax.checkpoint as ocp
     from etils import epath
     saved = ocp.StandardCheckpointHandler().metadata(epath.Path(str(d / "2" / "state"))).tree
     assert ".seeds.agent.log_alpha" in saved and ".env_steps" in saved and not any(
         k.isdigit() for k in saved)
-    like, meta = _like_and_meta()
+    like, meta = _like_and_meta(tiny_trainer)
     state, _ = checkpoint.restore(str(d), like, meta)
     named = checkpoint._named_leaves(state)
     # The layout before names (keys by flat index) still loads, to the same state.
@@ -153,7 +152,7 @@ def test_leaves_keyed_by_name_and_older_layouts(full_run, tmp_path, monkeypatch)
         checkpoint.restore(str(tmp_path / "shifted"), like, meta)
 
 
-def test_load_policy_matches_make_policy(full_run):
+def test_load_policy_matches_make_policy(full_run, tiny_trainer):
     d, params, _ = full_run
     policy = checkpoint.load_policy(str(d), seed_index=1)
     obs = jax.random.normal(jax.random.PRNGKey(0), (3, 4))
@@ -161,8 +160,7 @@ def test_load_policy_matches_make_policy(full_run):
     assert a.shape == (3, 2) and np.all(np.abs(a) <= 1)
     p1 = jax.tree_util.tree_map(lambda x: x[1], params)
     p0 = jax.tree_util.tree_map(lambda x: x[0], params)
-    env = envs.make_env("point_mass_jax")
-    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+    tr = tiny_trainer
     want = tr.agent.deterministic_action(p1["policy"], p1["critic"], obs, jax.random.PRNGKey(1))
     np.testing.assert_allclose(a, np.asarray(want), rtol=1e-5, atol=1e-6)
     other = tr.agent.deterministic_action(p0["policy"], p0["critic"], obs, jax.random.PRNGKey(1))
@@ -192,9 +190,8 @@ def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["1"]
 
 
-def test_memory_check_names_the_fix():
-    env = envs.make_env("point_mass_jax")
-    tr = make_train(CFG, env, num_envs=2, episode_length=10, num_timesteps=STEPS, num_eval_envs=2)
+def test_memory_check_names_the_fix(tiny_trainer):
+    tr = tiny_trainer
     with pytest.raises(MemoryError, match=r"use buffer_size <= \d+ or fewer seeds"):
         check_memory(tr, num_seeds=4, free_bytes=10_000)
     check_memory(tr, num_seeds=4, free_bytes=10**10)

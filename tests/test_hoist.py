@@ -192,23 +192,21 @@ def test_every_sampling_chain_hoisted_equals_plain(backbone, extra):
                                    err_msg=name)
 
 
-def test_training_epoch_with_and_without_the_hoist():
+def test_training_epoch_with_and_without_the_hoist(tiny_trainer):
     """One trainer epoch (warm-up, then updates: acting, a', candidates all hoisted) from the
     same seed: float32 reassociation of the first layer's sum (~1e-7 relative in each hoisted
     call) is all that differs, so every parameter and metric agrees to 1e-4 relative (Adam's
     normalised steps carry small gradient differences through unchanged, not amplified), and
     no acting argmax flips (the replay holds the same actions to the same tolerance)."""
+    from conftest import TINY_SIZES
+
     from esac_mjx import envs
     from esac_mjx.train import make_train, seed_keys
-    tiny = dict(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
-                num_particles=4, num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000,
-                warmup_steps=8, alpha_delay=3, tide_window=16)
+    hoisted = make_train(tiny_trainer.cfg.replace(hoist_first_layer=True),
+                         envs.make_env("point_mass_jax"), **TINY_SIZES)
     got = []
-    for hoist in (False, True):
-        tr = make_train(presets.get("quick", hoist_first_layer=hoist, **tiny),
-                        envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
-                        num_timesteps=400, num_eval_envs=2)
-        ts, m = tr.epoch(tr.init(seed_keys(5, 1)), 16)
+    for tr in (tiny_trainer, hoisted):
+        ts, m = tr.epoch(tr.init(seed_keys(5, 1)), 20)
         got.append(jax.device_get((ts, m)))
     (ts0, m0), (ts1, m1) = got
     assert int(ts0.grad_steps) == int(ts1.grad_steps) > 2

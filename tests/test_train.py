@@ -6,14 +6,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Wrapper
+from conftest import TINY, TINY_SIZES
 
 import esac_mjx
 from esac_mjx import envs, presets
 from esac_mjx.train import make_train, params_of, seed_keys
-
-TINY = dict(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4, num_particles=4,
-            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=1000, warmup_steps=8,
-            alpha_delay=3, tide_window=16)
 
 
 class CountingEnv(Wrapper):
@@ -33,11 +30,9 @@ class CountingEnv(Wrapper):
         return self.env.reset(rng)
 
 
-@pytest.fixture(scope="module")
-def trainer():
-    env = CountingEnv(envs.make_env("point_mass_jax"))
-    return make_train(presets.get("quick", **TINY), env, num_envs=2, episode_length=10,
-                      num_timesteps=400, num_eval_envs=2)
+@pytest.fixture
+def trainer(tiny_trainer):
+    return tiny_trainer
 
 
 def leaves(tree):
@@ -53,11 +48,13 @@ def run(trainer, seed, n, lengths=(20,)):
     return ts, ms
 
 
-def test_env_traced_once_per_compiled_epoch(trainer):
-    env = trainer.env
-    before = env.steps
+def test_env_traced_once_per_compiled_epoch():
+    # Its own trainer (the shared one may have compiled this epoch already); the programs are
+    # the shared trainer's, so the compile itself comes from the persistent cache.
+    env = CountingEnv(envs.make_env("point_mass_jax"))
+    trainer = make_train(presets.get("quick", **TINY), env, **TINY_SIZES)
     run(trainer, 0, 1)
-    assert env.steps - before == 1, "one compiled epoch must trace env.step exactly once"
+    assert env.steps == 1, "one compiled epoch must trace env.step exactly once"
     before, compiled = env.steps, trainer._epoch._cache_size()
     run(trainer, 5, 1, lengths=(20, 20))  # same shapes, and the state an epoch returns: no retrace
     assert env.steps == before
