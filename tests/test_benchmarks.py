@@ -195,20 +195,21 @@ def test_overheads_rows(tmp_path):
 
 
 def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
-    """On CPU the sweep runs the interpreted kernel: every block size and column tile must compute
-    the XLA path's function (tf32 here is exact f32 on CPU; bf16 within its rounding)."""
+    """On CPU the sweep runs the interpreted kernel: every column tiling must compute the XLA
+    path's function (tf32 here is exact f32 on CPU; bf16 within its rounding). One block size
+    that does not divide the rows (the last block is partial); test_kernels covers others."""
     import json
 
     from benchmarks import kernel_sweep
     out = tmp_path / "k.jsonl"
     assert kernel_sweep.main(["--rows", "40", "--fan-in", "11", "--out-dim", "3",
-                              "--block-rows", "16,32", "--col-tiles", "64,0", "--num-warps", "8",
+                              "--block-rows", "16", "--col-tiles", "64,0", "--num-warps", "8",
                               "--tile-loops", "1,0", "--chain-steps", "3", "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     fused = [r for r in rows if r.get("path") == "pallas"]
     assert [(r["precision"], r["col_tile"], r["tile_loop"], r["block_rows"]) for r in fused] == [
         (p, c, lp, b) for p in ("bf16", "tf32") for c, lp in ((64, True), (64, False), (0, False))
-        for b in (16, 32)]
+        for b in (16,)]
     assert all(r["max_abs_diff"] < (1e-4 if r["precision"] == "tf32" else 5e-2) for r in fused)
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
 
