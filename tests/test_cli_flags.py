@@ -163,7 +163,7 @@ def test_config_file_plans_a_new_run(tiny_run, tmp_path, fake_wandb):
     argv = ["--config", str(tiny_run), "--logdir", str(new), "--preset", "esac_flow"]
     args = cli.build_parser().parse_args(argv)
     _, cfg, _, _, _ = cli._plan(args, argv)  # another preset: it, with the run's own overrides
-    tiny = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["overrides"].items()}
+    tiny = saved["overrides"]  # JSON lists: ESACConfig holds them as tuples
     assert cfg == presets.get("esac_flow", **tiny) and "weight_temperature" not in tiny
     assert cfg.weight_temperature == ESACConfig().weight_temperature != \
         saved["config"]["weight_temperature"]  # quick's 50, gone with the preset
@@ -234,8 +234,7 @@ def test_new_run_from_config_file_with_wandb(tiny_run, tmp_path, fake_wandb, mon
     saved = json.loads((tiny_run / "config.json").read_text())
     rec = json.loads((new / "config.json").read_text())
     assert rec["config"] == saved["config"]
-    over = {k: tuple(v) if isinstance(v, list) else v for k, v in rec["overrides"].items()}
-    rebuilt = presets.get(rec["cli"]["preset"], **over)  # as a --resume of it would
+    rebuilt = presets.get(rec["cli"]["preset"], **rec["overrides"])  # as a --resume would
     assert resume.plain(dataclasses.asdict(rebuilt)) == saved["config"]
     assert rec["cli"] == {**saved["cli"], "seed": 3, "no_checkpoint": True}
     assert rec["from_config"] == str(tiny_run / "config.json") and rec["resumes"] == []
