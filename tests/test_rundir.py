@@ -45,16 +45,22 @@ def _finish(p: subprocess.Popen) -> tuple[int, str, str]:
     return p.returncode, out, err
 
 
-def _here(capfd, *args: str, module: str = "esac_mjx.cli") -> tuple[int, str, str]:
-    """esac-train (or esac-eval) in this process: (exit code, stdout, stderr)."""
-    main = cli.eval_main if module == "eval" else cli.main
-    capfd.readouterr()
-    try:
-        rc = main(list(args))
-    except SystemExit as e:  # argparse's refusals
-        rc = e.code
-    out, err = capfd.readouterr()
-    return rc, out, err
+@pytest.fixture
+def here(capfd, monkeypatch, tmp_path):
+    """esac-train (or esac-eval) in this process, run from tmp_path (MuJoCo writes its log into
+    the cwd): (exit code, stdout, stderr)."""
+
+    def run(*args: str, module: str = "esac_mjx.cli") -> tuple[int, str, str]:
+        main = cli.eval_main if module == "eval" else cli.main
+        capfd.readouterr()
+        try:
+            rc = main(list(args))
+        except SystemExit as e:  # argparse's refusals
+            rc = e.code
+        out, err = capfd.readouterr()
+        return rc, out, err
+
+    return run
 
 
 def _rows(d: Path) -> list[dict]:
@@ -75,7 +81,7 @@ def _snapshot(d: Path) -> dict[str, bytes]:
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
-def test_refused_before_anything_is_written(tiny_run, tmp_path, capfd, monkeypatch):
+def test_refused_before_anything_is_written(tiny_run, tmp_path, here):
     run = _copy(tiny_run, tmp_path / "run")
     (tmp_path / "a_file").write_text("")
     before = _snapshot(run)
@@ -95,8 +101,7 @@ def test_refused_before_anything_is_written(tiny_run, tmp_path, capfd, monkeypat
     real = {"reuse", "prefix"}  # argparse's refusal and ours, from real processes
     procs = {k: _start(*a, "--no-render", cwd=tmp_path) for k, (a, _) in cases.items()
              if k in real}
-    monkeypatch.chdir(tmp_path)
-    done = {k: _here(capfd, *a, "--no-render") for k, (a, _) in cases.items()
+    done = {k: here(*a, "--no-render") for k, (a, _) in cases.items()
             if k not in real}
     done.update({k: _finish(p) for k, p in procs.items()})
     for name, (rc, _, err) in done.items():
@@ -110,8 +115,7 @@ def test_refused_before_anything_is_written(tiny_run, tmp_path, capfd, monkeypat
     assert not os.path.exists("/proc/esac-x")
 
 
-def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path, capfd,
-                                                              monkeypatch):
+def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path, here):
     run = _copy(tiny_run, tmp_path / "run")
     first = _start("--logdir", str(run), "--overwrite", "--seed", "1", "--no-render", *TINY_RUN,
                    cwd=tmp_path)
@@ -125,8 +129,7 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path, c
                 pass
             time.sleep(0.2)
         assert first.poll() is None, "the first run ended before it could be observed"
-        monkeypatch.chdir(tmp_path)
-        rc, _, err = _here(capfd, "--logdir", str(run), "--overwrite", "--no-render", *TINY_RUN)
+        rc, _, err = here("--logdir", str(run), "--overwrite", "--no-render", *TINY_RUN)
         assert rc == 2 and f"pid {first.pid}" in _errors(err)[0], err[-2000:]
         assert json.loads((run / "config.json").read_text())["cli"]["seed"] == 1  # not cleared
     finally:
@@ -134,7 +137,7 @@ def test_lock_refuses_a_second_process_and_survives_kill_9(tiny_run, tmp_path, c
         first.wait(timeout=60)
     # The killed process's lock file is still there, but its flock died with it.
     assert (run / rundir.LOCK_NAME).exists()
-    rc, _, err = _here(capfd, "--logdir", str(run), "--overwrite", "--seed", "1", "--no-render",
+    rc, _, err = here("--logdir", str(run), "--overwrite", "--seed", "1", "--no-render",
                        "--quiet", *TINY_RUN)
     assert rc == 0, err[-3000:]
     rows = _rows(run)  # only the new run's rows, all of its checkpoints saved
@@ -152,8 +155,7 @@ def _truncate_state(step_dir: Path) -> None:
                 fh.truncate(10)
 
 
-def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path, capfd,
-                                                          monkeypatch):
+def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path, here):
     ref_rows = _rows(tiny_run)
     # A truncated state file in the newest checkpoint (its rows were written: they must go).
     corrupt = _copy(tiny_run, tmp_path / "corrupt")
@@ -165,10 +167,9 @@ def test_resume_past_a_corrupt_checkpoint_and_a_lost_row(tiny_run, tmp_path, cap
     # esac-eval on garbage meta in the newest checkpoint: skipped with one line.
     bad_meta = _copy(tiny_run, tmp_path / "bad_meta")
     (bad_meta / "checkpoints" / "2" / "meta" / "metadata").write_text("garbage")
-    monkeypatch.chdir(tmp_path)
-    rc_c, out_c, err_c = _here(capfd, "--resume", str(corrupt), "--quiet", "--no-render")
-    rc_l, out_l, err_l = _here(capfd, "--resume", str(lost), "--quiet", "--no-render")
-    rc_e, out_e, err_e = _here(capfd, str(bad_meta), "--episodes", "2", module="eval")
+    rc_c, out_c, err_c = here("--resume", str(corrupt), "--quiet", "--no-render")
+    rc_l, out_l, err_l = here("--resume", str(lost), "--quiet", "--no-render")
+    rc_e, out_e, err_e = here(str(bad_meta), "--episodes", "2", module="eval")
 
     assert rc_c == 0, err_c[-3000:]
     assert _errors(err_c) == []
@@ -232,10 +233,9 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(d)], capture_output=True, timeout=60)
 
 
-def test_full_disk_is_one_line_and_leaves_no_temp_files(small_disk, tmp_path, capfd, monkeypatch):
+def test_full_disk_is_one_line_and_leaves_no_temp_files(small_disk, tmp_path, here):
     run = small_disk / "run"
-    monkeypatch.chdir(tmp_path)
-    rc, out, err = _here(capfd, "--logdir", str(run), "--no-render", "--quiet", *TINY_RUN)
+    rc, out, err = here("--logdir", str(run), "--no-render", "--quiet", *TINY_RUN)
     assert rc == 1, (out[-2000:], err[-3000:])
     lines = _errors(err)
     assert len(lines) == 1 and "MiB free" in lines[0] and str(small_disk) in lines[0], lines
