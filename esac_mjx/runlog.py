@@ -101,7 +101,7 @@ class RunLog:
         from esac_mjx.plots import load_rows
         self.rows: list[dict[str, Any]] = load_rows(run_dir) if resumed else []
         self.reconciled = not resumed
-        self.session_epochs: list[dict[str, Any]] = []  # this process's epochs: step, time, rate
+        self.process_epochs: list[dict[str, Any]] = []  # this process's epochs: step, time, rate
         self.t0 = time.time()
         self._warned: set[str] = set()
         self.plots, self.plot_every_s = plots, plot_every_s
@@ -176,7 +176,7 @@ class RunLog:
         now = time.time()
         self._append(int(step), metrics)
         rate = metrics.get("env_steps_per_s")
-        self.session_epochs.append({"step": int(step), "time": now,
+        self.process_epochs.append({"step": int(step), "time": now,
                                     "rate": float(rate) if rate is not None else float("nan")})
         if self.plots and now - self._drawn[0] >= self.plot_every_s:
             self.redraw()
@@ -263,8 +263,8 @@ class RunLog:
         if ret.size > 1:
             ret_s += f" ± {ret.std():.2f} (min {ret.min():.2f}, max {ret.max():.2f})"
         # ETA from the epochs of this process after its first (that one includes compilation).
-        first = self.session_epochs[0]
-        if len(self.session_epochs) >= 2 and step > first["step"] and now > first["time"]:
+        first = self.process_epochs[0]
+        if len(self.process_epochs) >= 2 and step > first["step"] and now > first["time"]:
             eta = (total - step) * (now - first["time"]) / (step - first["step"])
         else:
             eta = float("nan") if step < total else 0.0
@@ -296,7 +296,7 @@ class RunLog:
         wall = time.time() - self.t0
         table.append(("Wall time", _fmt_time(wall) + f" ({wall:.1f} s" +
                       ("; this invocation, resumed" if self.resumed else "") + ")"))
-        rates = [e["rate"] for e in self.session_epochs]
+        rates = [e["rate"] for e in self.process_epochs]
         if len(rates) > 1:
             table.append(("Throughput", f"{np.nanmean(rates[1:]):.0f} env-steps/s per seed (mean "
                           f"over the {len(rates) - 1} epoch(s) after the first, which includes "

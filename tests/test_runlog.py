@@ -105,7 +105,7 @@ def test_split_seeds_and_progress_line(tmp_path):
     assert rows[1] == {"a": 2.0, "n": 3, "names": ["x", "y"], "none": None, "vec": [0.0, 0.0, 0.0]}
     log = runlog.RunLog(str(tmp_path), num_seeds=2, num_timesteps=100, tensorboard=False,
                         plots=False)
-    log.session_epochs = [{"step": 50, "time": 0.0, "rate": 1.0},
+    log.process_epochs = [{"step": 50, "time": 0.0, "rate": 1.0},
                           {"step": 75, "time": 10.0, "rate": 1.0}]
     line = log.progress_line(75, {"eval_return_mean": np.array([1.0, 3.0]),
                                   "env_steps_per_s": 9.0}, now=10.0)
