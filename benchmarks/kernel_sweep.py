@@ -1,4 +1,4 @@
-"""A sampling-sized MLP chain, plain XLA vs the fused Pallas kernel, across kernel variants.
+"""A sampling-sized MLP chain, plain XLA vs the fused Pallas kernels, across kernel variants.
 
 python -m benchmarks.kernel_sweep --out kernel_sweep.jsonl
 
@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 from benchmarks.profile import matmul_ceilings, mlp_flops, timeit
 from benchmarks.rows import emit_row, error_row
-from esac_mjx import kernels, presets
+from esac_mjx import kernels, kernels_mosaic, presets
 from esac_mjx.networks import MLP
 
 
@@ -51,6 +51,8 @@ def main(argv=None) -> int:
                    help="T: time a T-step chain of calls (each step's action fed back, as in "
                         "sampling), which XLA compiles as it does inside training; 1: one lone "
                         "call (the first sweeps)")
+    p.add_argument("--mosaic", default="2x2,1x2,1x3",
+                   help="kernels_mosaic.mosaic_mlp variants (bf16), warpgroups x slots; '' none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     cfg = presets.get("esac_flow")
@@ -76,6 +78,12 @@ def main(argv=None) -> int:
                                                       a.chain_steps, a.out_dim)))
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
+        for v in (a.mosaic.split(",") if a.mosaic and prec == "bf16" else []):
+            wgs, slots = (int(n) for n in v.split("x"))
+            hopper = jax.jit(jax.vmap(lambda x_, k_, b_: chain(lambda z: kernels_mosaic.mosaic_mlp(
+                z, k_, b_, slots=slots, warpgroups=wgs), x_, a.chain_steps, a.out_dim)))
+            _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
+                            "slots": slots}, hopper, plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
@@ -87,13 +95,18 @@ def main(argv=None) -> int:
                 tile_loop=loop), x_, a.chain_steps, a.out_dim)))
             what = {"path": "pallas", "precision": prec, "block_rows": br, "col_tile": tile,
                     "num_warps": nw, "tile_loop": loop}
-            try:
-                dt = timeit(fused, x, ks, bs) if gpu else None
-                err = float(jnp.abs(fused(x, ks, bs) - plain(params, x)).max())
-                emit(what | {"max_abs_diff": err}, dt)
-            except Exception as e:  # a block size Triton cannot lower: the row says why
-                emit(what | error_row(e))
+            _variant(emit, what, fused, plain, params, (x, ks, bs), gpu)
     return 0
+
+
+def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:
+    """One kernel variant's row: its time (on a GPU) and its largest difference from XLA's."""
+    try:
+        dt = timeit(fused, *args) if gpu else None
+        err = float(jnp.abs(fused(*args) - plain(params, args[0])).max())
+        emit(what | {"max_abs_diff": err}, dt)
+    except Exception as e:  # a variant that cannot lower (block size, shared memory): says why
+        emit(what | error_row(e))
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ LEVERS: dict[str, dict[str, Any]] = {
     "bf16_act": {"precision": "bf16_act"},
     "unroll20": {"chain_unroll": 20},
     "fused_bf16": {"precision": "bf16", "fused_sampling": True},
+    "mosaic": {"precision": "bf16", "fused_sampling": True, "fused_kernel": "mosaic"},
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
 

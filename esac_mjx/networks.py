@@ -80,6 +80,7 @@ class PolicyNet(nn.Module):
     time_scale: float = 1.0
     precision: str = "tf32"
     fused: bool = False  # policy_forward runs the MLP through kernels.fused_mlp (no gradient)
+    kernel: str = "triton"  # which fused kernel: "mosaic" = kernels_mosaic.mosaic_mlp
     hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
 
     @nn.compact
@@ -119,8 +120,12 @@ def policy_forward(net: PolicyNet, params: Params, x: jax.Array, time: jax.Array
     e = _time_embedding(net, p, time, x.dtype)
     e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
     ks, bs = kernels.mlp_layers(p["MLP_0"])
+    rows = jnp.concatenate([s, x, e], axis=-1)
+    if net.kernel == "mosaic":
+        from esac_mjx import kernels_mosaic
+        return kernels_mosaic.mosaic_mlp(rows, ks, bs)
     cd = jnp.bfloat16 if net.precision == "bf16" else jnp.float32
-    return kernels.fused_mlp(jnp.concatenate([s, x, e], axis=-1), ks, bs, compute_dtype=cd)
+    return kernels.fused_mlp(rows, ks, bs, compute_dtype=cd)
 
 
 def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Array:
@@ -231,7 +236,7 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
                              cfg.log_std_max, cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
     net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale,
-                    cfg.precision, cfg.fused_sampling, cfg.hoist_first_layer)
+                    cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer)
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 

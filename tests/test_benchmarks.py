@@ -204,7 +204,8 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
     out = tmp_path / "k.jsonl"
     assert kernel_sweep.main(["--rows", "40", "--fan-in", "11", "--out-dim", "3",
                               "--block-rows", "16", "--col-tiles", "64,0", "--num-warps", "8",
-                              "--tile-loops", "1,0", "--chain-steps", "3", "--out", str(out)]) == 0
+                              "--tile-loops", "1,0", "--chain-steps", "3", "--mosaic", "",
+                              "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
     fused = [r for r in rows if r.get("path") == "pallas"]
     assert [(r["precision"], r["col_tile"], r["tile_loop"], r["block_rows"]) for r in fused] == [

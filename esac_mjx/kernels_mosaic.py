@@ -1,0 +1,243 @@
+"""The Mish MLP forward of the sampling chains as a Hopper kernel (Pallas, Mosaic GPU backend).
+
+Why a second kernel: the Triton one (`kernels.fused_mlp`) passes its weights through registers,
+needs all 255 of them and fits one program per SM, so inside training it lost to XLA. This one is
+written for the chip: each program takes 128 rows, two warpgroups of 64 rows each, and keeps
+their activations on chip through every layer (registers for the f32 accumulators, shared memory
+for the bf16 operand of the next layer). The weights stream from L2 into a ring of shared-memory
+slots by the bulk-copy engine (TMA) while the tensor cores work on the slot before (wgmma: bf16
+operands, f32 accumulation), and both warpgroups read each slot, so a weight tile loaded once
+serves 128 rows. Only the d_out outputs go back to HBM.
+
+Layout: hidden layers of one width H (a multiple of 64, at most 256: a 64 x H f32 accumulator
+takes H / 2 registers per thread); the input and output widths are padded to multiples of 64 (zero
+weights: padding never reaches a real output, as Mish(0) = 0). Weights of several MLPs (heads,
+seeds) run in one launch: the grid is (MLP, row block), and `jax.vmap` over the weights folds into
+that axis (`custom_vmap`) rather than looping.
+
+On CPU the kernel runs in Pallas' GPU interpreter (which simulates shared memory, the copy engine
+and barriers), which the tests use against a float64 MLP; `jax.jit(...).lower(lowering_platforms=
+("cuda",))` checks that it lowers for the GPU without one."""
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import mosaic_gpu as plgpu
+
+from esac_mjx.kernels import mish
+
+ROWS = 64          # rows per warpgroup: the M of one wgmma
+WARPGROUPS = 2     # per program, by default: 128 rows share each weight tile
+TILE_K = 64        # rows of a streamed weight tile: one 128-byte swizzle line of bf16
+MAX_HIDDEN = 256   # a 64 x 256 f32 accumulator is 128 registers per thread
+_DT = jnp.bfloat16
+
+
+def _pad64(n: int) -> int:
+    return -(-int(n) // TILE_K) * TILE_K
+
+
+def _swizzled() -> tuple:
+    """bf16 operand tiles as wgmma reads them: 8-row tiles of one 128-byte swizzle line."""
+    return (plgpu.TilingTransform((8, 128 // 2)), plgpu.SwizzleTransform(128))
+
+
+def smem_bytes(d_in: int, hidden: int, d_out: int, slots: int, warpgroups: int = WARPGROUPS
+               ) -> int:
+    """Shared memory of one program (the check before lowering: an H100 SM has 227 KB)."""
+    rows = ROWS * warpgroups
+    bf16 = rows * _pad64(d_in) + rows * hidden + slots * TILE_K * hidden + hidden * _pad64(d_out)
+    return 2 * bf16 + 4 * rows * _pad64(d_out)
+
+
+def _columns(ref, interpreted: bool) -> jax.Array:
+    """A per-column vector (a bias) in the layout that broadcasts over a wgmma accumulator's rows
+    (layout inference cannot find it alone). The interpreter takes the plain read."""
+    if interpreted:
+        return ref[...]
+    return plgpu.load(ref, (), layout=plgpu.Layout.WGMMA.reduce(0))
+
+
+def _body(n_hidden: int, slots: int, wgs: int, interpreted: bool, x_g, *refs):
+    """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g."""
+    w_g, (w_out_g, b_g, b_out_g, o_g) = refs[:n_hidden], refs[n_hidden:n_hidden + 4]
+    x_s, h_s, ring, w_out_s, b_s, b_out_s, o_s, full, empty, fixed = refs[n_hidden + 4:]
+    g, r, wg = jax.lax.axis_index("g"), jax.lax.axis_index("r"), jax.lax.axis_index("wg")
+    mine = pl.ds(wg * ROWS, ROWS)
+    # Every streamed tile in order: layer l's K rows, TILE_K at a time.
+    tiles = [(layer, k) for layer in range(n_hidden) for k in range(w_g[layer].shape[1] // TILE_K)]
+
+    def issue(i: int) -> None:
+        layer, k = tiles[i]
+        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[i % slots],
+                                full.at[i % slots])
+
+    @pl.when(wg == 0)
+    def _start():  # one warpgroup issues every copy; both wait on the barriers
+        plgpu.copy_gmem_to_smem(x_g.at[g, pl.ds(r * ROWS * wgs, ROWS * wgs)], x_s,
+                                fixed.at[0])
+        plgpu.copy_gmem_to_smem(w_out_g.at[g], w_out_s, fixed.at[1])
+        plgpu.copy_gmem_to_smem(b_g.at[g], b_s, fixed.at[2])
+        plgpu.copy_gmem_to_smem(b_out_g.at[g], b_out_s, fixed.at[3])
+        for i in range(min(slots, len(tiles))):
+            issue(i)
+
+    plgpu.barrier_wait(fixed.at[0])
+    plgpu.barrier_wait(fixed.at[2])
+    i, hidden = 0, h_s.shape[1]
+    for layer in range(n_hidden):
+        src = x_s if layer == 0 else h_s
+        n_k = w_g[layer].shape[1] // TILE_K
+
+        def run_layer(acc, i0=i, src=src, n_k=n_k):
+            for k in range(n_k):
+                slot = (i0 + k) % slots
+                plgpu.barrier_wait(full.at[slot])
+                plgpu.wgmma(acc, src.at[mine, pl.ds(k * TILE_K, TILE_K)], ring.at[slot])
+                plgpu.wgmma_wait(0)
+                plgpu.barrier_arrive(empty.at[slot])  # this warpgroup is done with the slot
+                nxt = i0 + k + slots
+                if nxt < len(tiles):
+                    @pl.when(wg == 0)
+                    def _refill(slot=slot, nxt=nxt):
+                        plgpu.barrier_wait(empty.at[slot])  # both warpgroups have read it
+                        issue(nxt)
+            return acc[...]
+
+        acc = pl.run_scoped(run_layer, plgpu.ACC((ROWS, hidden), jnp.float32))
+        i += n_k
+        bias = _columns(b_s.at[layer], interpreted)
+        # Only this warpgroup's rows: the other's may still be read by its own wgmma.
+        h_s[mine] = mish(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
+        plgpu.commit_smem()  # the stores, before the tensor cores read them
+
+    @pl.when(wg == 0)
+    def _drain():  # each slot's last reads (no refill waited for them)
+        for slot in range(min(slots, len(tiles))):
+            plgpu.barrier_wait(empty.at[slot])
+
+    plgpu.barrier_wait(fixed.at[1])
+    plgpu.barrier_wait(fixed.at[3])
+
+    def out_layer(acc):
+        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
+        plgpu.wgmma_wait(0)
+        return acc[...]
+
+    acc = pl.run_scoped(out_layer, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
+    bias = _columns(b_out_s.at[0], interpreted)
+    o_s[mine] = acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])
+    plgpu.commit_smem()
+    row0 = r * ROWS * wgs + wg * ROWS
+    plgpu.copy_smem_to_gmem(o_s.at[mine], o_g.at[g, pl.ds(row0, ROWS)])
+    plgpu.wait_smem_to_gmem(0)
+
+
+def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], slots: int,
+             wgs: int, interpret) -> jax.Array:
+    """x (G, R, d_in), kernels[i] (G, a, b), biases[i] (G, b) -> (G, R, d_out) in f32."""
+    G, R, d_in = x.shape
+    hidden, d_out = kernels[0].shape[2], kernels[-1].shape[2]
+    n_hidden = len(kernels) - 1
+    block = ROWS * wgs
+    Rp, dip, dop = -(-R // block) * block, _pad64(d_in), _pad64(d_out)
+    xs = jnp.pad(x, ((0, 0), (0, Rp - R), (0, dip - d_in))).astype(_DT)
+    ws = [jnp.pad(kernels[0], ((0, 0), (0, dip - d_in), (0, 0))).astype(_DT)]
+    ws += [k.astype(_DT) for k in kernels[1:-1]]
+    w_out = jnp.pad(kernels[-1], ((0, 0), (0, 0), (0, dop - d_out))).astype(_DT)
+    b = jnp.stack([bb.astype(jnp.float32) for bb in biases[:-1]], axis=1)      # (G, L, H)
+    b_out = jnp.pad(biases[-1].astype(jnp.float32), ((0, 0), (0, dop - d_out)))[:, None]
+    sw = _swizzled()
+    call = plgpu.kernel(
+        functools.partial(_body, n_hidden, slots, wgs, bool(interpret)),
+        out_type=jax.ShapeDtypeStruct((G, Rp, dop), jnp.float32),
+        scratch_types=[
+            plgpu.SMEM((block, dip), _DT, transforms=sw),
+            plgpu.SMEM((block, hidden), _DT, transforms=sw),
+            plgpu.SMEM((slots, TILE_K, hidden), _DT, transforms=sw),
+            plgpu.SMEM((hidden, dop), _DT, transforms=sw),
+            plgpu.SMEM((n_hidden, hidden), jnp.float32),
+            plgpu.SMEM((1, dop), jnp.float32),
+            plgpu.SMEM((block, dop), jnp.float32),
+            plgpu.Barrier(num_barriers=slots),
+            plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
+            plgpu.Barrier(num_barriers=4),
+        ],
+        grid=(G, Rp // block), grid_names=("g", "r"),
+        num_threads=wgs, thread_name="wg",
+        compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
+        interpret=interpret,
+    )
+    return call(xs, *ws, w_out, b, b_out)[:, :R, :d_out]
+
+
+def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int = WARPGROUPS
+                 ) -> None:
+    """ValueError naming what the kernel cannot run: hidden widths that differ, are not a multiple
+    of 64 or exceed 256; fewer than two layers; more shared memory than an H100 SM has."""
+    hidden = list(widths[:-1])
+    if not hidden:
+        raise ValueError("mosaic_mlp needs at least one hidden layer")
+    if len(set(hidden)) != 1 or hidden[0] % TILE_K or hidden[0] > MAX_HIDDEN:
+        raise ValueError(f"mosaic_mlp needs hidden layers of one width, a multiple of {TILE_K} up "
+                         f"to {MAX_HIDDEN}; got {hidden}")
+    if warpgroups not in (1, 2) or slots < 1:
+        raise ValueError(f"mosaic_mlp runs 1 or 2 warpgroups and >= 1 slots; got "
+                         f"warpgroups={warpgroups}, slots={slots}")
+    need = smem_bytes(d_in, hidden[0], widths[-1], slots, warpgroups)
+    if need > 232_448:
+        raise ValueError(f"mosaic_mlp at d_in={d_in}, hidden={hidden[0]}, d_out={widths[-1]}, "
+                         f"slots={slots}, warpgroups={warpgroups} needs {need} bytes of shared "
+                         f"memory; an H100 SM has 232448")
+
+
+@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "interpret"))
+def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
+               slots: int = 2, warpgroups: int = WARPGROUPS, interpret=None) -> jax.Array:
+    """Mish MLP forward, x (..., in) -> (..., out) in f32 with bf16 operands, layers kernels[i]
+    (a, b), biases[i] (b,): what `kernels.fused_mlp` computes at compute_dtype=bf16 (forward
+    only, no VJP). `slots`: weight tiles in flight; `warpgroups`: 64-row warpgroups per
+    program, sharing each weight tile. `interpret`: None runs Pallas' GPU
+    interpreter on CPU and the kernel elsewhere. Under jax.vmap the mapped weights (heads, seeds)
+    become the kernel's MLP axis: one launch for all of them."""
+    check_shapes(x.shape[-1], [k.shape[1] for k in kernels], slots, warpgroups)
+    if interpret is None and jax.default_backend() == "cpu":
+        from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams
+        interpret = InterpretGPUParams()
+    lead = x.shape[:-1]
+    grouped = _folding(slots, warpgroups, interpret)
+    out = grouped(x.reshape(1, -1, x.shape[-1]), [k[None] for k in kernels],
+                  [b[None] for b in biases])
+    return out.reshape(*lead, -1)
+
+
+@functools.cache
+def _folding(slots: int, wgs: int, interpret):
+    """grouped(x (G, R, in), kernels[i] (G, a, b), biases[i] (G, b)) -> (G, R, out), whose vmap
+    folds the mapped axis into G (weights mapped) or into R (only x mapped), at any depth."""
+    @jax.custom_batching.custom_vmap
+    def grouped(x, kernels, biases):
+        return _grouped(x, kernels, biases, slots, wgs, interpret)
+
+    @grouped.def_vmap
+    def _rule(axis_size, in_batched, x, kernels, biases):
+        xb, kb, bb = in_batched
+        A, (G, R, d_in) = axis_size, x.shape[-3:]
+        if not (any(kb) or any(bb)):  # one set of weights: the mapped rows are more rows
+            x = x if xb else jnp.broadcast_to(x, (A, G, R, d_in))
+            out = grouped(x.transpose(1, 0, 2, 3).reshape(G, A * R, d_in), kernels, biases)
+            return out.reshape(G, A, R, -1).transpose(1, 0, 2, 3), True
+        def fold(a, mapped):  # (A, G, ...) -> (A G, ...)
+            a = a if mapped else jnp.broadcast_to(a, (A, *a.shape))
+            return a.reshape(A * a.shape[1], *a.shape[2:])
+
+        out = grouped(fold(x, xb), [fold(k, m) for k, m in zip(kernels, kb)],
+                      [fold(b, m) for b, m in zip(biases, bb)])
+        return out.reshape(A, G, R, -1), True
+
+    return grouped
+

@@ -1,0 +1,133 @@
+"""The Hopper kernel (kernels_mosaic.mosaic_mlp): its numbers in Pallas' GPU interpreter against a
+float64 MLP that rounds the same operands to bf16, its vmap folding, its lowering for CUDA (one
+launch per chain step, four in a training epoch) and its refusals."""
+from __future__ import annotations
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from esac_mjx import kernels_mosaic as km
+from esac_mjx import presets
+
+DIMS = (51, 128, 128, 128, 8)  # Ant's policy input (27 + 8 + 16) at half the hidden width
+
+
+def _bf16(a) -> np.ndarray:
+    return np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+
+
+def _reference(x, ks, bs) -> np.ndarray:
+    """float64 MLP with the kernel's roundings: bf16 operands (inputs, weights, the hidden
+    activations each layer reads), exact sums and biases."""
+    h = _bf16(x)
+    for i, (k, b) in enumerate(zip(ks, bs)):
+        h = h @ _bf16(k) + np.asarray(b, np.float64)
+        if i < len(ks) - 1:
+            h = _bf16(h * np.tanh(np.logaddexp(0.0, h)))
+    return h
+
+
+def _params(key, dims=DIMS):
+    ks = [jax.random.normal(jax.random.fold_in(key, i), (a, b)) / np.sqrt(a)
+          for i, (a, b) in enumerate(zip(dims[:-1], dims[1:]))]
+    bs = [0.1 * jax.random.normal(jax.random.fold_in(key, 10 + i), (b,))
+          for i, b in enumerate(dims[1:])]
+    return ks, bs
+
+
+def _close(got, want) -> None:
+    """Equal to float32 rounding, except where a hidden activation fell on the other side of a
+    bf16 rounding boundary (f32 against float64 sums): then one bf16 step moves the outputs."""
+    err = np.abs(np.asarray(got, np.float64) - want)
+    assert got.shape == want.shape and err.max() < 2e-2, err.max()
+    assert np.mean(err < 1e-5 * (1 + np.abs(want))) > 0.9, np.mean(err < 1e-5)
+
+
+def test_interpreted_kernel_matches_float64_and_folds_vmap_into_one_launch():
+    """One warpgroup per program (the interpreter runs a program's warpgroups as threads that
+    can stall each other on a 2-core machine); 2 slots for 5 weight tiles, so the ring refills;
+    200 rows: padding to whole programs."""
+    key = jax.random.PRNGKey(0)
+    run = lambda x, k, b: km.mosaic_mlp(x, k, b, slots=2, warpgroups=1)  # noqa: E731
+    ks, bs = _params(key)
+    x = jax.random.normal(jax.random.fold_in(key, 99), (200, DIMS[0]))
+    _close(run(x, ks, bs), _reference(x, ks, bs))
+    # seeds x heads, each with its own weights and rows: vmap of vmap, one grid of 6 MLPs
+    sets = [[_params(jax.random.fold_in(key, 100 + 3 * s + h)) for h in range(3)] for s in range(2)]
+    stack = lambda i, j: jnp.stack([jnp.stack([sets[s][h][i][j] for h in range(3)])  # noqa: E731
+                                    for s in range(2)])
+    kst = [stack(0, j) for j in range(4)]
+    bst = [stack(1, j) for j in range(4)]
+    xs = jax.random.normal(jax.random.fold_in(key, 7), (2, 3, 40, DIMS[0]))
+    out = jax.jit(jax.vmap(jax.vmap(run)))(xs, kst, bst)
+    want = np.stack([np.stack([_reference(xs[s, h], *sets[s][h]) for h in range(3)])
+                     for s in range(2)])
+    _close(out, want)
+    # only the rows mapped: one MLP, more rows
+    out = jax.jit(jax.vmap(run, in_axes=(0, None, None)))(xs[0], ks, bs)
+    _close(out, np.stack([_reference(xs[0, h], ks, bs) for h in range(3)]))
+
+
+def _launches(f, *args) -> int:
+    text = jax.jit(f).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    return len(re.findall(r"custom_call @mosaic_gpu", text))
+
+
+def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
+    """K = 5 heads x 16,384 rows of the 256-wide policy (the policy loss's candidates), for one
+    seed and for two: one kernel launch each, within an H100 SM's shared memory."""
+    ks, bs = _params(jax.random.PRNGKey(1), (51, 256, 256, 256, 8))
+    heads = lambda a: jnp.stack([a] * 5)  # noqa: E731
+    kst, bst = [heads(k) for k in ks], [heads(b) for b in bs]
+    run = lambda x, k, b: km.mosaic_mlp(x, k, b, interpret=False)  # noqa: E731
+    x = jnp.zeros((5, 16384, 51))
+    assert _launches(jax.vmap(run), x, kst, bst) == 1
+    two = lambda a: jnp.stack([a, a])  # noqa: E731
+    assert _launches(jax.vmap(jax.vmap(run)), two(x), [two(k) for k in kst],
+                     [two(b) for b in bst]) == 1
+    assert km.smem_bytes(51, 256, 8, 2) == 212_992 < 232_448
+
+
+def test_shared_memory_count_by_hand():
+    # 128 rows: x 128 x 64, h 128 x 256, 2 slots of 64 x 256, W_out 256 x 64 (bf16); out 128 x 64
+    # f32
+    assert km.smem_bytes(51, 256, 8, 2) == 2 * (8192 + 32768 + 32768 + 16384) + 4 * 8192
+    assert km.smem_bytes(51, 256, 8, 2, warpgroups=1) == 2 * (4096 + 16384 + 32768 + 16384) \
+        + 4 * 4096
+
+
+def test_training_epoch_lowers_for_cuda_with_four_mosaic_kernels(monkeypatch):
+    """As the Triton kernel's test: each no-gradient policy pass of an epoch (acting chains,
+    TIDE's cross-head passes, the TD target's a', the policy loss's candidates) is one launch."""
+    from esac_mjx import envs
+    from esac_mjx.train import make_train, seed_keys
+    cfg = presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="bf16",
+                      hidden=(64, 64))
+    tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
+                    num_timesteps=200, num_eval_envs=2)
+    ts = tr.init(seed_keys(0, 1))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    text = tr._epoch.trace(ts, 2).lower(lowering_platforms=("cuda",)).as_text()
+    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 4
+
+
+def test_refusals_name_the_value():
+    with pytest.raises(ValueError, match=r"hidden layers of one width.*\[128, 64\]"):
+        km.check_shapes(51, (128, 64, 8), 2)
+    with pytest.raises(ValueError, match=r"\[320, 320\]"):
+        km.check_shapes(51, (320, 320, 8), 2)
+    with pytest.raises(ValueError, match=r"slots=6.*needs \d+ bytes"):
+        km.check_shapes(51, (256, 256, 8), 6)
+    with pytest.raises(ValueError, match=r"warpgroups=3"):
+        km.check_shapes(51, (256, 256, 8), 2, warpgroups=3)
+    with pytest.raises(ValueError, match=r"fused_kernel='mosaic' needs precision='bf16'.*tf32"):
+        presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="tf32")
+    with pytest.raises(ValueError, match=r"hidden=\(96, 64\)"):
+        presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="bf16",
+                    hidden=(96, 64))
+    with pytest.raises(ValueError, match=r"fused_kernel='cuda'; allowed: \('triton', 'mosaic'\)"):
+        presets.get("quick", fused_kernel="cuda")
