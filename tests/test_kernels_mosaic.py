@@ -1,6 +1,6 @@
 """The Hopper kernel (kernels_mosaic.mosaic_mlp): its numbers in Pallas' GPU interpreter against a
 float64 MLP that rounds the same operands to bf16, its vmap folding, its lowering for CUDA (one
-launch per chain step, four in a training epoch) and its refusals."""
+launch per chain step; a training epoch's four: test_kernels) and its refusals."""
 from __future__ import annotations
 
 import re
@@ -98,21 +98,6 @@ def test_shared_memory_count_by_hand():
     assert km.smem_bytes(51, 256, 8, 2) == 2 * (8192 + 32768 + 32768 + 16384) + 4 * 8192
     assert km.smem_bytes(51, 256, 8, 2, warpgroups=1) == 2 * (4096 + 16384 + 32768 + 16384) \
         + 4 * 4096
-
-
-def test_training_epoch_lowers_for_cuda_with_four_mosaic_kernels(monkeypatch):
-    """As the Triton kernel's test: each no-gradient policy pass of an epoch (acting chains,
-    TIDE's cross-head passes, the TD target's a', the policy loss's candidates) is one launch."""
-    from esac_mjx import envs
-    from esac_mjx.train import make_train, seed_keys
-    cfg = presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="bf16",
-                      hidden=(64, 64))
-    tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
-                    num_timesteps=200, num_eval_envs=2)
-    ts = tr.init(seed_keys(0, 1))
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    text = tr._epoch.trace(ts, 2).lower(lowering_platforms=("cuda",)).as_text()
-    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 4
 
 
 def test_refusals_name_the_value():
