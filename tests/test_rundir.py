@@ -49,6 +49,7 @@ def _finish(p: subprocess.Popen) -> tuple[int, str, str]:
 def here(capfd, monkeypatch, tmp_path):
     """esac-train (or esac-eval) in this process, run from tmp_path (MuJoCo writes its log into
     the cwd): (exit code, stdout, stderr)."""
+    monkeypatch.chdir(tmp_path)
 
     def run(*args: str, module: str = "esac_mjx.cli") -> tuple[int, str, str]:
         main = cli.eval_main if module == "eval" else cli.main
