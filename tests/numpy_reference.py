@@ -31,6 +31,17 @@ def np_mish(x: np.ndarray) -> np.ndarray:
     return x * np.tanh(np.logaddexp(0.0, x))
 
 
+def np_mlp(x, kernels, biases, operand=np64) -> np.ndarray:
+    """float64 Mish MLP; `operand` maps each matmul operand (x, every kernel and every hidden
+    activation a layer reads) first, e.g. to round it as a kernel's compute dtype does."""
+    h = operand(x)
+    for i, (k, b) in enumerate(zip(kernels, biases)):
+        h = h @ operand(k) + np64(b)
+        if i < len(kernels) - 1:
+            h = operand(np_mish(h))
+    return h
+
+
 def np_critic(params, i: int, s: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Critic i of a stacked CriticNet tree, in float64: Mish MLP on concat(s, a), scalar output."""
     layers = params["params"]["MLP_0"]

@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpy_reference import np_mlp
 
 from esac_mjx import kernels, presets
 from esac_mjx.agent import Agent, Batch
@@ -42,11 +43,7 @@ def test_column_tiled_kernel_matches_numpy_float64():
     ks = [rng.normal(0, 1 / np.sqrt(a), (a, b)) for a, b in zip(dims[:-1], dims[1:])]
     bs = [rng.normal(0, 0.1, b) for b in dims[1:]]
     x = rng.normal(size=(70, dims[0]))
-    h = x
-    for i, (k, b) in enumerate(zip(ks, bs)):
-        h = h @ k + b
-        if i < len(ks) - 1:
-            h = h * np.tanh(np.logaddexp(0.0, h))
+    h = np_mlp(x, ks, bs)
     f32 = lambda a: [jnp.asarray(v, jnp.float32) for v in a]
     assert kernels.tile_plan([16, 256, 256, 256, 16], 4, 64) == (0, 64, 0, 0)
     for tile, loop in ((0, False), (64, False), (64, True)):

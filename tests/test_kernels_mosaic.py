@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpy_reference import np_mlp
 
 from esac_mjx import kernels_mosaic as km
 from esac_mjx import presets
@@ -23,12 +24,7 @@ def _bf16(a) -> np.ndarray:
 def _reference(x, ks, bs) -> np.ndarray:
     """float64 MLP with the kernel's roundings: bf16 operands (inputs, weights, the hidden
     activations each layer reads), exact sums and biases."""
-    h = _bf16(x)
-    for i, (k, b) in enumerate(zip(ks, bs)):
-        h = h @ _bf16(k) + np.asarray(b, np.float64)
-        if i < len(ks) - 1:
-            h = _bf16(h * np.tanh(np.logaddexp(0.0, h)))
-    return h
+    return np_mlp(x, ks, bs, operand=_bf16)
 
 
 def _params(key, dims=DIMS):
