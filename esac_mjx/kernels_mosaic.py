@@ -227,10 +227,10 @@ def _folding(slots: int, wgs: int, interpret):
     def _rule(axis_size, in_batched, x, kernels, biases):
         xb, kb, bb = in_batched
         A, (G, R, d_in) = axis_size, x.shape[-3:]
-        if not (any(kb) or any(bb)):  # one set of weights: the mapped rows are more rows
-            x = x if xb else jnp.broadcast_to(x, (A, G, R, d_in))
+        if not (any(kb) or any(bb)):  # one set of weights (so x is mapped): more rows
             out = grouped(x.transpose(1, 0, 2, 3).reshape(G, A * R, d_in), kernels, biases)
             return out.reshape(G, A, R, -1).transpose(1, 0, 2, 3), True
+
         def fold(a, mapped):  # (A, G, ...) -> (A G, ...)
             a = a if mapped else jnp.broadcast_to(a, (A, *a.shape))
             return a.reshape(A * a.shape[1], *a.shape[2:])
