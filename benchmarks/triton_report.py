@@ -56,7 +56,7 @@ def _captured_modules() -> Iterator[list[str]]:
 def triton_ir(fn: Callable[..., Any], *args: Any) -> list[str]:
     """The Triton IR (MLIR text) of every Pallas Triton kernel in `fn(*args)`, lowered for CUDA."""
     with _captured_modules() as texts:
-        jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",))
+        kernels.lower_for_cuda(jax.jit(fn), *args)
     if not texts:
         raise RuntimeError("no Triton kernel was lowered (a cached lowering, or no pallas_call in "
                            "fn)")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -153,3 +154,19 @@ def mlp_layers(mlp_params: dict) -> tuple[list[jax.Array], list[jax.Array]]:
     """(kernels, biases) of a flax `networks.MLP` parameter dict, in layer order."""
     names = sorted(mlp_params, key=lambda n: int(n.split("_")[-1]))
     return [mlp_params[n]["kernel"] for n in names], [mlp_params[n]["bias"] for n in names]
+
+
+def lower_for_cuda(jitted: Any, *args: Any) -> Any:
+    """`jitted` traced on `args` and lowered for CUDA, from any machine (not compiled: ptxas is
+    not run). Without a GPU, jax >= 0.11's Triton lowering reads the target card from an abstract
+    mesh; an H100 is named, whose sm_90 the H200 shares. The arguments then go in as shapes only,
+    since an array placed on this machine's devices would name another mesh."""
+    device = getattr(jax.sharding, "AbstractDevice", None)
+    if device is None or jax.devices()[0].platform == "gpu":
+        return jitted.trace(*args).lower(lowering_platforms=("cuda",))
+    h100 = device(device_kind="NVIDIA H100 80GB HBM3", num_cores=132, platform="gpu")
+    shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a))
+                          if isinstance(a, jax.Array) else a, args)
+    with jax.sharding.use_abstract_mesh(
+            jax.sharding.AbstractMesh((1,), ("device",), abstract_device=h100)):
+        return jitted.trace(*shapes).lower(lowering_platforms=("cuda",))

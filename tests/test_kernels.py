@@ -69,8 +69,7 @@ def test_kernel_lowers_for_cuda_through_triton(compute_dtype, col_tile):
     ks, bs = policy_sized_layers()
     f = lambda x, k, b: kernels.fused_mlp(x, k, b, compute_dtype=compute_dtype, col_tile=col_tile,
                                           interpret=False)
-    text = jax.jit(f).trace(jnp.ones((1024, 51)), ks, bs).lower(
-        lowering_platforms=("cuda",)).as_text()
+    text = kernels.lower_for_cuda(jax.jit(f), jnp.ones((1024, 51)), ks, bs).as_text()
     assert "xla.gpu.triton" in text
 
 
@@ -90,14 +89,14 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
         # looped tiles: 2 dots in one loop body, not 4 x 2 unrolled
         assert ("scf.for" in ir) == loop
     for nw in (4, 8):
-        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, num_warps=nw, interpret=False)
-                       ).trace(x).lower(lowering_platforms=("cuda",)).as_text()
+        f = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, num_warps=nw, interpret=False))
+        text = kernels.lower_for_cuda(f, x).as_text()
         assert re.findall(r"num_warps = (\d+) : i32", text) == [str(nw)]
     # looped f32 tiles pipeline over 1 stage (3 would need 394 KB of shared memory), bf16 over 3
     for cd, stages in ((jnp.float32, 1), (jnp.bfloat16, 3)):
-        text = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, compute_dtype=cd, tile_loop=True,
-                                                    interpret=False)
-                       ).trace(x).lower(lowering_platforms=("cuda",)).as_text()
+        f = jax.jit(lambda x_: kernels.fused_mlp(x_, ks, bs, compute_dtype=cd, tile_loop=True,
+                                                 interpret=False))
+        text = kernels.lower_for_cuda(f, x).as_text()
         assert re.findall(r"num_stages = (\d+) : i32", text) == [str(stages)]
 
 
@@ -118,7 +117,7 @@ def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypat
                     num_timesteps=200, num_eval_envs=2)
     ts = tr.init(seed_keys(0, 1))
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    text = tr._epoch.trace(ts, 2).lower(lowering_platforms=("cuda",)).as_text()
+    text = kernels.lower_for_cuda(tr._epoch, ts, 2).as_text()
     assert len(re.findall(call, text)) == 4
 
 

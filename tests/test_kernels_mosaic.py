@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from numpy_reference import np_mlp
 
+from esac_mjx import kernels, presets
 from esac_mjx import kernels_mosaic as km
-from esac_mjx import presets
 
 DIMS = (51, 128, 128, 128, 8)  # Ant's policy input (27 + 8 + 16) at half the hidden width
 
@@ -69,7 +69,7 @@ def test_interpreted_kernel_matches_float64_and_folds_vmap_into_one_launch():
 
 
 def _launches(f, *args) -> int:
-    text = jax.jit(f).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
+    text = kernels.lower_for_cuda(jax.jit(f), *args).as_text()
     return len(re.findall(r"custom_call @mosaic_gpu", text))
 
 
