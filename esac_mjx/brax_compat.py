@@ -27,11 +27,11 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from esac_mjx import envs
 from esac_mjx.config import ESACConfig
+from esac_mjx.evaluation import episode_stats
 
 # Brax SAC argument -> the config field it sets.
 TO_CONFIG = {"learning_rate": "lr", "discounting": "gamma", "reward_scaling": "reward_scale",
@@ -189,18 +189,7 @@ class Evaluator:
 
         def one(params, key):
             policy = make_policy(params, deterministic=deterministic)
-            k_reset, k_run = jax.random.split(key)
-            st = jax.vmap(env.reset)(jax.random.split(k_reset, n))
-
-            def body(c, k):
-                st, ret, steps, alive = c
-                st = jax.vmap(env.step)(st, policy(st.obs, k)[0])
-                return (st, ret + alive * st.reward, steps + alive, alive * (1.0 - st.done)), None
-
-            z = jnp.zeros(n)
-            (_, ret, steps, _), _ = jax.lax.scan(body, (st, z, z, jnp.ones(n)),
-                                                 jax.random.split(k_run, length))
-            return ret, steps
+            return episode_stats(lambda obs, k: policy(obs, k)[0], env, n, length, key)
 
         self._run = jax.jit(jax.vmap(one))
 

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx.evaluation import episode_returns
+from esac_mjx.evaluation import episode_returns, episode_stats
 
 
 class _State(NamedTuple):
@@ -31,15 +31,16 @@ def _reference(env, act, episodes, length, key):
     k_reset, k_run = jax.random.split(key)
     starts = [env.reset(k) for k in jax.random.split(k_reset, episodes)]
     keys = jax.random.split(k_run, length)
-    out = np.zeros(episodes, np.float64)
+    out, lengths = np.zeros(episodes, np.float64), np.zeros(episodes, np.float64)
     for i, st in enumerate(starts):
         for t in range(length):
             a = act(jnp.tile(st.obs, (episodes, 1)), keys[t])[i]  # row i of the batched rule
             st = env.step(st, a)
             out[i] += float(st.reward)
+            lengths[i] += 1
             if float(st.done):
                 break
-    return out
+    return out, lengths
 
 
 def test_episode_returns_match_a_python_loop_and_stop_at_done():
@@ -47,13 +48,16 @@ def test_episode_returns_match_a_python_loop_and_stop_at_done():
     act = lambda obs, k: jnp.tanh(obs[:, :1] + jax.random.normal(k, (obs.shape[0], 1)))
     key = jax.random.PRNGKey(3)
     got = np.asarray(jax.jit(lambda k: episode_returns(act, env, episodes, length, k))(key))
-    want = _reference(env, act, episodes, length, key)
+    want, want_lengths = _reference(env, act, episodes, length, key)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    ret, lengths = jax.jit(lambda k: episode_stats(act, env, episodes, length, k))(key)
+    np.testing.assert_allclose(ret, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(lengths, want_lengths)
     # some episodes end before `length` (their later rewards must not count), some run to it
     ends = [float(env.reset(k).obs[1]) for k in jax.random.split(jax.random.split(key)[0], 6)]
     assert min(ends) < length <= max(ends), ends
     # vmappable over seeds, as the trainer runs it
     keys = jax.random.split(key, 2)
     batched = jax.vmap(lambda k: episode_returns(act, env, episodes, length, k))(keys)
-    np.testing.assert_allclose(batched[1], _reference(env, act, episodes, length, keys[1]),
+    np.testing.assert_allclose(batched[1], _reference(env, act, episodes, length, keys[1])[0],
                                rtol=1e-5, atol=1e-6)
