@@ -29,7 +29,6 @@ import numpy as np
 
 import esac_mjx
 from esac_mjx import envs, presets
-from esac_mjx.backbones import sample_heads
 from esac_mjx.checkpoint import saved_steps
 from esac_mjx.policy import observe, stats_of
 from experiments.cli_args import add_flags
@@ -57,9 +56,7 @@ CURVES = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_function_dist
 def final_candidates(agent, params: dict, obs: np.ndarray, key: jax.Array, n: int) -> np.ndarray:
     """K x N candidate actions of each head in one probe state: (K, N, d)."""
     obs = observe(stats_of(params), jnp.asarray(obs))  # as the networks took it in training
-    s = jnp.broadcast_to(obs[None, None], (1, n, obs.shape[-1]))
-    cands, _ = sample_heads(agent.gen, agent.policy_net, params["policy"], s, key,
-                            (1, n, agent.action_dim))
+    cands, _ = agent.actor.candidates(params["policy"], obs[None], key, n)
     return np.asarray(cands[:, 0])
 
 
