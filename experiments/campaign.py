@@ -137,7 +137,8 @@ def report(args: argparse.Namespace) -> int:
     if not rows:
         print("campaign report: no rows in the given files", file=sys.stderr)
         return 2
-    text = rep.tables(rows, paper=main_table.PAPER_TABLE1, paper_names=main_table.PAPER_NAMES)
+    text = rep.tables(rows, paper=main_table.PAPER_TABLE1, paper_names=main_table.PAPER_NAMES,
+                      per_seed=True)
     if args.out_dir:
         os.makedirs(args.out_dir, exist_ok=True)
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:

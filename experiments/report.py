@@ -46,9 +46,13 @@ def _rows(jsonl: str | Iterable[dict]) -> list[dict]:
     return read_rows(jsonl) if isinstance(jsonl, (str, os.PathLike)) else list(jsonl)
 
 
-def _fmt(mean: float, std: float) -> str:
+def _digits(mean: float) -> int:
     a = abs(mean)
-    nd = 0 if a >= 100 else 1 if a >= 10 else 2
+    return 0 if a >= 100 else 1 if a >= 10 else 2
+
+
+def _fmt(mean: float, std: float) -> str:
+    nd = _digits(mean)
     return f"{mean:.{nd}f} ± {std:.{nd}f}"
 
 
@@ -115,9 +119,12 @@ class _Collected:
 
 
 def tables(jsonl: str | Iterable[dict], *, paper: Paper | None = None,
-           paper_names: dict[str, str] | None = None, envs: Sequence[str] | None = None) -> str:
+           paper_names: dict[str, str] | None = None, envs: Sequence[str] | None = None,
+           per_seed: bool = False) -> str:
     """Markdown table: a row per method (preset + overrides label), a column per env, cells
-    "mean ± std" over seeds of the final eval return, best mean per env bold. `paper` =
+    "mean ± std" over seeds of the final eval return, best mean per env bold; `per_seed` adds
+    each seed's return in seed order ("412 ± 80 (seeds 0/1/2: 330 / 381 / 525)", at the
+    mean's precision). `paper` =
     {paper method: {env: (mean, std)}} and `paper_names` = {our label: paper method} add a
     "<paper method> (paper)" row under each matching method."""
     c = _Collected(_rows(jsonl))
@@ -146,6 +153,11 @@ def tables(jsonl: str | Iterable[dict], *, paper: Paper | None = None,
                     text = f"**{text}**"
                 if n < n_max:
                     text += f" (n={n})"
+                if per_seed:
+                    seeds = sorted(c.final[cell])
+                    values = [float(c.final[cell][i]["eval_return_mean"]) for i in seeds]
+                    text += (f" (seed{'s' * (len(seeds) > 1)} {'/'.join(map(str, seeds))}: "
+                             + " / ".join(f"{v:.{_digits(m)}f}" for v in values) + ")")
             elif cell in c.failed:
                 text = "failed"
             elif cell in c.partial:

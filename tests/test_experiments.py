@@ -144,6 +144,10 @@ def test_report_marks_best_and_missing():
     t = report.tables(rows).splitlines()
     assert t[2] == "| a | 2.00 ± 1.00 | – |"
     assert t[3] == "| b | **5.00 ± 0.00** (n=1) | **-1.00 ± 0.00** (n=1) |"
+    t = report.tables(rows + [row("a", "x", 2, 2.5)], per_seed=True).splitlines()
+    assert t[2] == "| a | 2.17 ± 0.85 (seeds 0/1/2: 1.00 / 3.00 / 2.50) | – |"
+    assert t[3] == ("| b | **5.00 ± 0.00** (n=1) (seed 0: 5.00) "
+                    "| **-1.00 ± 0.00** (n=1) (seed 0: -1.00) |")
 
 
 def _final_row(preset: str, overrides: dict, ret: float = 1.0) -> dict:
