@@ -1,8 +1,5 @@
-"""Config validation (before any compile) and the CLI's outputs."""
+"""Config validation (before any compile) and the CLI's refusals; its run directory: test_runlog."""
 from __future__ import annotations
-
-import json
-import os
 
 import pytest
 
@@ -80,18 +77,6 @@ def test_cli_rejects_bad_value(capsys, tmp_path):
     assert "has no checkpoint yet" in capsys.readouterr().err
     assert (started / "config.json").read_text() == "{}"  # nothing of the run is touched
 
-
-def test_cli_tiny_run_writes_outputs(tiny_run):
-    d = tiny_run
-    cfg = json.loads((d / "config.json").read_text())
-    assert cfg["config"]["hidden"] == [16, 16] and cfg["cli"]["num_seeds"] == 4
-    rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
-    assert len(rows) == 8 and {r["seed"] for r in rows} == {0, 1, 2, 3}
-    assert rows[-1]["env_steps"] == 64 and "eval_return_mean" in rows[-1] and "tide_rho" in rows[-1]
-    assert 0 < rows[-1]["diag_head_cosine"] <= 1 and rows[-1]["diag_critic_distance_ratio"] > 0
-    assert os.path.isdir(d / "checkpoints")
-    # the final policy's rollout, rendered at the end (video, GIF, or the HTML fallback without GL)
-    assert any(f.startswith("rollout.") for f in os.listdir(d)), os.listdir(d)
 
 def test_cli_refuses_abbreviations_and_leaves_no_stub(capsys, tmp_path):
     for main, argv in ((cli.main, ["--num-timestep", "64"]),

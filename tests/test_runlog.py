@@ -25,10 +25,16 @@ def _png(path) -> bool:
 def test_run_dir_outputs(run, capsys):
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["cli"]["num_seeds"] == 4 and cfg["command"].startswith("esac-train --logdir")
+    assert cfg["config"]["hidden"] == [16, 16]
     rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
     assert (sorted((r["epoch"], r["seed"]) for r in rows)
             == [(e, s) for e in (0, 1) for s in range(4)])
     assert all(isinstance(r["eval_return_mean"], float) and r["nonfinite"] == [] for r in rows)
+    assert rows[-1]["env_steps"] == 64 and "tide_rho" in rows[-1]
+    assert 0 < rows[-1]["diag_head_cosine"] <= 1 and rows[-1]["diag_critic_distance_ratio"] > 0
+    assert os.path.isdir(run / "checkpoints")
+    # the final policy's rollout, rendered at the end (video, GIF, or the HTML fallback without GL)
+    assert any(f.startswith("rollout.") for f in os.listdir(run)), os.listdir(run)
     for s in range(4):
         assert any(f.startswith("events.out.tfevents")
                    for f in os.listdir(run / "tb" / f"seed_{s}"))
