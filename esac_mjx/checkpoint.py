@@ -293,11 +293,12 @@ def _local_target(path: str, step: int) -> Any:
         getattr(saved, "item_metadata", saved))
 
 
-def load_params(path: str, step: int | None = None, seed_index: int = 0,
+def load_params(path: str, step: int | None = None, seed_index: int | None = 0,
                 report: Callable[[str], None] | None = print
                 ) -> tuple[ESACConfig, dict[str, Any], dict[str, Any]]:
-    """(config, run meta, {"policy", "critic"} params of seed `seed_index`) of a checkpoint
-    directory, newest readable step unless `step`: no training state needed. Without `step`, an
+    """(config, run meta, {"policy", "critic"} params of seed `seed_index`, or of every seed along
+    a leading axis if None) of a checkpoint directory, newest readable step unless `step`: no
+    training state needed. Without `step`, an
     unreadable checkpoint is skipped with one line to `report`; meta["step"] is the one read."""
     import orbax.checkpoint as ocp
 
@@ -315,7 +316,8 @@ def load_params(path: str, step: int | None = None, seed_index: int = 0,
                     cfg = ESACConfig(**{k: v for k, v in meta["config"].items() if k in fields})
                     params = mgr.restore(s, args=ocp.args.Composite(
                         policy=ocp.args.StandardRestore(_local_target(path, s))))["policy"]
-                    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[seed_index], params)
+                    pick = (slice(None),) if seed_index is None else seed_index
+                    params = jax.tree_util.tree_map(lambda x: np.asarray(x)[pick], params)
             except Exception as e:  # noqa: BLE001 - corrupt or partial
                 if step is not None:
                     raise RuntimeError(f"checkpoint {s} under {path!r} is unreadable "

@@ -44,10 +44,10 @@ def test_two_processes_equal_one(tiny_run, tmp_path):
     for x, y in zip(a, b):
         assert (abs(x[2] - y[2]) <= 1e-4 * max(1.0, abs(y[2]))
                 and abs(x[3] - y[3]) <= 1e-4 * max(1.0, abs(y[3]))), (x, y)
-    for seed in range(4):
-        multi_params, single_params = (
-            checkpoint.load_params(str(d / "checkpoints"), seed_index=seed)[2]
-            for d in (tmp_path / "multi", tiny_run))
-        for x, y in zip(jax.tree_util.tree_leaves(multi_params),
-                        jax.tree_util.tree_leaves(single_params), strict=True):
-            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    multi_params, single_params = (
+        checkpoint.load_params(str(d / "checkpoints"), seed_index=None)[2]
+        for d in (tmp_path / "multi", tiny_run))
+    for x, y in zip(jax.tree_util.tree_leaves(multi_params),
+                    jax.tree_util.tree_leaves(single_params), strict=True):
+        assert x.shape[0] == 4  # every seed's parameters, each process's shard among them
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
