@@ -56,6 +56,11 @@ CELLS: dict[int, Cell] = {
     9: Cell("hopper", "sac", {}, "Table 1"),
     10: Cell("ant", "esac_flow", {"policy_candidates": "reverse"}, "the SDAC code's cheaper loss"),
     11: Cell("ant", "esac_diffusion", {}, "Table 1, diffusion row"),
+    # A speed lever becomes the default only after its learning curve matches the old default's
+    # (cell 1) at the paper's sizes: this is that run for the Mosaic sampling kernel.
+    12: Cell("ant", "esac_flow",
+             {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic"},
+             "the Mosaic kernel's parity with cell 1"),
 }
 
 

@@ -14,7 +14,7 @@ def _flag(cmd: list[str], name: str) -> str:
 def test_cell_commands_carry_protocol_and_overrides(tmp_path):
     p = dict(campaign.PROTOCOL)
     names = {c.name for c in campaign.CELLS.values()}
-    assert len(names) == len(campaign.CELLS) == 11          # every cell its own rows file
+    assert len(names) == len(campaign.CELLS) == 12          # every cell its own rows file
     cmd = campaign.cell_command(4, str(tmp_path), p, None, "")
     assert _flag(cmd, "--envs") == "ant" and _flag(cmd, "--presets") == "esac_flow"
     assert set(_flag(cmd, "--override").split()) == {"updates_per_step=4", "exploration=ucb"}
@@ -30,7 +30,7 @@ def test_cell_commands_carry_protocol_and_overrides(tmp_path):
     assert _flag(small, "--override").split() == ["updates_per_step=4", "hidden=8,8"]
 
 
-@pytest.mark.parametrize("cells", ["0", "12", "1,x", ""])
+@pytest.mark.parametrize("cells", ["0", "13", "1,x", ""])
 def test_bad_cells_refused(cells, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         campaign.main(["run", "--cells", cells, "--dir", str(tmp_path / "c")])
