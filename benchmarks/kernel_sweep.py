@@ -11,6 +11,7 @@ which made the kernel look faster than it is there."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from typing import Any
@@ -51,10 +52,15 @@ def main(argv=None) -> int:
                    help="T: time a T-step chain of calls (each step's action fed back, as in "
                         "sampling), which XLA compiles as it does inside training; 1: one lone "
                         "call (the first sweeps)")
-    p.add_argument("--mosaic", default="2x2,1x2,1x3",
-                   help="kernels_mosaic.mosaic_mlp variants (bf16), warpgroups x slots; '' none")
+    p.add_argument("--mosaic", default="2x2,2x2a,1x2,1x3",
+                   help="kernels_mosaic.mosaic_mlp variants (bf16), warpgroups x slots, an 'a' "
+                        "after it for approx_math (2x2a); '' none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
+    try:
+        mosaic = [_mosaic_variant(v) for v in a.mosaic.split(",")] if a.mosaic else []
+    except ValueError as e:
+        p.error(str(e))
     cfg = presets.get("esac_flow")
     K, hidden = cfg.num_heads, cfg.hidden
     flops = a.chain_steps * K * a.rows * mlp_flops(a.fan_in, hidden, a.out_dim)
@@ -78,12 +84,13 @@ def main(argv=None) -> int:
                                                       a.chain_steps, a.out_dim)))
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
-        for v in (a.mosaic.split(",") if a.mosaic and prec == "bf16" else []):
-            wgs, slots = (int(n) for n in v.split("x"))
+        for wgs, slots, approx in (mosaic if prec == "bf16" else []):
             hopper = jax.jit(jax.vmap(lambda x_, k_, b_: chain(lambda z: kernels_mosaic.mosaic_mlp(
-                z, k_, b_, slots=slots, warpgroups=wgs), x_, a.chain_steps, a.out_dim)))
+                z, k_, b_, slots=slots, warpgroups=wgs, approx_math=approx), x_, a.chain_steps,
+                a.out_dim)))
             _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
-                            "slots": slots}, hopper, plain, params, (x, ks, bs), gpu)
+                            "slots": slots, "approx_math": approx}, hopper, plain, params,
+                     (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
@@ -97,6 +104,14 @@ def main(argv=None) -> int:
                     "num_warps": nw, "tile_loop": loop}
             _variant(emit, what, fused, plain, params, (x, ks, bs), gpu)
     return 0
+
+
+def _mosaic_variant(text: str) -> tuple[int, int, bool]:
+    """'2x3' -> (2 warpgroups, 3 slots, exact math); '2x3a' -> the same with approx_math."""
+    m = re.fullmatch(r"(\d+)x(\d+)(a?)", text.strip())
+    if m is None:
+        raise ValueError(f"--mosaic {text!r}: give warpgroups x slots, e.g. 2x2 or 2x2a")
+    return int(m[1]), int(m[2]), bool(m[3])
 
 
 def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:

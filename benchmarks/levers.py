@@ -31,6 +31,8 @@ LEVERS: dict[str, dict[str, Any]] = {
     "unroll20": {"chain_unroll": 20},
     "fused_bf16": {"precision": "bf16", "fused_sampling": True},
     "mosaic": {"precision": "bf16", "fused_sampling": True, "fused_kernel": "mosaic"},
+    "mosaic_approx": {"precision": "bf16", "fused_sampling": True,
+                      "fused_kernel": "mosaic_approx"},
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
 

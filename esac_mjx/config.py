@@ -17,7 +17,7 @@ EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
-FUSED_KERNELS = ("triton", "mosaic")  # kernels.fused_mlp / kernels_mosaic.mosaic_mlp
+FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "hoist_first_layer")
 
 
@@ -104,9 +104,10 @@ class ESACConfig:
                               "candidates, TD-target a', TIDE passes) through the fused Pallas MLP "
                               "kernel; needs activation='mish' and precision tf32 or bf16")
     fused_kernel: str = _f("triton", "which kernel fused_sampling runs: 'triton' (any GPU, "
-                           "tf32 or bf16) or 'mosaic' (Hopper: TMA-streamed weights, wgmma; "
+                           "tf32 or bf16), 'mosaic' (Hopper: TMA-streamed weights, wgmma; "
                            "precision bf16, hidden layers of one width, a multiple of 64 up to "
-                           "256)")
+                           "256) or 'mosaic_approx' (the same kernel with Mish on approximate "
+                           "exp2 / rsqrt instructions, ~2^-22 relative error, below bf16's)")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "
@@ -210,11 +211,11 @@ class ESACConfig:
                              f"precision={self.precision!r})")
         if self.fused_kernel not in FUSED_KERNELS:
             raise ValueError(f"fused_kernel={self.fused_kernel!r}; allowed: {FUSED_KERNELS}")
-        if self.fused_sampling and self.fused_kernel == "mosaic":
+        if self.fused_sampling and self.fused_kernel.startswith("mosaic"):
             h = self.hidden
             if self.precision != "bf16" or len(set(h)) != 1 or h[0] % 64 or h[0] > 256:
-                raise ValueError(f"fused_kernel='mosaic' needs precision='bf16' and hidden "
-                                 f"layers of one width, a multiple of 64 up to 256; got "
+                raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
+                                 f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")
         if self.hoist_first_layer and (self.fused_sampling or self.backbone == "gaussian"):
             raise ValueError(f"hoist_first_layer=True needs a generative backbone and "

@@ -54,6 +54,18 @@ def smem_bytes(d_in: int, hidden: int, d_out: int, slots: int, warpgroups: int =
     return 2 * bf16 + 4 * rows * _pad64(d_out)
 
 
+def mish_rsqrt(x: jax.Array) -> jax.Array:
+    """`kernels.mish` with e^x as 2^(x log2 e) and its division as a squared reciprocal square
+    root, x n rsqrt(n + 2)^2 (n + 2 >= 2 > 0), so that under `approx_math` both transcendentals
+    are one approximate special-function instruction each (ex2.approx, rsqrt.approx: ~2^-22
+    relative error, below the bf16 rounding of the activation that follows). Mosaic GPU has no
+    approximate division, and its approximate exp calls an exact exp2."""
+    e = jnp.exp2(jnp.minimum(x, 20.0) * 1.4426950408889634)
+    n = e * (e + 2.0)
+    r = jax.lax.rsqrt(n + 2.0)
+    return x * (n * (r * r))
+
+
 def _columns(ref, interpreted: bool) -> jax.Array:
     """A per-column vector (a bias) in the layout that broadcasts over a wgmma accumulator's rows
     (layout inference cannot find it alone). The interpreter takes the plain read."""
@@ -62,7 +74,7 @@ def _columns(ref, interpreted: bool) -> jax.Array:
     return plgpu.load(ref, (), layout=plgpu.Layout.WGMMA.reduce(0))
 
 
-def _body(n_hidden: int, slots: int, wgs: int, interpreted: bool, x_g, *refs):
+def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, x_g, *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g."""
     w_g, (w_out_g, b_g, b_out_g, o_g) = refs[:n_hidden], refs[n_hidden:n_hidden + 4]
     x_s, h_s, ring, w_out_s, b_s, b_out_s, o_s, full, empty, fixed = refs[n_hidden + 4:]
@@ -112,7 +124,8 @@ def _body(n_hidden: int, slots: int, wgs: int, interpreted: bool, x_g, *refs):
         i += n_k
         bias = _columns(b_s.at[layer], interpreted)
         # Only this warpgroup's rows: the other's may still be read by its own wgmma.
-        h_s[mine] = mish(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
+        act = mish_rsqrt if approx else mish
+        h_s[mine] = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
         plgpu.commit_smem()  # the stores, before the tensor cores read them
 
     @pl.when(wg == 0)
@@ -138,7 +151,7 @@ def _body(n_hidden: int, slots: int, wgs: int, interpreted: bool, x_g, *refs):
 
 
 def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], slots: int,
-             wgs: int, interpret) -> jax.Array:
+             wgs: int, approx: bool, interpret) -> jax.Array:
     """x (G, R, d_in), kernels[i] (G, a, b), biases[i] (G, b) -> (G, R, d_out) in f32."""
     G, R, d_in = x.shape
     hidden, d_out = kernels[0].shape[2], kernels[-1].shape[2]
@@ -153,7 +166,7 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
     b_out = jnp.pad(biases[-1].astype(jnp.float32), ((0, 0), (0, dop - d_out)))[:, None]
     sw = _swizzled()
     call = plgpu.kernel(
-        functools.partial(_body, n_hidden, slots, wgs, bool(interpret)),
+        functools.partial(_body, n_hidden, slots, wgs, approx, bool(interpret)),
         out_type=jax.ShapeDtypeStruct((G, Rp, dop), jnp.float32),
         scratch_types=[
             plgpu.SMEM((block, dip), _DT, transforms=sw),
@@ -169,7 +182,8 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
         ],
         grid=(G, Rp // block), grid_names=("g", "r"),
         num_threads=wgs, thread_name="wg",
-        compiler_params=plgpu.CompilerParams(lowering_semantics=plgpu.LoweringSemantics.Warpgroup),
+        compiler_params=plgpu.CompilerParams(
+            lowering_semantics=plgpu.LoweringSemantics.Warpgroup, approx_math=approx),
         interpret=interpret,
     )
     return call(xs, *ws, w_out, b, b_out)[:, :R, :d_out]
@@ -195,13 +209,16 @@ def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int =
                          f"memory; an H100 SM has 232448")
 
 
-@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "interpret"))
+@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "approx_math", "interpret"))
 def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
-               slots: int = 2, warpgroups: int = WARPGROUPS, interpret=None) -> jax.Array:
+               slots: int = 2, warpgroups: int = WARPGROUPS, approx_math: bool = False,
+               interpret=None) -> jax.Array:
     """Mish MLP forward, x (..., in) -> (..., out) in f32 with bf16 operands, layers kernels[i]
     (a, b), biases[i] (b,): what `kernels.fused_mlp` computes at compute_dtype=bf16 (forward
     only, no VJP). `slots`: weight tiles in flight; `warpgroups`: 64-row warpgroups per
-    program, sharing each weight tile. `interpret`: None runs Pallas' GPU
+    program, sharing each weight tile. `approx_math`: the hidden layers' Mish as `mish_rsqrt`
+    on approximate exp and rsqrt instructions (the same function to ~2^-22, below the bf16
+    rounding of each activation). `interpret`: None runs Pallas' GPU
     interpreter on CPU and the kernel elsewhere. Under jax.vmap the mapped weights (heads, seeds)
     become the kernel's MLP axis: one launch for all of them."""
     check_shapes(x.shape[-1], [k.shape[1] for k in kernels], slots, warpgroups)
@@ -209,19 +226,19 @@ def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.
         from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams
         interpret = InterpretGPUParams()
     lead = x.shape[:-1]
-    grouped = _folding(slots, warpgroups, interpret)
+    grouped = _folding(slots, warpgroups, bool(approx_math), interpret)
     out = grouped(x.reshape(1, -1, x.shape[-1]), [k[None] for k in kernels],
                   [b[None] for b in biases])
     return out.reshape(*lead, -1)
 
 
 @functools.cache
-def _folding(slots: int, wgs: int, interpret):
+def _folding(slots: int, wgs: int, approx: bool, interpret):
     """grouped(x (G, R, in), kernels[i] (G, a, b), biases[i] (G, b)) -> (G, R, out), whose vmap
     folds the mapped axis into G (weights mapped) or into R (only x mapped), at any depth."""
     @jax.custom_batching.custom_vmap
     def grouped(x, kernels, biases):
-        return _grouped(x, kernels, biases, slots, wgs, interpret)
+        return _grouped(x, kernels, biases, slots, wgs, approx, interpret)
 
     @grouped.def_vmap
     def _rule(axis_size, in_batched, x, kernels, biases):

@@ -80,7 +80,7 @@ class PolicyNet(nn.Module):
     time_scale: float = 1.0
     precision: str = "tf32"
     fused: bool = False  # policy_forward runs the MLP through kernels.fused_mlp (no gradient)
-    kernel: str = "triton"  # which fused kernel: "mosaic" = kernels_mosaic.mosaic_mlp
+    kernel: str = "triton"  # which fused kernel: "mosaic*" = kernels_mosaic.mosaic_mlp
     hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
 
     @nn.compact
@@ -121,9 +121,9 @@ def policy_forward(net: PolicyNet, params: Params, x: jax.Array, time: jax.Array
     e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
     ks, bs = kernels.mlp_layers(p["MLP_0"])
     rows = jnp.concatenate([s, x, e], axis=-1)
-    if net.kernel == "mosaic":
+    if net.kernel.startswith("mosaic"):
         from esac_mjx import kernels_mosaic
-        return kernels_mosaic.mosaic_mlp(rows, ks, bs)
+        return kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx")
     cd = jnp.bfloat16 if net.precision == "bf16" else jnp.float32
     return kernels.fused_mlp(rows, ks, bs, compute_dtype=cd)
 

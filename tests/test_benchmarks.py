@@ -215,6 +215,16 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
 
 
+def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, capsys):
+    from benchmarks import kernel_sweep
+    assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True)
+    assert kernel_sweep._mosaic_variant("1x2") == (1, 2, False)
+    out = tmp_path / "k.jsonl"
+    with pytest.raises(SystemExit) as e:
+        kernel_sweep.main(["--mosaic", "2x2,2y", "--out", str(out)])
+    assert e.value.code == 2 and "'2y'" in capsys.readouterr().err and not out.exists()
+
+
 def test_prepare_all_compiles_ahead_and_keeps_errors_per_method():
     """The throughput/scaling benchmarks compile every method at once, then time each: the timed
     calls must not compile again (no compile event while measuring), and a bad method is its

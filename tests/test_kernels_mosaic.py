@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from numpy_reference import np_mlp
+from numpy_reference import np_mish, np_mlp
 
 from esac_mjx import kernels, presets
 from esac_mjx import kernels_mosaic as km
@@ -68,9 +68,26 @@ def test_interpreted_kernel_matches_float64_and_folds_vmap_into_one_launch():
     _close(out, np.stack([_reference(xs[0, h], ks, bs) for h in range(3)]))
 
 
+def test_rsqrt_mish_matches_float64_and_the_approx_kernel_the_reference():
+    """`mish_rsqrt` (the approx_math kernel's activation) is Mish: against float64 on random
+    inputs across its range, and in the interpreted kernel against the same float64 MLP."""
+    x = np.concatenate([np.linspace(-30.0, 30.0, 2001),
+                        np.random.default_rng(0).normal(0.0, 4.0, 5000)]).astype(np.float32)
+    got, want = np.asarray(km.mish_rsqrt(jnp.asarray(x)), np.float64), np_mish(np.float64(x))
+    assert np.max(np.abs(got - want) / (1e-6 + np.abs(want))) < 1e-5
+    key = jax.random.PRNGKey(3)
+    ks, bs = _params(key)
+    x = jax.random.normal(jax.random.fold_in(key, 9), (70, DIMS[0]))
+    _close(km.mosaic_mlp(x, ks, bs, slots=2, warpgroups=1, approx_math=True),
+           _reference(x, ks, bs))
+
+
+def _cuda_text(f, *args) -> str:
+    return kernels.lower_for_cuda(jax.jit(f), *args).as_text()
+
+
 def _launches(f, *args) -> int:
-    text = kernels.lower_for_cuda(jax.jit(f), *args).as_text()
-    return len(re.findall(r"custom_call @mosaic_gpu", text))
+    return len(re.findall(r"custom_call @mosaic_gpu", _cuda_text(f, *args)))
 
 
 def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
@@ -86,6 +103,27 @@ def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     assert _launches(jax.vmap(jax.vmap(run)), two(x), [two(k) for k in kst],
                      [two(b) for b in bst]) == 1
     assert km.smem_bytes(51, 256, 8, 2) == 212_992 < 232_448
+    # approx_math reaches the kernel: Mish on the approximate special-function instructions
+    fast = lambda x, k, b: km.mosaic_mlp(x, k, b, approx_math=True, interpret=False)  # noqa: E731
+    text = _cuda_text(jax.vmap(fast), x, kst, bst)
+    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+    assert "ex2.approx" in text and "rsqrt.approx" in text
+    assert "ex2.approx" not in _cuda_text(jax.vmap(run), x, kst, bst)
+
+
+def test_policy_forward_runs_the_kernel_the_config_names(monkeypatch):
+    """fused_kernel 'mosaic' and 'mosaic_approx' reach policy_forward as the exact and the
+    approximate-math kernel (lowered for CUDA: the interpreter's two-warpgroup run can stall)."""
+    from esac_mjx.networks import PolicyNet, policy_forward
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the kernel, not the interpreter
+    plain = PolicyNet((64, 64), 2, "mish", 16, 20.0, "bf16", False)
+    x, t, s = jnp.zeros((5, 2)), jnp.zeros((5,)), jnp.zeros((5, 4))
+    params = plain.init(jax.random.PRNGKey(0), x, t, s)
+    texts = {k: _cuda_text(lambda p, *i, k=k: policy_forward(plain.clone(fused=True, kernel=k), p,
+                                                             *i), params, x, t, s)
+             for k in ("mosaic", "mosaic_approx")}
+    assert all(len(re.findall(r"custom_call @mosaic_gpu", v)) == 1 for v in texts.values())
+    assert "ex2.approx" in texts["mosaic_approx"] and "ex2.approx" not in texts["mosaic"]
 
 
 def test_shared_memory_count_by_hand():
@@ -107,8 +145,12 @@ def test_refusals_name_the_value():
         km.check_shapes(51, (256, 256, 8), 2, warpgroups=3)
     with pytest.raises(ValueError, match=r"fused_kernel='mosaic' needs precision='bf16'.*tf32"):
         presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="tf32")
+    with pytest.raises(ValueError, match=r"'mosaic_approx' needs.*hidden=\(96, 64\)"):
+        presets.get("quick", fused_sampling=True, fused_kernel="mosaic_approx", precision="bf16",
+                    hidden=(96, 64))
     with pytest.raises(ValueError, match=r"hidden=\(96, 64\)"):
         presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="bf16",
                     hidden=(96, 64))
-    with pytest.raises(ValueError, match=r"fused_kernel='cuda'; allowed: \('triton', 'mosaic'\)"):
+    with pytest.raises(ValueError, match=r"fused_kernel='cuda'; allowed: \('triton', 'mosaic', "
+                                         r"'mosaic_approx'\)"):
         presets.get("quick", fused_kernel="cuda")
