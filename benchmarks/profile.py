@@ -27,7 +27,7 @@ from benchmarks.rows import emit_row, error_row, run_concurrently
 from esac_mjx import envs, presets, replay
 from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
-from esac_mjx.config import FUSED_PRECISIONS, ESACConfig
+from esac_mjx.config import FUSED_KERNELS, FUSED_PRECISIONS, ESACConfig
 from experiments.cli_args import add_flags
 
 # Parts the fused kernel does not touch: not re-timed in the fused variant.
@@ -286,12 +286,27 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
 
+def profile_variants(precisions: list[str], kernels: list[str], backbone: str
+                     ) -> list[tuple[str, str | None]]:
+    """(precision, fused kernel) pairs to time: the plain path (None) at every precision, then
+    each kernel at each precision it runs (the Mosaic ones at bf16 only; none for a Gaussian
+    actor, which has no sampling chains)."""
+    out: list[tuple[str, str | None]] = [(p, None) for p in precisions]
+    if backbone != "gaussian":
+        out += [(p, k) for p in precisions if p in FUSED_PRECISIONS for k in kernels
+                if p == "bf16" or not k.startswith("mosaic")]
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     add_flags(p, env="ant", preset="esac_flow", num_envs=5, out="profile.jsonl", compile_workers=4)
     p.add_argument("--precision", default="tf32", help="comma list of config.PRECISIONS")
     p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                    help="also time the sampling parts with fused_sampling (tf32/bf16 only)")
+    p.add_argument("--fused-kernel", default="triton",
+                   help="comma list of config.FUSED_KERNELS the fused parts run (the mosaic "
+                        "ones at bf16 only)")
     p.add_argument("--flops-only", action="store_true",
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run "
                         "nothing")
@@ -301,6 +316,9 @@ def main(argv=None) -> int:
                    help="print counted FLOPs and bytes of the sampling parts with and without "
                    "hoist_first_layer at each --precision; run nothing")
     a = p.parse_args(argv)
+    kernels_named = [k for k in a.fused_kernel.split(",") if k]
+    if bad := [k for k in kernels_named if k not in FUSED_KERNELS]:
+        p.error(f"--fused-kernel {','.join(bad)}: allowed {', '.join(FUSED_KERNELS)}")
     env = envs.make_env(a.env)
     if a.flops_only:
         return print_bounds(env, a)
@@ -325,23 +343,23 @@ def main(argv=None) -> int:
     bw = bandwidth_ceiling(1 << 30 if jax.default_backend() != "cpu" else 1 << 26)
     emit({"part": "matmul_ceiling_tflops", **ceil})
     emit({"part": "bandwidth_ceiling_gb_per_s", "gb_per_s": bw})
-    variants = [(p, False) for p in a.precision.split(",")]
-    if a.fused and presets.get(a.preset).backbone != "gaussian":  # no sampling chains to fuse
-        variants += [(p, True) for p in a.precision.split(",") if p in FUSED_PRECISIONS]
+    variants = profile_variants(a.precision.split(","), kernels_named if a.fused else [],
+                                presets.get(a.preset).backbone)
     todo = {}
     obs_dim, d = envs.env_dims(env)
     nbytes = {}
-    for prec, fused in variants:
-        cfg = presets.get(a.preset, precision=prec, fused_sampling=fused)
-        nbytes[(prec, fused)] = byte_counts(cfg, obs_dim, d, a.num_envs)
+    for prec, kernel in variants:
+        cfg = presets.get(a.preset, precision=prec, fused_sampling=kernel is not None,
+                          fused_kernel=kernel or "triton")
+        nbytes[(prec, kernel)] = byte_counts(cfg, obs_dim, d, a.num_envs)
         for name, part in parts(cfg, env, a.num_envs).items():
-            if not (fused and name in FUSED_SKIP):
-                todo[(prec, fused, name)] = part
+            if not (kernel and name in FUSED_SKIP):
+                todo[(prec, kernel, name)] = part
     # Every part compiles at once, and only then is anything timed (rows.run_concurrently).
     compiled = run_concurrently({k: (lambda fn=fn, args=args: fn.lower(*args).compile())
                                  for k, (fn, args, _) in todo.items()}, a.compile_workers)
-    for (prec, fused, name), (fn, args, flops) in todo.items():
-        failed = compiled[(prec, fused, name)]
+    for (prec, kernel, name), (fn, args, flops) in todo.items():
+        failed = compiled[(prec, kernel, name)]
         if isinstance(failed, Exception):
             row = error_row(failed)
         else:
@@ -351,12 +369,13 @@ def main(argv=None) -> int:
                 ref = ceil["bf16" if prec.startswith("bf16") else prec]
                 row["util_of_ceiling"] = row["tflops_per_s"] / ref if flops else None
                 # not fused: the kernel keeps activations on chip
-                if (b := nbytes[(prec, fused)][name]) and not fused:
+                if (b := nbytes[(prec, kernel)][name]) and not kernel:
                     row |= {"gbyte_unfused": b / 1e9, "util_of_bandwidth": b / dt / 1e9 / bw}
             except Exception as e:  # keep measuring the other parts; the row says what broke
                 row = error_row(e)
-        emit({"preset": a.preset, "precision": prec, "fused_sampling": fused,
-              "num_envs": a.num_envs, "part": name, **row})
+        emit({"preset": a.preset, "precision": prec, "fused_sampling": kernel is not None,
+              **({"fused_kernel": kernel} if kernel else {}), "num_envs": a.num_envs,
+              "part": name, **row})
     return 0
 
 

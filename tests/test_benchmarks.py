@@ -225,6 +225,18 @@ def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, cap
     assert e.value.code == 2 and "'2y'" in capsys.readouterr().err and not out.exists()
 
 
+def test_profile_times_each_named_kernel_where_it_runs(tmp_path, capsys):
+    from benchmarks import profile
+    assert profile.profile_variants(["tf32", "bf16", "bf16_act"], ["triton", "mosaic"], "flow") == [
+        ("tf32", None), ("bf16", None), ("bf16_act", None), ("tf32", "triton"), ("bf16", "triton"),
+        ("bf16", "mosaic")]
+    assert profile.profile_variants(["bf16"], ["mosaic"], "gaussian") == [("bf16", None)]
+    out = tmp_path / "p.jsonl"
+    with pytest.raises(SystemExit) as e:
+        profile.main(["--fused-kernel", "mosaic,cuda", "--out", str(out)])
+    assert e.value.code == 2 and "cuda" in capsys.readouterr().err and not out.exists()
+
+
 def test_prepare_all_compiles_ahead_and_keeps_errors_per_method():
     """The throughput/scaling benchmarks compile every method at once, then time each: the timed
     calls must not compile again (no compile event while measuring), and a bad method is its
