@@ -298,8 +298,8 @@ def load_params(path: str, step: int | None = None, seed_index: int | None = 0,
                 ) -> tuple[ESACConfig, dict[str, Any], dict[str, Any]]:
     """(config, run meta, {"policy", "critic"} params of seed `seed_index`, or of every seed along
     a leading axis if None) of a checkpoint directory, newest readable step unless `step`: no
-    training state needed. Without `step`, an
-    unreadable checkpoint is skipped with one line to `report`; meta["step"] is the one read."""
+    training state needed. Without `step`, an unreadable checkpoint is skipped with one line to
+    `report`; meta["step"] is the one read."""
     import orbax.checkpoint as ocp
 
     from esac_mjx.rundir import quiet_failures
