@@ -11,11 +11,13 @@ is the preset unchanged. Values are parsed by the config field's type (tuples: c
 
 Row fields: preset, env, overrides, label, seed, epoch, env_steps, eval_return_mean (this seed's
 mean over eval episodes), eval_return_std, wall_time_s, num_timesteps, num_envs, episode_length,
-num_evals, num_eval_envs, device, date, run_id, final, and on epoch rows the run's diag_*
-diagnostics (esac_mjx.diagnostics) once the replay holds the probe batch. A group that raised
-writes one row with "error" (and seed None) and the sweep goes on. With --checkpoint-dir a group
-cut short continues from its last finished epoch when the command runs again (the final row's
-wall_time_s then counts only the last call).
+num_evals, num_eval_envs, device, date, run_id, final, and on epoch rows the epoch's training
+readings (TRAIN_FIELDS, each as train_<name>: the temperature, Q level, losses, importance-weight
+entropy and training episodes' return, what tells a policy that stalls from one that diverges)
+and the run's diag_* diagnostics (esac_mjx.diagnostics) once the replay holds the probe batch.
+A group that raised writes one row with "error" (and seed None) and the sweep goes on. With
+--checkpoint-dir a group cut short continues from its last finished epoch when the command runs
+again (the final row's wall_time_s then counts only the last call).
 """
 from __future__ import annotations
 
@@ -36,6 +38,9 @@ from typing import Any
 from experiments.cli_args import add_flags, csv
 
 KEY_FIELDS = ("preset", "env", "overrides", "num_timesteps", "num_envs", "episode_length")
+# Per-seed training metrics copied into each epoch row (train_<name>; absent ones are skipped).
+TRAIN_FIELDS = ("alpha", "q_mean", "critic_loss", "policy_loss", "weight_entropy",
+                "train_episode_return")
 
 
 # ----------------------------------------------------------------------------- overrides
@@ -267,6 +272,8 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                              "eval_return_std": float(m["eval_return_std"][j]),
                              "wall_time_s": float(m["wall_time_s"]), "date": _now(),
                              "run_id": run_id, "final": False,
+                             **{k if k.startswith("train_") else f"train_{k}": float(m[k][j])
+                                for k in TRAIN_FIELDS if k in m},
                              **{k: float(v[j]) for k, v in m.items() if k.startswith("diag_")}})
             writer.write(rows)
             appended.extend(rows)

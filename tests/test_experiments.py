@@ -56,6 +56,10 @@ def test_sweep_rows(swept):
         assert r["overrides"]["hidden"] == [16, 16]
         assert r["device"] == str(jax.devices()[0].device_kind)
         assert math.isfinite(r["eval_return_mean"])
+    for r in epochs:  # the training readings beside each evaluation
+        assert {"train_alpha", "train_q_mean", "train_critic_loss", "train_weight_entropy",
+                "train_episode_return"} <= set(r), sorted(r)
+    assert epochs[0]["train_alpha"] > 0
     last = {r["seed"]: r["eval_return_mean"] for r in epochs if r["env_steps"] == 64}
     assert {r["seed"]: r["eval_return_mean"] for r in finals} == last
     assert finals[0]["eval_return_mean"] != finals[1]["eval_return_mean"], "seeds must differ"
