@@ -149,6 +149,8 @@ def report(args: argparse.Namespace) -> int:
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:
             fh.write(text)
         rep.curves(rows, args.out_dir)
+        for name in ("alpha", "q_mean", "weight_entropy", "episode_return"):  # TRAIN_FIELDS
+            rep.curves(rows, args.out_dir, field=f"train_{name}")
     print(text, end="")
     return 0
 

@@ -66,9 +66,10 @@ def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
 
 
 class _Collected:
-    """Rows sorted into methods x envs: final returns per seed, curve points, failures."""
+    """Rows sorted into methods x envs: final returns per seed, curve points of `field` (epoch
+    rows without a finite value of it are left out), failures."""
 
-    def __init__(self, rows: list[dict]):
+    def __init__(self, rows: list[dict], field: str = "eval_return_mean"):
         settings = {(r["num_timesteps"], r["num_envs"], r["episode_length"]) for r in rows}
         varying = [i for i in range(3) if len({s[i] for s in settings}) > 1]
         names = ("T", "E", "L")
@@ -112,10 +113,12 @@ class _Collected:
             by_step: dict[int, list[float]] = {}
             for run in runs:
                 for r in epoch_rows[(*cell, run)]:
-                    if (run, r["seed"]) in want:
-                        by_step.setdefault(int(r["env_steps"]), []).append(
-                            float(r["eval_return_mean"]))
-            self.curve[cell] = [(s, *_mean_std(v), len(v)) for s, v in sorted(by_step.items())]
+                    v = r.get(field)
+                    if (run, r["seed"]) in want and v is not None and math.isfinite(v):
+                        by_step.setdefault(int(r["env_steps"]), []).append(float(v))
+            if by_step:
+                self.curve[cell] = [(s, *_mean_std(v), len(v))
+                                    for s, v in sorted(by_step.items())]
 
 
 def tables(jsonl: str | Iterable[dict], *, paper: Paper | None = None,
@@ -185,14 +188,16 @@ def paper_table(paper: Paper, envs: Sequence[str]) -> str:
 
 
 def curves(jsonl: str | Iterable[dict], out_dir: str, *,
-           envs: Sequence[str] | None = None) -> list[str]:
-    """One learning-curve PNG per env (out_dir/curves_<env>.png): eval return against env steps,
-    mean over seeds with a ± std band per method. Returns the paths written."""
+           envs: Sequence[str] | None = None, field: str = "eval_return_mean") -> list[str]:
+    """One learning-curve PNG per env: `field` of the epoch rows against env steps, mean over
+    seeds with a ± std band per method (out_dir/curves_<env>.png for the eval return, else
+    out_dir/<field>_<env>.png; an env where no method has the field gets none). Returns the
+    paths written."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    c = _Collected(_rows(jsonl))
+    c = _Collected(_rows(jsonl), field)
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for env in (list(envs) if envs is not None else c.envs):
@@ -215,11 +220,13 @@ def curves(jsonl: str | Iterable[dict], out_dir: str, *,
             continue
         ax.set_title(env)
         ax.set_xlabel("env steps")
-        ax.set_ylabel("eval return (mean ± std over seeds)")
+        what = "eval return" if field == "eval_return_mean" else field
+        ax.set_ylabel(f"{what} (mean ± std over seeds)")
         ax.grid(alpha=0.3)
         # Under the axes: labels with overrides are long.
         ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
-        path = os.path.join(out_dir, f"curves_{env}.png")
+        name = "curves" if field == "eval_return_mean" else field
+        path = os.path.join(out_dir, f"{name}_{env}.png")
         fig.savefig(path, dpi=120, bbox_inches="tight")
         plt.close(fig)
         paths.append(path)

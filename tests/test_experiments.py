@@ -136,6 +136,14 @@ def test_report_table_and_curves(swept, tmp_path):
     assert paths == [str(tmp_path / "curves_point_mass_jax.png")]
     with open(paths[0], "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    # any per-epoch field: its curve is the mean over seeds at each step; absent: no figure
+    rows = lines(out)
+    assert report.curves(out, str(tmp_path), field="train_alpha") == [
+        str(tmp_path / "train_alpha_point_mass_jax.png")]
+    (pts,) = report._Collected(rows, "train_alpha").curve.values()
+    at64 = [r["train_alpha"] for r in rows if not r["final"] and r["env_steps"] == 64]
+    assert pts[-1][0] == 64 and pts[-1][1] == pytest.approx(sum(at64) / len(at64))
+    assert report.curves(out, str(tmp_path), field="no_such_field") == []
 
 
 def test_report_marks_best_and_missing():
