@@ -30,6 +30,18 @@ def test_cell_commands_carry_protocol_and_overrides(tmp_path):
     assert _flag(small, "--override").split() == ["updates_per_step=4", "hidden=8,8"]
 
 
+def test_every_cell_is_a_valid_config():
+    """Each cell's preset and overrides, as its command passes them, make a config (a bad field
+    would otherwise surface only when the cell starts on the GPU machine)."""
+    from esac_mjx import presets
+    from experiments.sweep import parse_override
+    for n, c in campaign.CELLS.items():
+        cmd = campaign.cell_command(n, "runs", dict(campaign.PROTOCOL), None, "")
+        cfg = presets.get(c.preset, **parse_override(_flag(cmd, "--override")))
+        assert cfg.updates_per_step == 4, n
+        assert all(str(getattr(cfg, k)) == v for k, v in c.overrides.items()), (n, c.overrides)
+
+
 @pytest.mark.parametrize("cells", ["0", "13", "1,x", ""])
 def test_bad_cells_refused(cells, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
