@@ -133,6 +133,18 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
+COLLAPSE_FIELDS = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_function_distance",
+                   "diag_param_distance", "diag_critic_distance_ratio")
+
+
+def _heads(row: dict) -> int:
+    """num_heads of a row's preset with its overrides (JSON lists back to tuples)."""
+    from esac_mjx import presets
+    over = {k: tuple(v) if isinstance(v, list) else v
+            for k, v in (row.get("overrides") or {}).items()}
+    return presets.get(row["preset"], **over).num_heads
+
+
 def report(args: argparse.Namespace) -> int:
     from experiments import main_table
     from experiments import report as rep
@@ -151,6 +163,10 @@ def report(args: argparse.Namespace) -> int:
         rep.curves(rows, args.out_dir)
         for name in ("alpha", "q_mean", "weight_entropy", "episode_return"):  # TRAIN_FIELDS
             rep.curves(rows, args.out_dir, field=f"train_{name}")
+        # The collapse diagnostics (Fig. 2 / 4 / 7), for the ensembles: one head has no spread.
+        ensembles = [r for r in rows if "error" not in r and _heads(r) > 1]
+        for name in COLLAPSE_FIELDS:
+            rep.curves(ensembles, args.out_dir, field=name)
     print(text, end="")
     return 0
 

@@ -2,6 +2,8 @@
 files are one per cell, and bad cell numbers are refused before anything runs."""
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from experiments import campaign
@@ -48,3 +50,39 @@ def test_bad_cells_refused(cells, tmp_path, capsys):
         campaign.main(["run", "--cells", cells, "--dir", str(tmp_path / "c")])
     assert e.value.code == 2 and "--cells" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+def test_report_draws_returns_training_readings_and_the_ensembles_collapse_figures(tmp_path,
+                                                                                    monkeypatch):
+    import json
+
+    from experiments import report
+    drawn: dict[str, set] = {}
+    real = report.curves
+
+    def spy(rows, out_dir, *, field="eval_return_mean", **kw):
+        drawn[field] = {r["preset"] for r in rows}
+        return real(rows, out_dir, field=field, **kw)
+    monkeypatch.setattr(report, "curves", spy)
+
+    def row(preset, over, seed, step, final=False):
+        return {"preset": preset, "env": "ant", "overrides": over, "seed": seed,
+                "env_steps": step, "eval_return_mean": 10.0 * seed + step / 1000,
+                "num_timesteps": 20000, "num_envs": 20, "episode_length": 1000,
+                "run_id": preset, "final": final, "train_alpha": 1.0 + seed,
+                "diag_head_cosine": 0.5, "diag_function_distance": 0.7}
+    rows = [row(p, o, s, t) for p, o in (("esac_flow", {"updates_per_step": 4}),
+                                          ("sac", {"updates_per_step": 4}))
+            for s in (0, 1) for t in (10000, 20000)]
+    path = tmp_path / "rows.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert campaign.main(["report", str(path), "--out-dir", str(tmp_path / "rep")]) == 0
+    made = set(os.listdir(tmp_path / "rep"))
+    assert {"tables.md", "curves_ant.png", "train_alpha_ant.png", "diag_head_cosine_ant.png",
+            "diag_function_distance_ant.png"} <= made
+    assert "diag_param_distance_ant.png" not in made          # no row has it
+    assert drawn["eval_return_mean"] == drawn["train_alpha"] == {"esac_flow", "sac"}
+    assert drawn["diag_head_cosine"] == {"esac_flow"}            # one head has no spread
+    assert [campaign._heads(r) for r in (rows[0], rows[-1])] == [5, 1]
+    assert campaign._heads({"preset": "esac_flow", "overrides": {"num_heads": 3,
+                                                                 "hidden": [64, 64]}}) == 3
