@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 COLLAPSE_FIELDS = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_function_distance",
-                   "diag_param_distance", "diag_critic_distance_ratio")
+                   "diag_param_distance", "diag_critic_distance_ratio", "diag_delta_ratio")
 
 
 def _heads(row: dict) -> int:
