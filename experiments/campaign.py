@@ -19,6 +19,8 @@ DIR/logs/.
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import os
 import signal
 import subprocess
@@ -138,17 +140,21 @@ COLLAPSE_FIELDS = ("diag_head_cosine", "diag_head_cosine_state_mean", "diag_func
 
 
 def _heads(row: dict) -> int:
-    """num_heads of a row's preset with its overrides (JSON lists back to tuples)."""
+    """num_heads of a row's preset with its overrides (one config per distinct pair)."""
+    return _heads_of(row["preset"], json.dumps(row.get("overrides") or {}, sort_keys=True))
+
+
+@functools.cache
+def _heads_of(preset: str, overrides_json: str) -> int:
     from esac_mjx import presets
-    over = {k: tuple(v) if isinstance(v, list) else v
-            for k, v in (row.get("overrides") or {}).items()}
-    return presets.get(row["preset"], **over).num_heads
+    from experiments.sweep import config_overrides
+    return presets.get(preset, **config_overrides(json.loads(overrides_json))).num_heads
 
 
 def report(args: argparse.Namespace) -> int:
     from experiments import main_table
     from experiments import report as rep
-    from experiments.sweep import read_rows
+    from experiments.sweep import read_rows, train_key
 
     rows = [r for path in args.rows for r in read_rows(path)]
     if not rows:
@@ -161,8 +167,8 @@ def report(args: argparse.Namespace) -> int:
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:
             fh.write(text)
         rep.curves(rows, args.out_dir)
-        for name in ("alpha", "q_mean", "weight_entropy", "episode_return"):  # TRAIN_FIELDS
-            rep.curves(rows, args.out_dir, field=f"train_{name}")
+        for name in ("alpha", "q_mean", "weight_entropy", "train_episode_return"):
+            rep.curves(rows, args.out_dir, field=train_key(name))
         # The collapse diagnostics (Fig. 2 / 4 / 7), for the ensembles: one head has no spread.
         ensembles = [r for r in rows if "error" not in r and _heads(r) > 1]
         for name in COLLAPSE_FIELDS:

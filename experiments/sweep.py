@@ -43,6 +43,11 @@ TRAIN_FIELDS = ("alpha", "q_mean", "critic_loss", "policy_loss", "weight_entropy
                 "train_episode_return")
 
 
+def train_key(name: str) -> str:
+    """The row key of training metric `name` (TRAIN_FIELDS): train_<name>, once."""
+    return name if name.startswith("train_") else f"train_{name}"
+
+
 # ----------------------------------------------------------------------------- overrides
 def jsonable(value: Any) -> Any:
     """Overrides as JSON values: tuples -> lists, numpy scalars -> Python, keys sorted."""
@@ -272,8 +277,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                              "eval_return_std": float(m["eval_return_std"][j]),
                              "wall_time_s": float(m["wall_time_s"]), "date": _now(),
                              "run_id": run_id, "final": False,
-                             **{k if k.startswith("train_") else f"train_{k}": float(m[k][j])
-                                for k in TRAIN_FIELDS if k in m},
+                             **{train_key(k): float(m[k][j]) for k in TRAIN_FIELDS if k in m},
                              **{k: float(v[j]) for k, v in m.items() if k.startswith("diag_")}})
             writer.write(rows)
             appended.extend(rows)
