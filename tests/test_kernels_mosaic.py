@@ -86,8 +86,8 @@ def _cuda_text(f, *args) -> str:
     return kernels.lower_for_cuda(jax.jit(f), *args).as_text()
 
 
-def _launches(f, *args) -> int:
-    return len(re.findall(r"custom_call @mosaic_gpu", _cuda_text(f, *args)))
+def _launches(text: str) -> int:
+    return len(re.findall(r"custom_call @mosaic_gpu", text))
 
 
 def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
@@ -98,17 +98,18 @@ def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     kst, bst = [heads(k) for k in ks], [heads(b) for b in bs]
     run = lambda x, k, b: km.mosaic_mlp(x, k, b, interpret=False)  # noqa: E731
     x = jnp.zeros((5, 16384, 51))
-    assert _launches(jax.vmap(run), x, kst, bst) == 1
+    exact = _cuda_text(jax.vmap(run), x, kst, bst)
+    assert _launches(exact) == 1
     two = lambda a: jnp.stack([a, a])  # noqa: E731
-    assert _launches(jax.vmap(jax.vmap(run)), two(x), [two(k) for k in kst],
-                     [two(b) for b in bst]) == 1
+    assert _launches(_cuda_text(jax.vmap(jax.vmap(run)), two(x), [two(k) for k in kst],
+                                [two(b) for b in bst])) == 1
     assert km.smem_bytes(51, 256, 8, 2) == 212_992 < 232_448
     # approx_math reaches the kernel: Mish on the approximate special-function instructions
     fast = lambda x, k, b: km.mosaic_mlp(x, k, b, approx_math=True, interpret=False)  # noqa: E731
     text = _cuda_text(jax.vmap(fast), x, kst, bst)
-    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+    assert _launches(text) == 1
     assert "ex2.approx" in text and "rsqrt.approx" in text
-    assert "ex2.approx" not in _cuda_text(jax.vmap(run), x, kst, bst)
+    assert "ex2.approx" not in exact
 
 
 def test_policy_forward_runs_the_kernel_the_config_names(monkeypatch):
@@ -122,7 +123,7 @@ def test_policy_forward_runs_the_kernel_the_config_names(monkeypatch):
     texts = {k: _cuda_text(lambda p, *i, k=k: policy_forward(plain.clone(fused=True, kernel=k), p,
                                                              *i), params, x, t, s)
              for k in ("mosaic", "mosaic_approx")}
-    assert all(len(re.findall(r"custom_call @mosaic_gpu", v)) == 1 for v in texts.values())
+    assert all(_launches(v) == 1 for v in texts.values())
     assert "ex2.approx" in texts["mosaic_approx"] and "ex2.approx" not in texts["mosaic"]
 
 
