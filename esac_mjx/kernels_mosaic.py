@@ -48,10 +48,12 @@ def _swizzled() -> tuple:
 
 def smem_bytes(d_in: int, hidden: int, d_out: int, slots: int, warpgroups: int = WARPGROUPS
                ) -> int:
-    """Shared memory of one program (the check before lowering: an H100 SM has 227 KB)."""
+    """Shared memory of one program's buffers, barriers and biases aside (the check before
+    lowering: an H100 SM has 227 KB). The weight ring and the f32 output staging buffer share
+    theirs (scoped one after the other)."""
     rows = ROWS * warpgroups
-    bf16 = rows * _pad64(d_in) + rows * hidden + slots * TILE_K * hidden + hidden * _pad64(d_out)
-    return 2 * bf16 + 4 * rows * _pad64(d_out)
+    fixed = 2 * (rows * _pad64(d_in) + rows * hidden + hidden * _pad64(d_out))
+    return fixed + max(2 * slots * TILE_K * hidden, 4 * rows * _pad64(d_out))
 
 
 def mish_rsqrt(x: jax.Array) -> jax.Array:
@@ -77,16 +79,10 @@ def _columns(ref, interpreted: bool) -> jax.Array:
 def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, x_g, *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g."""
     w_g, (w_out_g, b_g, b_out_g, o_g) = refs[:n_hidden], refs[n_hidden:n_hidden + 4]
-    x_s, h_s, ring, w_out_s, b_s, b_out_s, o_s, full, empty, fixed = refs[n_hidden + 4:]
+    x_s, h_s, w_out_s, b_s, b_out_s, full, empty, fixed = refs[n_hidden + 4:]
     g, r, wg = jax.lax.axis_index("g"), jax.lax.axis_index("r"), jax.lax.axis_index("wg")
     mine = pl.ds(wg * ROWS, ROWS)
-    # Every streamed tile in order: layer l's K rows, TILE_K at a time.
-    tiles = [(layer, k) for layer in range(n_hidden) for k in range(w_g[layer].shape[1] // TILE_K)]
-
-    def issue(i: int) -> None:
-        layer, k = tiles[i]
-        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[i % slots],
-                                full.at[i % slots])
+    hidden = h_s.shape[1]
 
     @pl.when(wg == 0)
     def _start():  # one warpgroup issues every copy; both wait on the barriers
@@ -95,13 +91,56 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
         plgpu.copy_gmem_to_smem(w_out_g.at[g], w_out_s, fixed.at[1])
         plgpu.copy_gmem_to_smem(b_g.at[g], b_s, fixed.at[2])
         plgpu.copy_gmem_to_smem(b_out_g.at[g], b_out_s, fixed.at[3])
+
+    # The weight ring and the output staging buffer are never live together: scoped one after
+    # the other, they share shared memory, which leaves room for a third slot at two warpgroups.
+    pl.run_scoped(functools.partial(_hidden_layers, w_g, x_s, h_s, b_s, full, empty, fixed,
+                                    slots, approx, interpreted, g, wg),
+                  plgpu.SMEM((slots, TILE_K, hidden), _DT, transforms=_swizzled()),
+                  collective_axes="wg")
+    plgpu.barrier_wait(fixed.at[1])
+    plgpu.barrier_wait(fixed.at[3])
+
+    def out_layer(acc):
+        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
+        plgpu.wgmma_wait(0)
+        return acc[...]
+
+    def store(o_s):
+        acc = pl.run_scoped(out_layer, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
+        bias = _columns(b_out_s.at[0], interpreted)
+        o_s[mine] = acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])
+        plgpu.commit_smem()
+        row0 = r * ROWS * wgs + wg * ROWS
+        plgpu.copy_smem_to_gmem(o_s.at[mine], o_g.at[g, pl.ds(row0, ROWS)])
+        plgpu.wait_smem_to_gmem(0)
+
+    pl.run_scoped(store, plgpu.SMEM((ROWS * wgs, w_out_s.shape[1]), jnp.float32),
+                  collective_axes="wg")
+
+
+def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, approx: bool,
+                   interpreted: bool, g, wg, ring) -> None:
+    """The hidden layers of one program's rows, their weights streamed through `ring`; their
+    activations end in h_s."""
+    mine = pl.ds(wg * ROWS, ROWS)
+    # Every streamed tile in order: layer l's K rows, TILE_K at a time.
+    tiles = [(layer, k) for layer in range(len(w_g)) for k in range(w_g[layer].shape[1] // TILE_K)]
+
+    def issue(i: int) -> None:
+        layer, k = tiles[i]
+        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[i % slots],
+                                full.at[i % slots])
+
+    @pl.when(wg == 0)
+    def _fill():
         for i in range(min(slots, len(tiles))):
             issue(i)
 
     plgpu.barrier_wait(fixed.at[0])
     plgpu.barrier_wait(fixed.at[2])
     i, hidden = 0, h_s.shape[1]
-    for layer in range(n_hidden):
+    for layer in range(len(w_g)):
         src = x_s if layer == 0 else h_s
         n_k = w_g[layer].shape[1] // TILE_K
 
@@ -129,25 +168,9 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
         plgpu.commit_smem()  # the stores, before the tensor cores read them
 
     @pl.when(wg == 0)
-    def _drain():  # each slot's last reads (no refill waited for them)
+    def _drain():  # each slot's last reads (no refill waited for them), before the scope ends
         for slot in range(min(slots, len(tiles))):
             plgpu.barrier_wait(empty.at[slot])
-
-    plgpu.barrier_wait(fixed.at[1])
-    plgpu.barrier_wait(fixed.at[3])
-
-    def out_layer(acc):
-        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
-        plgpu.wgmma_wait(0)
-        return acc[...]
-
-    acc = pl.run_scoped(out_layer, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
-    bias = _columns(b_out_s.at[0], interpreted)
-    o_s[mine] = acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])
-    plgpu.commit_smem()
-    row0 = r * ROWS * wgs + wg * ROWS
-    plgpu.copy_smem_to_gmem(o_s.at[mine], o_g.at[g, pl.ds(row0, ROWS)])
-    plgpu.wait_smem_to_gmem(0)
 
 
 def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], slots: int,
@@ -171,11 +194,9 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
         scratch_types=[
             plgpu.SMEM((block, dip), _DT, transforms=sw),
             plgpu.SMEM((block, hidden), _DT, transforms=sw),
-            plgpu.SMEM((slots, TILE_K, hidden), _DT, transforms=sw),
             plgpu.SMEM((hidden, dop), _DT, transforms=sw),
             plgpu.SMEM((n_hidden, hidden), jnp.float32),
             plgpu.SMEM((1, dop), jnp.float32),
-            plgpu.SMEM((block, dop), jnp.float32),
             plgpu.Barrier(num_barriers=slots),
             plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
             plgpu.Barrier(num_barriers=4),

@@ -103,7 +103,10 @@ def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     two = lambda a: jnp.stack([a, a])  # noqa: E731
     assert _launches(_cuda_text(jax.vmap(jax.vmap(run)), two(x), [two(k) for k in kst],
                                 [two(b) for b in bst])) == 1
-    assert km.smem_bytes(51, 256, 8, 2) == 212_992 < 232_448
+    assert km.smem_bytes(51, 256, 8, 2) == 180_224
+    # a third weight slot fits beside two warpgroups once the output buffer shares the ring's
+    three = lambda x, k, b: km.mosaic_mlp(x, k, b, slots=3, interpret=False)  # noqa: E731
+    assert _launches(_cuda_text(jax.vmap(three), x, kst, bst)) == 1
     # approx_math reaches the kernel: Mish on the approximate special-function instructions
     fast = lambda x, k, b: km.mosaic_mlp(x, k, b, approx_math=True, interpret=False)  # noqa: E731
     text = _cuda_text(jax.vmap(fast), x, kst, bst)
@@ -128,11 +131,15 @@ def test_policy_forward_runs_the_kernel_the_config_names(monkeypatch):
 
 
 def test_shared_memory_count_by_hand():
-    # 128 rows: x 128 x 64, h 128 x 256, 2 slots of 64 x 256, W_out 256 x 64 (bf16); out 128 x 64
-    # f32
-    assert km.smem_bytes(51, 256, 8, 2) == 2 * (8192 + 32768 + 32768 + 16384) + 4 * 8192
-    assert km.smem_bytes(51, 256, 8, 2, warpgroups=1) == 2 * (4096 + 16384 + 32768 + 16384) \
-        + 4 * 4096
+    # 128 rows: x 128 x 64, h 128 x 256, W_out 256 x 64 (bf16), then the larger of 2 slots of
+    # 64 x 256 (bf16) and the output's 128 x 64 (f32), which share their bytes
+    assert km.smem_bytes(51, 256, 8, 2) == 2 * (8192 + 32768 + 16384) + max(2 * 32768, 4 * 8192)
+    assert km.smem_bytes(51, 256, 8, 3) == 2 * (8192 + 32768 + 16384) + 2 * 49152 < 232_448
+    assert km.smem_bytes(51, 256, 8, 4) > 232_448
+    assert km.smem_bytes(51, 256, 8, 2, warpgroups=1) == 2 * (4096 + 16384 + 16384) \
+        + max(2 * 32768, 4 * 4096)
+    # a wide output: its staging buffer is the larger of the two
+    assert km.smem_bytes(51, 64, 256, 1, warpgroups=1) == 2 * (4096 + 4096 + 16384) + 4 * 16384
 
 
 def test_refusals_name_the_value():
