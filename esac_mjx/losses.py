@@ -103,7 +103,12 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     mask = bootstrap_mask(k_mask, cfg.bootstrap, cfg.bootstrap_p, K, B)
     per_head = jnp.mean(mask * per_sample, axis=1)
     ent_w = -jnp.sum(w * jnp.log(w + 1e-12), axis=-1).mean()
-    return jnp.mean(per_head), {"policy_loss_per_head": per_head, "weight_entropy": ent_w}
+    # The candidates' spread per state and their share at the action bounds: a self-fit whose
+    # spread has collapsed no longer feels Q's pull (its weights go flat) and can drift to |a| = 1.
+    spread = jnp.std(cands, axis=-2).mean()
+    saturated = jnp.mean(jnp.abs(cands) > 0.99)
+    return jnp.mean(per_head), {"policy_loss_per_head": per_head, "weight_entropy": ent_w,
+                                "candidate_std": spread, "candidate_saturation": saturated}
 
 
 def sac_actor_loss(policy_params: Params, *, policy_net, critic_net, critic_params: Params,

@@ -167,7 +167,8 @@ def report(args: argparse.Namespace) -> int:
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:
             fh.write(text)
         rep.curves(rows, args.out_dir)
-        for name in ("alpha", "q_mean", "weight_entropy", "train_episode_return"):
+        for name in ("alpha", "q_mean", "weight_entropy", "candidate_std", "candidate_saturation",
+                     "train_episode_return"):
             rep.curves(rows, args.out_dir, field=train_key(name))
         # The collapse diagnostics (Fig. 2 / 4 / 7), for the ensembles: one head has no spread.
         ensembles = [r for r in rows if "error" not in r and _heads(r) > 1]

@@ -40,7 +40,7 @@ from experiments.cli_args import add_flags, csv
 KEY_FIELDS = ("preset", "env", "overrides", "num_timesteps", "num_envs", "episode_length")
 # Per-seed training metrics copied into each epoch row (train_<name>; absent ones are skipped).
 TRAIN_FIELDS = ("alpha", "q_mean", "critic_loss", "policy_loss", "weight_entropy",
-                "train_episode_return")
+                "candidate_std", "candidate_saturation", "train_episode_return")
 
 
 def train_key(name: str) -> str:

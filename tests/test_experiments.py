@@ -58,6 +58,7 @@ def test_sweep_rows(swept):
         assert math.isfinite(r["eval_return_mean"])
     for r in epochs:  # the training readings beside each evaluation
         assert {"train_alpha", "train_q_mean", "train_critic_loss", "train_weight_entropy",
+                "train_candidate_std", "train_candidate_saturation",
                 "train_episode_return"} <= set(r), sorted(r)
     assert epochs[0]["train_alpha"] > 0
     last = {r["seed"]: r["eval_return_mean"] for r in epochs if r["env_steps"] == 64}

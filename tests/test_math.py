@@ -332,3 +332,38 @@ def test_polyak_matches_float64_and_keeps_equal_leaves_exact():
         want = (1 - tau) * t["w"].astype(np.float64) + tau * o["w"].astype(np.float64)
         np.testing.assert_allclose(got["w"], want, rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(got["prior"], t["prior"])  # a fixed prior stays bit-exact
+
+
+@pytest.mark.parametrize("candidates", ["policy", "reverse"])
+def test_policy_loss_reports_the_candidates_spread_and_saturation(candidates):
+    """candidate_std / candidate_saturation against float64 on the loss's own candidates, rebuilt
+    from its key; a policy pushed to the bounds (last layer x 1e3) reads saturated."""
+    from esac_mjx.backbones import make_generative
+    cfg = ESACConfig(num_heads=2, hidden=(16, 16), critic_hidden=(16, 16), denoise_steps=4,
+                     num_mc=8, num_particles=4, bootstrap="none", backbone="flow",
+                     policy_candidates=candidates)
+    gen = make_generative(cfg)
+    pnet, cnet = networks.make_policy_net(cfg, POLICY_D), networks.make_critic_net(cfg)
+    pparams = init_stacked(pnet, 1, cfg.num_heads, jnp.zeros((1, POLICY_D)), jnp.zeros((1,)),
+                           jnp.zeros((1, POLICY_OBS)))
+    cparams = init_stacked(cnet, 2, cfg.num_critics, jnp.zeros((1, POLICY_OBS)),
+                           jnp.zeros((1, POLICY_D)))
+    s, key = f32(rng(14).normal(size=(6, POLICY_OBS))), jax.random.PRNGKey(3)
+
+    def readings(p):
+        aux = losses.generative_policy_loss(p, cfg=cfg, gen=gen, policy_net=pnet, critic_net=cnet,
+                                            critic_params=cparams, s=s, alpha=jnp.float32(0.5),
+                                            key=key)[1]
+        return float(aux["candidate_std"]), float(aux["candidate_saturation"])
+
+    std, sat = readings(pparams)
+    if candidates == "policy":
+        k_cand = jax.random.split(key, 5)[0]
+        cands = np64(losses.sample_heads(gen, pnet, pparams, s[:, None], k_cand,
+                                         (6, cfg.num_mc, POLICY_D))[0])
+        assert std == pytest.approx(cands.std(axis=-2).mean(), rel=1e-5)
+        assert sat == pytest.approx(np.mean(np.abs(cands) > 0.99), abs=1e-7)
+    assert 0 < std and 0 <= sat < 1
+    _, sat_big = readings(scale_critic_output(pparams, 1e3))  # any stacked MLP's last layer
+    assert sat_big > max(0.5, sat)
+

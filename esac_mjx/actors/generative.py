@@ -73,7 +73,8 @@ class GenerativeActor:
         loss, aux = losses.generative_policy_loss(
             policy, cfg=self.cfg, gen=self.gen, policy_net=self.policy_net,
             critic_net=self.critic_net, critic_params=critic, s=s, alpha=alpha, key=key)
-        return loss, {"weight_entropy": aux["weight_entropy"]}
+        return loss, {k: aux[k] for k in ("weight_entropy", "candidate_std",
+                                          "candidate_saturation")}
 
     def entropy(self, policy: Params, log_alpha: jax.Array, s: jax.Array,
                 key: jax.Array) -> jax.Array:
