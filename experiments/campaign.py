@@ -63,6 +63,10 @@ CELLS: dict[int, Cell] = {
     12: Cell("ant", "esac_flow",
              {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic"},
              "the Mosaic kernel's parity with cell 1"),
+    # SDAC with the reference code's candidates: where a K = 1 self-fit on the policy's own
+    # samples loses its spread, Q's pull on it vanishes and it can drift to the action bounds;
+    # candidates inverted from one noised point keep a spread set by the noise level (cell 2).
+    13: Cell("ant", "sdac", {"policy_candidates": "reverse"}, "cell 2 with the SDAC code's loss"),
 }
 
 
