@@ -44,7 +44,7 @@ def test_every_cell_is_a_valid_config():
         assert all(str(getattr(cfg, k)) == v for k, v in c.overrides.items()), (n, c.overrides)
 
 
-@pytest.mark.parametrize("cells", ["0", "13", "1,x", ""])
+@pytest.mark.parametrize("cells", ["0", str(max(campaign.CELLS) + 1), "1,x", ""])
 def test_bad_cells_refused(cells, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         campaign.main(["run", "--cells", cells, "--dir", str(tmp_path / "c")])
