@@ -76,8 +76,7 @@ def _columns(ref, interpreted: bool) -> jax.Array:
     return plgpu.load(ref, (), layout=plgpu.Layout.WGMMA.reduce(0))
 
 
-def _body(n_hidden: int, slots: int, wgs: int, pipelined: bool, approx: bool, interpreted: bool,
-          x_g, *refs):
+def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, x_g, *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g."""
     w_g, (w_out_g, b_g, b_out_g, o_g) = refs[:n_hidden], refs[n_hidden:n_hidden + 4]
     x_s, h_s, w_out_s, b_s, b_out_s, full, empty, fixed = refs[n_hidden + 4:]
@@ -96,7 +95,7 @@ def _body(n_hidden: int, slots: int, wgs: int, pipelined: bool, approx: bool, in
     # The weight ring and the output staging buffer are never live together: scoped one after
     # the other, they share shared memory, which leaves room for a third slot at two warpgroups.
     pl.run_scoped(functools.partial(_hidden_layers, w_g, x_s, h_s, b_s, full, empty, fixed,
-                                    slots, pipelined, approx, interpreted, g, wg),
+                                    slots, approx, interpreted, g, wg),
                   plgpu.SMEM((slots, TILE_K, hidden), _DT, transforms=_swizzled()),
                   collective_axes="wg")
     plgpu.barrier_wait(fixed.at[1])
@@ -120,11 +119,10 @@ def _body(n_hidden: int, slots: int, wgs: int, pipelined: bool, approx: bool, in
                   collective_axes="wg")
 
 
-def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, pipelined: bool,
-                   approx: bool, interpreted: bool, g, wg, ring) -> None:
+def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, approx: bool,
+                   interpreted: bool, g, wg, ring) -> None:
     """The hidden layers of one program's rows, their weights streamed through `ring`; their
-    activations end in h_s. `pipelined`: each tile's MMA is issued before the one before it is
-    waited for, so the tensor cores are not idle while a warpgroup waits, arrives and refills."""
+    activations end in h_s."""
     mine = pl.ds(wg * ROWS, ROWS)
     # Every streamed tile in order: layer l's K rows, TILE_K at a time.
     tiles = [(layer, k) for layer in range(len(w_g)) for k in range(w_g[layer].shape[1] // TILE_K)]
@@ -156,18 +154,13 @@ def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, pipelined
         n_k = w_g[layer].shape[1] // TILE_K
 
         def run_layer(acc, i0=i, src=src, n_k=n_k):
+            # Each MMA is waited for before the next barrier: keeping one in flight instead
+            # measured 3% slower (the other warpgroup already fills the gaps).
             for k in range(n_k):
                 plgpu.barrier_wait(full.at[(i0 + k) % slots])
                 plgpu.wgmma(acc, src.at[mine, pl.ds(k * TILE_K, TILE_K)], ring.at[(i0 + k) % slots])
-                if not pipelined:
-                    plgpu.wgmma_wait(0)
-                    release(i0 + k)
-                elif k:  # the tile before is done while this one runs on the tensor cores
-                    plgpu.wgmma_wait(1)
-                    release(i0 + k - 1)
-            if pipelined:
                 plgpu.wgmma_wait(0)
-                release(i0 + n_k - 1)
+                release(i0 + k)
             return acc[...]
 
         acc = pl.run_scoped(run_layer, plgpu.ACC((ROWS, hidden), jnp.float32))
@@ -185,7 +178,7 @@ def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, pipelined
 
 
 def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], slots: int,
-             wgs: int, pipelined: bool, approx: bool, interpret) -> jax.Array:
+             wgs: int, approx: bool, interpret) -> jax.Array:
     """x (G, R, d_in), kernels[i] (G, a, b), biases[i] (G, b) -> (G, R, d_out) in f32."""
     G, R, d_in = x.shape
     hidden, d_out = kernels[0].shape[2], kernels[-1].shape[2]
@@ -200,7 +193,7 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
     b_out = jnp.pad(biases[-1].astype(jnp.float32), ((0, 0), (0, dop - d_out)))[:, None]
     sw = _swizzled()
     call = plgpu.kernel(
-        functools.partial(_body, n_hidden, slots, wgs, pipelined, approx, bool(interpret)),
+        functools.partial(_body, n_hidden, slots, wgs, approx, bool(interpret)),
         out_type=jax.ShapeDtypeStruct((G, Rp, dop), jnp.float32),
         scratch_types=[
             plgpu.SMEM((block, dip), _DT, transforms=sw),
@@ -241,18 +234,16 @@ def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int =
                          f"memory; an H100 SM has 232448")
 
 
-@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "pipelined", "approx_math",
-                                             "interpret"))
+@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "approx_math", "interpret"))
 def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
-               slots: int = 2, warpgroups: int = WARPGROUPS, pipelined: bool = False,
-               approx_math: bool = False, interpret=None) -> jax.Array:
+               slots: int = 2, warpgroups: int = WARPGROUPS, approx_math: bool = False,
+               interpret=None) -> jax.Array:
     """Mish MLP forward, x (..., in) -> (..., out) in f32 with bf16 operands, layers kernels[i]
     (a, b), biases[i] (b,): what `kernels.fused_mlp` computes at compute_dtype=bf16 (forward
     only, no VJP). `slots`: weight tiles in flight; `warpgroups`: 64-row warpgroups per
-    program, sharing each weight tile. `pipelined`: one MMA kept in flight while the tile
-    before it is released (the same sums in the same order). `approx_math`: the hidden layers'
-    Mish as `mish_rsqrt` on approximate exp and rsqrt instructions (the same function to
-    ~2^-22, below the bf16 rounding of each activation). `interpret`: None runs Pallas' GPU
+    program, sharing each weight tile. `approx_math`: the hidden layers' Mish as `mish_rsqrt`
+    on approximate exp and rsqrt instructions (the same function to ~2^-22, below the bf16
+    rounding of each activation). `interpret`: None runs Pallas' GPU
     interpreter on CPU and the kernel elsewhere. Under jax.vmap the mapped weights (heads, seeds)
     become the kernel's MLP axis: one launch for all of them."""
     check_shapes(x.shape[-1], [k.shape[1] for k in kernels], slots, warpgroups)
@@ -260,19 +251,19 @@ def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.
         from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams
         interpret = InterpretGPUParams()
     lead = x.shape[:-1]
-    grouped = _folding(slots, warpgroups, bool(pipelined), bool(approx_math), interpret)
+    grouped = _folding(slots, warpgroups, bool(approx_math), interpret)
     out = grouped(x.reshape(1, -1, x.shape[-1]), [k[None] for k in kernels],
                   [b[None] for b in biases])
     return out.reshape(*lead, -1)
 
 
 @functools.cache
-def _folding(slots: int, wgs: int, pipelined: bool, approx: bool, interpret):
+def _folding(slots: int, wgs: int, approx: bool, interpret):
     """grouped(x (G, R, in), kernels[i] (G, a, b), biases[i] (G, b)) -> (G, R, out), whose vmap
     folds the mapped axis into G (weights mapped) or into R (only x mapped), at any depth."""
     @jax.custom_batching.custom_vmap
     def grouped(x, kernels, biases):
-        return _grouped(x, kernels, biases, slots, wgs, pipelined, approx, interpret)
+        return _grouped(x, kernels, biases, slots, wgs, approx, interpret)
 
     @grouped.def_vmap
     def _rule(axis_size, in_batched, x, kernels, biases):

@@ -59,9 +59,10 @@ CELLS: dict[int, Cell] = {
     10: Cell("ant", "esac_flow", {"policy_candidates": "reverse"}, "the SDAC code's cheaper loss"),
     11: Cell("ant", "esac_diffusion", {}, "Table 1, diffusion row"),
     # A speed lever becomes the default only after its learning curve matches the old default's
-    # (cell 1) at the paper's sizes: this is that run for the Mosaic sampling kernel.
+    # (cell 1) at the paper's sizes: this is that run for the fastest one, the Mosaic sampling
+    # kernel with approximate-math Mish.
     12: Cell("ant", "esac_flow",
-             {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic"},
+             {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic_approx"},
              "the Mosaic kernel's parity with cell 1"),
     # SDAC with the reference code's candidates: where a K = 1 self-fit on the policy's own
     # samples loses its spread, Q's pull on it vanishes and it can drift to the action bounds;

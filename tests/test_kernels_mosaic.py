@@ -53,8 +53,7 @@ def test_interpreted_kernel_matches_float64_and_folds_vmap_into_one_launch():
     x = jax.random.normal(jax.random.fold_in(key, 99), (200, DIMS[0]))
     want = _reference(x, ks, bs)
     _close(run(x, ks, bs), want)
-    for slots in (2, 3):  # one MMA in flight while the tile before is released and refilled
-        _close(km.mosaic_mlp(x, ks, bs, slots=slots, warpgroups=1, pipelined=True), want)
+    _close(km.mosaic_mlp(x, ks, bs, slots=3, warpgroups=1), want)
     # seeds x heads, each with its own weights and rows: vmap of vmap, one grid of 6 MLPs
     sets = [[_params(jax.random.fold_in(key, 100 + 3 * s + h)) for h in range(3)] for s in range(2)]
     stack = lambda i, j: jnp.stack([jnp.stack([sets[s][h][i][j] for h in range(3)])  # noqa: E731
@@ -108,10 +107,8 @@ def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
                                 [two(b) for b in bst])) == 1
     assert km.smem_bytes(51, 256, 8, 2) == 180_224
     # a third weight slot fits beside two warpgroups once the output buffer shares the ring's
-    for piped in (False, True):
-        three = lambda x, k, b, p=piped: km.mosaic_mlp(x, k, b, slots=3, pipelined=p,  # noqa
-                                                       interpret=False)
-        assert _launches(_cuda_text(jax.vmap(three), x, kst, bst)) == 1
+    three = lambda x, k, b: km.mosaic_mlp(x, k, b, slots=3, interpret=False)  # noqa: E731
+    assert _launches(_cuda_text(jax.vmap(three), x, kst, bst)) == 1
     # approx_math reaches the kernel: Mish on the approximate special-function instructions
     fast = lambda x, k, b: km.mosaic_mlp(x, k, b, approx_math=True, interpret=False)  # noqa: E731
     text = _cuda_text(jax.vmap(fast), x, kst, bst)
