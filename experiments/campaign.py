@@ -2,7 +2,8 @@ r"""The paper's comparisons as numbered cells at one budget, run one after anoth
 
     python -m experiments.campaign list
     python -m experiments.campaign run --cells 1,3 --dir runs/campaign --seconds 580
-    python -m experiments.campaign report runs/campaign/rows/*.jsonl --out-dir report/
+    python -m experiments.campaign report runs/campaign/rows/*.jsonl --out-dir report/ \
+        --cands runs/campaign/cands
 
 Protocol (every cell): 300k env steps per seed, seeds 0-2 vmapped in one program, the preset's
 paper settings, 20 envs x 4 updates per vectorised step (the paper's one update per 5 env steps
@@ -14,12 +15,14 @@ finished epoch, so a budget longer than one process's limit is spread over sever
 same machine. At `--seconds` the running cell gets SIGINT (its last finished epoch's checkpoint
 stays) and nothing later starts. Each cell's rows (one per seed per evaluation, with the diag_*
 diagnostics once learning has started) go to DIR/rows/cellNN_<env>_<name>.jsonl, its log to
-DIR/logs/.
+DIR/logs/; when a cell finishes, seed 0's end-of-run K x N candidates in one fixed state go to
+DIR/cands/ (small, unlike the checkpoint), and `report --cands DIR/cands` draws their PCA.
 """
 from __future__ import annotations
 
 import argparse
 import functools
+import glob
 import json
 import os
 import signal
@@ -136,7 +139,51 @@ def run(args: argparse.Namespace) -> int:
         log = os.path.join(args.dir, "logs", f"cell{n:02d}_{CELLS[n].name}.log")
         outcome = _run_one(cmd, log, deadline)
         print(f"cell {n} ({CELLS[n].name}): {outcome} after {time.time() - t0:.0f} s", flush=True)
+        if outcome == "finished" and not os.path.exists(cands_path(args.dir, n)):
+            # its own process: this one holds no accelerator memory the next cell needs
+            env_as = ["--env-as", args.env_as] if args.env_as else []
+            subprocess.run([sys.executable, "-m", "experiments.campaign", "candidates", "--cells",
+                            str(n), "--dir", args.dir, *env_as], check=False)
         status = status or int(outcome != "finished")
+    return status
+
+
+def cands_path(run_dir: str, number: int) -> str:
+    return os.path.join(run_dir, "cands", f"cands_cell{number:02d}.npy")
+
+
+def cell_group(run_dir: str, number: int) -> str | None:
+    """A cell's checkpoint group under DIR/ck: the one whose run_id its rows carry."""
+    from experiments.sweep import read_rows
+    if not os.path.exists(rows_path(run_dir, number)):
+        return None
+    ids = {r.get("run_id") for r in read_rows(rows_path(run_dir, number))}
+    for id_file in sorted(glob.glob(os.path.join(run_dir, "ck", "*", "run_id"))):
+        with open(id_file) as fh:
+            if fh.read().strip() in ids:
+                return os.path.dirname(id_file)
+    return None
+
+
+def candidates(args: argparse.Namespace) -> int:
+    """DIR/cands/cands_cellNN.npy: seed 0's end-of-run K x N candidates of each cell in one
+    fixed probe state (collapse.save_candidates: the same state and key for every cell), for
+    the collapse figures' PCA; the replay buffer need not come back from the machine."""
+    from esac_mjx import envs
+    from esac_mjx.checkpoint import load_params
+    from experiments.collapse import save_candidates
+    status = 0
+    for n in args.cells:
+        group = cell_group(args.dir, n)
+        if group is None:
+            print(f"cell {n}: no checkpoint of its run under {args.dir}/ck", file=sys.stderr)
+            status = 1
+            continue
+        cfg, _, params = load_params(os.path.join(group, "checkpoints"))
+        os.makedirs(os.path.join(args.dir, "cands"), exist_ok=True)
+        save_candidates(os.path.join(args.dir, "cands"), f"cell{n:02d}",
+                        envs.make_env(args.env_as or CELLS[n].env), cfg, params)
+        print(f"cell {n}: {cands_path(args.dir, n)}")
     return status
 
 
@@ -179,8 +226,24 @@ def report(args: argparse.Namespace) -> int:
         ensembles = [r for r in rows if "error" not in r and _heads(r) > 1]
         for name in COLLAPSE_FIELDS:
             rep.curves(ensembles, args.out_dir, field=name)
+        if args.cands:
+            _pca(args.cands, args.out_dir)
     print(text, end="")
     return 0
+
+
+def _pca(cands_dir: str, out_dir: str) -> None:
+    """pca.png: one panel per ensemble cell found in cands_dir (one head has no spread)."""
+    import numpy as np
+
+    from experiments.collapse import pca_plot
+    cands = {}
+    for n, c in CELLS.items():
+        path = os.path.join(cands_dir, os.path.basename(cands_path("", n)))
+        if os.path.exists(path) and (a := np.load(path)).shape[0] > 1:
+            cands[f"cell {n} {c.name}"] = a
+    if cands:
+        pca_plot(cands, os.path.join(out_dir, "pca.png"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -200,15 +263,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--num-eval-envs", type=int, default=None, help="episodes per evaluation (10)")
     r.add_argument("--env-as", default=None, help="run every cell on this env (a smoke test)")
     r.add_argument("--override", default="", help="extra KEY=VALUE fields for every cell")
+    c = sub.add_parser("candidates", help="finished cells' end-of-run candidates (run does it)")
+    c.add_argument("--cells", type=_parse_cells, required=True)
+    c.add_argument("--dir", required=True)
+    c.add_argument("--env-as", default=None)
     g = sub.add_parser("report", help="table and curves of rows files")
     g.add_argument("rows", nargs="+")
     g.add_argument("--out-dir", default=None)
+    g.add_argument("--cands", default=None,
+                   help="a run's cands/ directory: the PCA of each ensemble cell's candidates")
     args = p.parse_args(argv)
     if args.command == "list":
         for n, c in CELLS.items():
             print(f"{n:2d}  {c.name:40s} {c.reference}")
         return 0
-    return run(args) if args.command == "run" else report(args)
+    return {"run": run, "candidates": candidates, "report": report}[args.command](args)
 
 
 if __name__ == "__main__":

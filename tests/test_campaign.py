@@ -86,3 +86,24 @@ def test_report_draws_returns_training_readings_and_the_ensembles_collapse_figur
     assert [campaign._heads(r) for r in (rows[0], rows[-1])] == [5, 1]
     assert campaign._heads({"preset": "esac_flow", "overrides": {"num_heads": 3,
                                                                  "hidden": [64, 64]}}) == 3
+
+
+def test_a_finished_cell_leaves_its_candidates_and_the_report_draws_their_pca(tmp_path):
+    """Cell 1 at toy sizes on point_mass_jax: run trains it, then (its own process) saves seed 0's
+    end-of-run K x N candidates from the cell's checkpoint; report --cands draws their PCA."""
+    import numpy as np
+    d = str(tmp_path / "c")
+    small = ("hidden=8,8 critic_hidden=8,8 num_heads=2 denoise_steps=2 num_particles=3 num_mc=3 "
+             "eval_candidates=3 batch_size=8 warmup_steps=40 tide_window=8")
+    assert campaign.main(["run", "--cells", "1", "--dir", d, "--env-as", "point_mass_jax",
+                          "--num-timesteps", "80", "--num-seeds", "1", "--num-envs", "4",
+                          "--eval-every", "80", "--num-eval-envs", "2",
+                          "--override", small]) == 0
+    cands = np.load(campaign.cands_path(d, 1))
+    assert cands.shape == (2, 3, 2) and np.all(np.abs(cands) <= 1)   # K x N x action dims
+    assert campaign.cell_group(d, 1) is not None and campaign.cell_group(d, 6) is None
+    assert campaign.main(["candidates", "--cells", "6", "--dir", d]) == 1   # never ran
+    rows = campaign.rows_path(d, 1)
+    assert campaign.main(["report", rows, "--out-dir", str(tmp_path / "rep"), "--cands",
+                          os.path.join(d, "cands")]) == 0
+    assert os.path.exists(tmp_path / "rep" / "pca.png")
