@@ -54,7 +54,7 @@ def main(argv=None) -> int:
                         "call (the first sweeps)")
     p.add_argument("--mosaic", default="2x2,2x2a,1x2,1x3",
                    help="kernels_mosaic.mosaic_mlp variants (bf16), warpgroups x slots, an 'a' "
-                        "after it for approx_math (2x2a); '' none")
+                        "after it for approx_math (2x2a), an 'n' for narrow_out (2x2an); '' none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     try:
@@ -84,13 +84,13 @@ def main(argv=None) -> int:
                                                       a.chain_steps, a.out_dim)))
         emit({"path": "xla", "precision": prec}, timeit(plain, params, x))
         ks, bs = kernels.mlp_layers(params["params"])
-        for wgs, slots, approx in (mosaic if prec == "bf16" else []):
+        for wgs, slots, approx, narrow in (mosaic if prec == "bf16" else []):
             hopper = jax.jit(jax.vmap(lambda x_, k_, b_: chain(lambda z: kernels_mosaic.mosaic_mlp(
-                z, k_, b_, slots=slots, warpgroups=wgs, approx_math=approx), x_, a.chain_steps,
-                a.out_dim)))
+                z, k_, b_, slots=slots, warpgroups=wgs, approx_math=approx, narrow_out=narrow),
+                x_, a.chain_steps, a.out_dim)))
             _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
-                            "slots": slots, "approx_math": approx}, hopper, plain, params,
-                     (x, ks, bs), gpu)
+                            "slots": slots, "approx_math": approx, "narrow_out": narrow}, hopper,
+                     plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
@@ -106,12 +106,13 @@ def main(argv=None) -> int:
     return 0
 
 
-def _mosaic_variant(text: str) -> tuple[int, int, bool]:
-    """'2x3' -> (2 warpgroups, 3 slots, exact math); '2x3a' -> the same with approx_math."""
-    m = re.fullmatch(r"(\d+)x(\d+)(a?)", text.strip())
+def _mosaic_variant(text: str) -> tuple[int, int, bool, bool]:
+    """'2x3' -> (2 warpgroups, 3 slots, exact math, padded output); an 'a' after it for
+    approx_math, an 'n' for narrow_out (2x2an: both)."""
+    m = re.fullmatch(r"(\d+)x(\d+)(a?)(n?)", text.strip())
     if m is None:
-        raise ValueError(f"--mosaic {text!r}: give warpgroups x slots, e.g. 2x2 or 2x2a")
-    return int(m[1]), int(m[2]), bool(m[3])
+        raise ValueError(f"--mosaic {text!r}: give warpgroups x slots, e.g. 2x2, 2x2a or 2x2an")
+    return int(m[1]), int(m[2]), bool(m[3]), bool(m[4])
 
 
 def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:

@@ -41,6 +41,10 @@ def _pad64(n: int) -> int:
     return -(-int(n) // TILE_K) * TILE_K
 
 
+def _pad8(n: int) -> int:  # 8 f32 = 32 bytes, a width the bulk copy takes
+    return -(-int(n) // 8) * 8
+
+
 def _swizzled() -> tuple:
     """bf16 operand tiles as wgmma reads them: 8-row tiles of one 128-byte swizzle line."""
     return (plgpu.TilingTransform((8, 128 // 2)), plgpu.SwizzleTransform(128))
@@ -77,7 +81,8 @@ def _columns(ref, interpreted: bool) -> jax.Array:
 
 
 def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, x_g, *refs):
-    """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g."""
+    """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g; the output keeps o_g's width
+    of the accumulator's (padded) columns."""
     w_g, (w_out_g, b_g, b_out_g, o_g) = refs[:n_hidden], refs[n_hidden:n_hidden + 4]
     x_s, h_s, w_out_s, b_s, b_out_s, full, empty, fixed = refs[n_hidden + 4:]
     g, r, wg = jax.lax.axis_index("g"), jax.lax.axis_index("r"), jax.lax.axis_index("wg")
@@ -109,13 +114,13 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
     def store(o_s):
         acc = pl.run_scoped(out_layer, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
         bias = _columns(b_out_s.at[0], interpreted)
-        o_s[mine] = acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])
+        o_s[mine] = (acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1]))[:, :o_s.shape[1]]
         plgpu.commit_smem()
         row0 = r * ROWS * wgs + wg * ROWS
         plgpu.copy_smem_to_gmem(o_s.at[mine], o_g.at[g, pl.ds(row0, ROWS)])
         plgpu.wait_smem_to_gmem(0)
 
-    pl.run_scoped(store, plgpu.SMEM((ROWS * wgs, w_out_s.shape[1]), jnp.float32),
+    pl.run_scoped(store, plgpu.SMEM((ROWS * wgs, o_g.shape[2]), jnp.float32),
                   collective_axes="wg")
 
 
@@ -178,7 +183,7 @@ def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, approx: b
 
 
 def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], slots: int,
-             wgs: int, approx: bool, interpret) -> jax.Array:
+             wgs: int, approx: bool, narrow: bool, interpret) -> jax.Array:
     """x (G, R, d_in), kernels[i] (G, a, b), biases[i] (G, b) -> (G, R, d_out) in f32."""
     G, R, d_in = x.shape
     hidden, d_out = kernels[0].shape[2], kernels[-1].shape[2]
@@ -194,7 +199,7 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
     sw = _swizzled()
     call = plgpu.kernel(
         functools.partial(_body, n_hidden, slots, wgs, approx, bool(interpret)),
-        out_type=jax.ShapeDtypeStruct((G, Rp, dop), jnp.float32),
+        out_type=jax.ShapeDtypeStruct((G, Rp, _pad8(d_out) if narrow else dop), jnp.float32),
         scratch_types=[
             plgpu.SMEM((block, dip), _DT, transforms=sw),
             plgpu.SMEM((block, hidden), _DT, transforms=sw),
@@ -234,16 +239,18 @@ def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int =
                          f"memory; an H100 SM has 232448")
 
 
-@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "approx_math", "interpret"))
+@functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "approx_math", "narrow_out",
+                                             "interpret"))
 def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
                slots: int = 2, warpgroups: int = WARPGROUPS, approx_math: bool = False,
-               interpret=None) -> jax.Array:
+               narrow_out: bool = False, interpret=None) -> jax.Array:
     """Mish MLP forward, x (..., in) -> (..., out) in f32 with bf16 operands, layers kernels[i]
     (a, b), biases[i] (b,): what `kernels.fused_mlp` computes at compute_dtype=bf16 (forward
     only, no VJP). `slots`: weight tiles in flight; `warpgroups`: 64-row warpgroups per
     program, sharing each weight tile. `approx_math`: the hidden layers' Mish as `mish_rsqrt`
     on approximate exp and rsqrt instructions (the same function to ~2^-22, below the bf16
-    rounding of each activation). `interpret`: None runs Pallas' GPU
+    rounding of each activation). `narrow_out`: only d_out (rounded up to 8) output columns go
+    back to HBM, not the padded 64. `interpret`: None runs Pallas' GPU
     interpreter on CPU and the kernel elsewhere. Under jax.vmap the mapped weights (heads, seeds)
     become the kernel's MLP axis: one launch for all of them."""
     check_shapes(x.shape[-1], [k.shape[1] for k in kernels], slots, warpgroups)
@@ -251,19 +258,19 @@ def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.
         from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams
         interpret = InterpretGPUParams()
     lead = x.shape[:-1]
-    grouped = _folding(slots, warpgroups, bool(approx_math), interpret)
+    grouped = _folding(slots, warpgroups, bool(approx_math), bool(narrow_out), interpret)
     out = grouped(x.reshape(1, -1, x.shape[-1]), [k[None] for k in kernels],
                   [b[None] for b in biases])
     return out.reshape(*lead, -1)
 
 
 @functools.cache
-def _folding(slots: int, wgs: int, approx: bool, interpret):
+def _folding(slots: int, wgs: int, approx: bool, narrow: bool, interpret):
     """grouped(x (G, R, in), kernels[i] (G, a, b), biases[i] (G, b)) -> (G, R, out), whose vmap
     folds the mapped axis into G (weights mapped) or into R (only x mapped), at any depth."""
     @jax.custom_batching.custom_vmap
     def grouped(x, kernels, biases):
-        return _grouped(x, kernels, biases, slots, wgs, approx, interpret)
+        return _grouped(x, kernels, biases, slots, wgs, approx, narrow, interpret)
 
     @grouped.def_vmap
     def _rule(axis_size, in_batched, x, kernels, biases):

@@ -217,8 +217,9 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
 
 def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, capsys):
     from benchmarks import kernel_sweep
-    assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True)
-    assert kernel_sweep._mosaic_variant("1x2") == (1, 2, False)
+    assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True, False)
+    assert kernel_sweep._mosaic_variant("1x2") == (1, 2, False, False)
+    assert kernel_sweep._mosaic_variant("2x2an") == (2, 2, True, True)
     out = tmp_path / "k.jsonl"
     with pytest.raises(SystemExit) as e:
         kernel_sweep.main(["--mosaic", "2x2,2y", "--out", str(out)])

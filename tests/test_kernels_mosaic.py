@@ -54,6 +54,7 @@ def test_interpreted_kernel_matches_float64_and_folds_vmap_into_one_launch():
     want = _reference(x, ks, bs)
     _close(run(x, ks, bs), want)
     _close(km.mosaic_mlp(x, ks, bs, slots=3, warpgroups=1), want)
+    _close(km.mosaic_mlp(x, ks, bs, slots=2, warpgroups=1, narrow_out=True), want)  # 8 columns
     # seeds x heads, each with its own weights and rows: vmap of vmap, one grid of 6 MLPs
     sets = [[_params(jax.random.fold_in(key, 100 + 3 * s + h)) for h in range(3)] for s in range(2)]
     stack = lambda i, j: jnp.stack([jnp.stack([sets[s][h][i][j] for h in range(3)])  # noqa: E731
@@ -109,6 +110,8 @@ def test_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     # a third weight slot fits beside two warpgroups once the output buffer shares the ring's
     three = lambda x, k, b: km.mosaic_mlp(x, k, b, slots=3, interpret=False)  # noqa: E731
     assert _launches(_cuda_text(jax.vmap(three), x, kst, bst)) == 1
+    narrow = lambda x, k, b: km.mosaic_mlp(x, k, b, narrow_out=True, interpret=False)  # noqa
+    assert _launches(_cuda_text(jax.vmap(narrow), x, kst, bst)) == 1
     # approx_math reaches the kernel: Mish on the approximate special-function instructions
     fast = lambda x, k, b: km.mosaic_mlp(x, k, b, approx_math=True, interpret=False)  # noqa: E731
     text = _cuda_text(jax.vmap(fast), x, kst, bst)
