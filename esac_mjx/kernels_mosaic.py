@@ -81,8 +81,8 @@ def _columns(ref, interpreted: bool) -> jax.Array:
 
 
 def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, x_g, *refs):
-    """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g; the output keeps o_g's width
-    of the accumulator's (padded) columns."""
+    """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of MLP g. It writes o_g's width of the
+    output: the padded 64 columns, or (narrow_out) d_out rounded up to 8."""
     w_g, (w_out_g, b_g, b_out_g, o_g) = refs[:n_hidden], refs[n_hidden:n_hidden + 4]
     x_s, h_s, w_out_s, b_s, b_out_s, full, empty, fixed = refs[n_hidden + 4:]
     g, r, wg = jax.lax.axis_index("g"), jax.lax.axis_index("r"), jax.lax.axis_index("wg")

@@ -148,8 +148,12 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
+def _cands_file(number: int) -> str:  # collapse.save_candidates' name for mode cellNN
+    return f"cands_cell{number:02d}.npy"
+
+
 def cands_path(run_dir: str, number: int) -> str:
-    return os.path.join(run_dir, "cands", f"cands_cell{number:02d}.npy")
+    return os.path.join(run_dir, "cands", _cands_file(number))
 
 
 def cell_group(run_dir: str, number: int) -> str | None:
@@ -180,10 +184,9 @@ def candidates(args: argparse.Namespace) -> int:
             status = 1
             continue
         cfg, _, params = load_params(os.path.join(group, "checkpoints"))
-        os.makedirs(os.path.join(args.dir, "cands"), exist_ok=True)
-        save_candidates(os.path.join(args.dir, "cands"), f"cell{n:02d}",
-                        envs.make_env(args.env_as or CELLS[n].env), cfg, params)
-        print(f"cell {n}: {cands_path(args.dir, n)}")
+        path = save_candidates(os.path.join(args.dir, "cands"), f"cell{n:02d}",
+                               envs.make_env(args.env_as or CELLS[n].env), cfg, params)
+        print(f"cell {n}: {path}")
     return status
 
 
@@ -239,7 +242,7 @@ def _pca(cands_dir: str, out_dir: str) -> None:
     from experiments.collapse import pca_plot
     cands = {}
     for n, c in CELLS.items():
-        path = os.path.join(cands_dir, os.path.basename(cands_path("", n)))
+        path = os.path.join(cands_dir, _cands_file(n))
         if os.path.exists(path) and (a := np.load(path)).shape[0] > 1:
             cands[f"cell {n} {c.name}"] = a
     if cands:

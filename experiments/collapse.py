@@ -176,15 +176,18 @@ def main(argv=None) -> int:
     return 0
 
 
-def save_candidates(out_dir: str, mode: str, env, cfg, params: dict) -> None:
-    """cands_<mode>.npy: seed 0's K x N candidates in one fixed probe state (same state and key
-    for every mode, so the PCA panels compare like with like)."""
+def save_candidates(out_dir: str, mode: str, env, cfg, params: dict) -> str:
+    """out_dir/cands_<mode>.npy (returned; out_dir made if missing): seed 0's K x N candidates
+    in one fixed probe state (same state and key for every mode, so the PCA panels compare like
+    with like)."""
     from esac_mjx.agent import Agent
     obs_dim, act_dim = envs.env_dims(env)
     agent = Agent(cfg, obs_dim, act_dim, 1)
     obs = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(123)).obs)
-    np.save(os.path.join(out_dir, f"cands_{mode}.npy"),
-            final_candidates(agent, params, obs, jax.random.PRNGKey(7), cfg.num_particles))
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, f"cands_{mode}.npy")
+    np.save(path, final_candidates(agent, params, obs, jax.random.PRNGKey(7), cfg.num_particles))
+    return path
 
 
 def import_sweep_run(out_dir: str, sweep_jsonl: str, group: str) -> int:
