@@ -259,34 +259,44 @@ def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.
         interpret = InterpretGPUParams()
     lead = x.shape[:-1]
     grouped = _folding(slots, warpgroups, bool(approx_math), bool(narrow_out), interpret)
-    out = grouped(x.reshape(1, -1, x.shape[-1]), [k[None] for k in kernels],
-                  [b[None] for b in biases])
+    out = grouped((x.reshape(1, -1, x.shape[-1]),),
+                  ([k[None] for k in kernels], [b[None] for b in biases]))
     return out.reshape(*lead, -1)
 
 
 @functools.cache
 def _folding(slots: int, wgs: int, approx: bool, narrow: bool, interpret):
-    """grouped(x (G, R, in), kernels[i] (G, a, b), biases[i] (G, b)) -> (G, R, out), whose vmap
-    folds the mapped axis into G (weights mapped) or into R (only x mapped), at any depth."""
+    return folding(lambda rows, w: _grouped(rows[0], *w, slots, wgs, approx, narrow, interpret))
+
+
+def folding(inner):
+    """grouped(rows, weights) = inner(rows, weights) for a kernel over G independent problems:
+    rows a tuple of (G, R, ...) arrays, weights a pytree of (G, ...) arrays, the output
+    (G, ..., R, d) with its rows second to last. Its vmap folds the mapped axis into G (any
+    weights mapped) or into R (only rows mapped), at any depth: one launch however deep."""
     @jax.custom_batching.custom_vmap
-    def grouped(x, kernels, biases):
-        return _grouped(x, kernels, biases, slots, wgs, approx, narrow, interpret)
+    def grouped(rows, weights):
+        return inner(rows, weights)
 
     @grouped.def_vmap
-    def _rule(axis_size, in_batched, x, kernels, biases):
-        xb, kb, bb = in_batched
-        A, (G, R, d_in) = axis_size, x.shape[-3:]
-        if not (any(kb) or any(bb)):  # one set of weights (so x is mapped): more rows
-            out = grouped(x.transpose(1, 0, 2, 3).reshape(G, A * R, d_in), kernels, biases)
-            return out.reshape(G, A, R, -1).transpose(1, 0, 2, 3), True
+    def _rule(axis_size, in_batched, rows, weights):
+        rb, wb = in_batched
+        A = axis_size
+        if not any(jax.tree.leaves(wb)):  # one set of weights (so rows are mapped): more rows
+            def more(a, mapped):  # (A, G, R, ...) -> (G, A R, ...)
+                a = a if mapped else jnp.broadcast_to(a, (A, *a.shape))
+                a = jnp.moveaxis(a, 0, 1)
+                return a.reshape(a.shape[0], A * a.shape[2], *a.shape[3:])
+            out = grouped(tuple(more(a, m) for a, m in zip(rows, rb)), weights)
+            out = out.reshape(*out.shape[:-2], A, out.shape[-2] // A, out.shape[-1])
+            return jnp.moveaxis(out, -3, 0), True
 
         def fold(a, mapped):  # (A, G, ...) -> (A G, ...)
             a = a if mapped else jnp.broadcast_to(a, (A, *a.shape))
             return a.reshape(A * a.shape[1], *a.shape[2:])
 
-        out = grouped(fold(x, xb), [fold(k, m) for k, m in zip(kernels, kb)],
-                      [fold(b, m) for b, m in zip(biases, bb)])
-        return out.reshape(A, G, R, -1), True
+        out = grouped(tuple(fold(a, m) for a, m in zip(rows, rb)),
+                      jax.tree.map(fold, weights, wb))
+        return out.reshape(A, out.shape[0] // A, *out.shape[1:]), True
 
     return grouped
-

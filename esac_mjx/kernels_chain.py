@@ -1,0 +1,288 @@
+"""The flow backbone's whole T-step Euler chain as one Hopper kernel (Pallas, Mosaic GPU backend).
+
+Why: `kernels_mosaic.mosaic_mlp` runs one chain step per launch, so every step also pays XLA's
+concatenation of [s, x, e(t)], its padding and bf16 cast, the padded f32 output's round trip
+through HBM and the Euler update. Here a program keeps its rows' x in registers (f32) across all
+T steps: each step writes the bf16 operand tile [x | e(t)] to shared memory, runs the MLP as
+`mosaic_mlp` does (weights streamed from L2 through a ring of shared-memory slots, wgmma with f32
+accumulation, both warpgroups reading each tile), and updates x <- x - v / T. Only the TIDE
+points' (x, v) and the final x go back to HBM.
+
+The first layer reads two 64-column tiles: the state s (loaded once) and [x | e(t)] (rewritten
+each step); the policy's first-layer weights are split by rows to match (zero rows for the
+padding). The per-step time embedding e(t) comes in as a (T, temb) table. The velocity's padded
+columns are exact zeros (zero weights and biases), so x's stay zero and [x | e] is a sum of two
+arrays with disjoint columns. The same function as T calls of `mosaic_mlp` with the Euler update
+in f32 between them, up to the order of the first layer's f32 sums."""
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import mosaic_gpu as plgpu
+
+from esac_mjx.kernels import mish
+from esac_mjx.kernels_mosaic import (
+    MAX_HIDDEN,
+    ROWS,
+    TILE_K,
+    WARPGROUPS,
+    _columns,
+    _pad8,
+    _swizzled,
+    folding,
+    mish_rsqrt,
+)
+
+_DT = jnp.bfloat16
+SMEM_LIMIT = 232_448  # bytes of shared memory an H100 SM gives one program
+
+
+def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
+               warpgroups: int = WARPGROUPS) -> int:
+    """Shared memory of one program's buffers, barriers aside: the s and [x | e] tiles, the
+    hidden activations, W_out, the ring, the biases and e(t) table, the x and v staging."""
+    rows = ROWS * warpgroups
+    bf16 = 2 * (2 * rows * TILE_K + rows * hidden + hidden * TILE_K + slots * TILE_K * hidden)
+    f32 = 4 * (n_hidden * hidden + TILE_K + T * TILE_K + 2 * rows * _pad8(d_act))
+    return bf16 + f32
+
+
+def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
+                 slots: int, warpgroups: int = WARPGROUPS) -> None:
+    """ValueError naming what the chain kernel cannot run."""
+    hidden = list(widths[:-1])
+    if not hidden or len(set(hidden)) != 1 or hidden[0] % TILE_K or hidden[0] > MAX_HIDDEN:
+        raise ValueError(f"mosaic_flow_chain needs hidden layers of one width, a multiple of "
+                         f"{TILE_K} up to {MAX_HIDDEN}; got {hidden}")
+    if widths[-1] != d_act or d_state > TILE_K or d_act + temb > TILE_K:
+        raise ValueError(f"mosaic_flow_chain needs d_state <= {TILE_K}, d_act + temb <= {TILE_K} "
+                         f"and an output of d_act; got d_state={d_state}, d_act={d_act}, "
+                         f"temb={temb}, d_out={widths[-1]}")
+    if warpgroups not in (1, 2) or slots < 1 or slots % 2 and slots != 1:
+        raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and 1 or an even number of "
+                         f"slots; got warpgroups={warpgroups}, slots={slots}")
+    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups)
+    if need > SMEM_LIMIT:
+        raise ValueError(f"mosaic_flow_chain at hidden={hidden[0]}, T={T}, slots={slots}, "
+                         f"warpgroups={warpgroups} needs {need} bytes of shared memory; an H100 SM "
+                         f"has {SMEM_LIMIT}")
+
+
+def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
+          interpreted: bool, n_layers: int, *refs):
+    """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of chain g, all T steps."""
+    s_g, x0_g, e_g = refs[:3]
+    w_g = refs[3:3 + n_layers]
+    w_out_g, b_g, b_out_g, out_g = refs[3 + n_layers:7 + n_layers]
+    s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full, empty, fixed = \
+        refs[7 + n_layers:]
+    g, r, wg = jax.lax.axis_index("g"), jax.lax.axis_index("r"), jax.lax.axis_index("wg")
+    mine = pl.ds(wg * ROWS, ROWS)
+    rows = pl.ds(r * ROWS * wgs, ROWS * wgs)
+
+    @pl.when(wg == 0)
+    def _start():  # one warpgroup issues every copy; both wait on the barriers
+        plgpu.copy_gmem_to_smem(s_g.at[g, rows], s_s, fixed.at[0])
+        plgpu.copy_gmem_to_smem(w_out_g.at[g], w_out_s, fixed.at[1])
+        plgpu.copy_gmem_to_smem(b_g.at[g], b_s, fixed.at[2])
+        plgpu.copy_gmem_to_smem(b_out_g.at[g], b_out_s, fixed.at[3])
+        plgpu.copy_gmem_to_smem(e_g.at[g], e_s, fixed.at[4])
+
+    def first_x(x0_s):  # x0 in f32 registers, through a buffer the ring then reuses
+        @pl.when(wg == 0)
+        def _load():
+            plgpu.copy_gmem_to_smem(x0_g.at[g, rows], x0_s, fixed.at[5])
+
+        plgpu.barrier_wait(fixed.at[5])
+        if interpreted:
+            return x0_s[mine]
+        return plgpu.load(x0_s.at[mine], (), layout=plgpu.Layout.WGMMA)
+
+    x = pl.run_scoped(first_x, plgpu.SMEM((ROWS * wgs, TILE_K), jnp.float32),
+                      collective_axes="wg")
+    for b in range(5):
+        plgpu.barrier_wait(fixed.at[b])
+    pl.run_scoped(functools.partial(_steps, T, points, slots, approx, interpreted, w_g, out_g,
+                                    s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full,
+                                    empty, g, r, wg, wgs, x),
+                  plgpu.SMEM((slots, TILE_K, h_s.shape[1]), _DT, transforms=_swizzled()),
+                  collective_axes="wg")
+
+
+def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_out_s, b_s,
+           b_out_s, e_s, ox_s, ov_s, full, empty, g, r, wg, wgs, x, ring) -> None:
+    """The T Euler steps of one program's rows, from x (f32 registers, WGMMA layout, padded to
+    64 columns), their weights streamed through `ring`. out_g's columns: the final x, then x and
+    v at each TIDE point, d_o (d_act rounded up to 8) each."""
+    mine = pl.ds(wg * ROWS, ROWS)
+    row0 = r * ROWS * wgs + wg * ROWS
+    hidden, d_o = h_s.shape[1], ox_s.shape[1]
+    act = mish_rsqrt if approx else mish
+    # one step's streamed tiles in order, (layer, K tile): W0's two are its s rows and its
+    # [x | e] rows; every step streams the same sequence again
+    step_tiles = [(layer, k) for layer in range(len(w_g))
+                  for k in range(w_g[layer].shape[1] // TILE_K)]
+    n_tiles = T * len(step_tiles)
+
+    def issue(i: int) -> None:
+        layer, k = step_tiles[i % len(step_tiles)]
+        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[i % slots],
+                                full.at[i % slots])
+
+    def release(i: int) -> None:
+        """This warpgroup is done reading tile i; once both are, its slot takes tile i + slots."""
+        plgpu.barrier_arrive(empty.at[i % slots])
+        if i + slots < n_tiles:
+            @pl.when(wg == 0)
+            def _refill():
+                plgpu.barrier_wait(empty.at[i % slots])
+                issue(i + slots)
+
+    @pl.when(wg == 0)
+    def _fill():
+        for i in range(min(slots, n_tiles)):
+            issue(i)
+
+    def stage(buf, value, col: int) -> None:
+        plgpu.wait_smem_to_gmem(0)  # this buffer's last copy out has read it
+        buf[mine] = value[:, :d_o]
+        plgpu.commit_smem()
+        plgpu.copy_smem_to_gmem(buf.at[mine], out_g.at[g, pl.ds(row0, ROWS), pl.ds(col, d_o)])
+
+    def layer_acc(srcs, i0: int):
+        def run(acc):
+            for k, (src, col) in enumerate(srcs):
+                plgpu.barrier_wait(full.at[(i0 + k) % slots])
+                plgpu.wgmma(acc, src.at[mine, pl.ds(col, TILE_K)], ring.at[(i0 + k) % slots])
+                plgpu.wgmma_wait(0)
+                release(i0 + k)
+            return acc[...]
+        return pl.run_scoped(run, plgpu.ACC((ROWS, hidden), jnp.float32))
+
+    i = 0
+    for step in range(T):
+        e = _columns(e_s.at[step], interpreted)
+        xe_s[mine] = (x + jax.lax.broadcast_in_dim(e, x.shape, [1])).astype(_DT)
+        plgpu.commit_smem()  # the stores, before the tensor cores read them
+        for layer in range(len(w_g)):
+            n_k = w_g[layer].shape[1] // TILE_K
+            srcs = ([(s_s, 0), (xe_s, 0)] if layer == 0
+                    else [(h_s, k * TILE_K) for k in range(n_k)])
+            acc = layer_acc(srcs, i)
+            i += n_k
+            bias = _columns(b_s.at[layer], interpreted)
+            # only this warpgroup's rows: the other's may still be read by its own wgmma
+            h_s[mine] = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
+            plgpu.commit_smem()
+        v = _out_layer(h_s, w_out_s, mine)
+        v = v + jax.lax.broadcast_in_dim(_columns(b_out_s.at[0], interpreted), v.shape, [1])
+        if step in points:
+            p = points.index(step)
+            stage(ox_s, x, (1 + 2 * p) * d_o)
+            stage(ov_s, v, (2 + 2 * p) * d_o)
+        x = x - v / T
+    stage(ox_s, x, 0)
+    plgpu.wait_smem_to_gmem(0)
+
+    @pl.when(wg == 0)
+    def _drain():  # each slot's last reads (no refill waited for them), before the scope ends
+        for slot in range(min(slots, n_tiles)):
+            plgpu.barrier_wait(empty.at[slot])
+
+
+def _out_layer(h_s, w_out_s, mine) -> jax.Array:
+    def run(acc):
+        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
+        plgpu.wgmma_wait(0)
+        return acc[...]
+    return pl.run_scoped(run, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
+
+
+def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int, wgs: int,
+             approx: bool, interpret) -> jax.Array:
+    """s (G, R, d_s), x0 (G, R, d_a), e (G, T, temb), kernels[i] (G, a, b) with W0's rows in
+    the order [s, x, e], biases[i] (G, b) -> (G, R, (1 + 2 P) d_o) f32: the final x, then x and
+    v at each of the P points."""
+    G, R, d_s = s.shape
+    d_a, temb = x0.shape[2], e.shape[2]
+    hidden = kernels[0].shape[2]
+    n_hidden = len(kernels) - 1
+    block = ROWS * wgs
+    Rp, d_o = -(-R // block) * block, _pad8(d_a)
+    rows = lambda a, dt: jnp.pad(a, ((0, 0), (0, Rp - R), (0, TILE_K - a.shape[2]))  # noqa: E731
+                                 ).astype(dt)
+    w0 = kernels[0]
+    w0_s = jnp.pad(w0[:, :d_s], ((0, 0), (0, TILE_K - d_s), (0, 0)))
+    w0_xe = jnp.pad(w0[:, d_s:], ((0, 0), (0, TILE_K - d_a - temb), (0, 0)))
+    ws = [jnp.concatenate([w0_s, w0_xe], axis=1).astype(_DT)]
+    ws += [k.astype(_DT) for k in kernels[1:-1]]
+    w_out = jnp.pad(kernels[-1], ((0, 0), (0, 0), (0, TILE_K - d_a))).astype(_DT)
+    b = jnp.stack([bb.astype(jnp.float32) for bb in biases[:-1]], axis=1)      # (G, L, H)
+    b_out = jnp.pad(biases[-1].astype(jnp.float32), ((0, 0), (0, TILE_K - d_a)))[:, None]
+    # e(t) in the [x | e] tile's columns, zero under x's
+    e_cols = jnp.pad(e.astype(jnp.float32), ((0, 0), (0, 0), (d_a, TILE_K - d_a - temb)))
+    sw = _swizzled()
+    call = plgpu.kernel(
+        functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), n_hidden),
+        out_type=jax.ShapeDtypeStruct((G, Rp, (1 + 2 * len(points)) * d_o), jnp.float32),
+        scratch_types=[
+            plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # s
+            plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # [x | e(t)]
+            plgpu.SMEM((block, hidden), _DT, transforms=sw),
+            plgpu.SMEM((hidden, TILE_K), _DT, transforms=sw),
+            plgpu.SMEM((n_hidden, hidden), jnp.float32),
+            plgpu.SMEM((1, TILE_K), jnp.float32),
+            plgpu.SMEM((T, TILE_K), jnp.float32),
+            plgpu.SMEM((block, d_o), jnp.float32),                # x out
+            plgpu.SMEM((block, d_o), jnp.float32),                # v out
+            plgpu.Barrier(num_barriers=slots),
+            plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
+            plgpu.Barrier(num_barriers=6),
+        ],
+        grid=(G, Rp // block), grid_names=("g", "r"),
+        num_threads=wgs, thread_name="wg",
+        compiler_params=plgpu.CompilerParams(
+            lowering_semantics=plgpu.LoweringSemantics.Warpgroup, approx_math=approx),
+        interpret=interpret,
+    )
+    return call(rows(s, _DT), rows(x0, jnp.float32), e_cols, *ws, w_out, b, b_out)[:, :R]
+
+
+@functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
+                                             "interpret"))
+def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
+                      biases: Sequence[jax.Array], *, points: tuple[int, ...], slots: int = 2,
+                      warpgroups: int = WARPGROUPS, approx_math: bool = False, interpret=None
+                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s
+    (..., d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish
+    MLP's layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation
+    (as `kernels_mosaic.mosaic_mlp`), the update in f32. Returns the final x (..., d_a),
+    unclipped, and x and v at the steps `points` (call order), each (P, ..., d_a). Under
+    jax.vmap the mapped weights (heads, seeds) become the kernel's chain axis: one launch."""
+    T = e.shape[0]
+    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], [k.shape[1] for k in kernels], T,
+                 slots, warpgroups)
+    if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
+        raise ValueError(f"points={points}: increasing step indices in [0, {T})")
+    if interpret is None and jax.default_backend() == "cpu":
+        from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams
+        interpret = InterpretGPUParams()
+    lead, d_a = x0.shape[:-1], x0.shape[-1]
+    s = jnp.broadcast_to(s, (*lead, s.shape[-1]))
+    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), interpret)
+    out = grouped((s.reshape(1, -1, s.shape[-1]), x0.reshape(1, -1, d_a)),
+                  (e[None], [k[None] for k in kernels], [b[None] for b in biases]))
+    d_o = _pad8(d_a)
+    out = out[0].reshape(*lead, 1 + 2 * len(points), d_o)[..., :d_a]
+    traj = jnp.moveaxis(out[..., 1:, :], -2, 0)
+    return out[..., 0, :], traj[0::2], traj[1::2]
+
+
+@functools.cache
+def _folding(T, points, slots, wgs, approx, interpret):
+    return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, interpret))

@@ -1,0 +1,122 @@
+"""The whole-chain Hopper kernel (kernels_chain.mosaic_flow_chain): the Euler chain in Pallas' GPU
+interpreter against a float64 chain whose MLP rounds the same operands to bf16, its vmap folding,
+its lowering for CUDA as one launch at the paper's sizes, and its refusals."""
+from __future__ import annotations
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpy_reference import np_mlp
+
+from esac_mjx import kernels
+from esac_mjx import kernels_chain as kc
+
+D_S, D_A, TEMB = 27, 8, 16   # Ant's state and action, the policy's time embedding
+
+
+def _bf16(a) -> np.ndarray:
+    return np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+
+
+def _params(key, hidden=128, d_a=D_A):
+    dims = (D_S + d_a + TEMB, hidden, hidden, hidden, d_a)
+    ks = [jax.random.normal(jax.random.fold_in(key, i), (a, b)) / np.sqrt(a)
+          for i, (a, b) in enumerate(zip(dims[:-1], dims[1:]))]
+    bs = [0.1 * jax.random.normal(jax.random.fold_in(key, 10 + i), (b,))
+          for i, b in enumerate(dims[1:])]
+    return ks, bs
+
+
+def _reference(s, x0, e, ks, bs, points):
+    """float64 Euler chain; each step's MLP reads bf16-rounded operands, as the kernel's does."""
+    s, x, T = np.float64(s), np.float64(x0), e.shape[0]
+    xs, vs = [], []
+    for i in range(T):
+        inp = np.concatenate([s, x, np.broadcast_to(np.float64(e[i]), (*x.shape[:-1], TEMB))], -1)
+        v = np_mlp(inp, ks, bs, operand=_bf16)
+        if i in points:
+            xs.append(x.copy())
+            vs.append(v)
+        x = x - v / T
+    return x, np.stack(xs), np.stack(vs)
+
+
+def _close(got, want, tol) -> None:
+    err = np.abs(np.asarray(got, np.float64) - want)
+    assert got.shape == want.shape and err.max() < tol, (got.shape, want.shape, err.max())
+
+
+def _inputs(key, lead, T, d_a=D_A):
+    s = jax.random.normal(jax.random.fold_in(key, 1), (*lead, D_S))
+    x0 = jax.random.normal(jax.random.fold_in(key, 2), (*lead, d_a))
+    e = jax.random.normal(jax.random.fold_in(key, 3), (T, TEMB))
+    return s, x0, e
+
+
+def test_interpreted_chain_matches_float64_and_folds_vmap():
+    """One warpgroup (see test_kernels_mosaic); 70 rows pad to a whole program; T = 4 steps of
+    6 streamed tiles through 2 slots; the points' x and v and the final x. A 3-wide action
+    (Hopper's) pads to 8 output columns."""
+    key = jax.random.PRNGKey(0)
+    pts = (0, 2)
+    run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=pts,  # noqa: E731
+                                                     warpgroups=1)
+    ks, bs = _params(key)
+    s, x0, e = _inputs(key, (70,), 4)
+    for got, want in zip(run(s, x0, e, ks, bs), _reference(s, x0, e, ks, bs, pts)):
+        _close(got, want, 2e-3)
+    ks3, bs3 = _params(key, d_a=3)
+    s3, x3, e3 = _inputs(key, (70,), 3, d_a=3)
+    for got, want in zip(run(s3, x3, e3, ks3, bs3), _reference(s3, x3, e3, ks3, bs3, pts)):
+        _close(got, want, 2e-3)
+    # heads, each with its own weights, time table, states and noise: one grid of 2 chains
+    sets = [_params(jax.random.fold_in(key, 100 + h)) for h in range(2)]
+    ins = [_inputs(jax.random.fold_in(key, 200 + h), (40,), 4) for h in range(2)]
+    stack = lambda f: jax.tree.map(lambda *a: jnp.stack(a), *[f(h) for h in range(2)])  # noqa
+    out = jax.jit(jax.vmap(run))(*stack(lambda h: ins[h]), *stack(lambda h: sets[h]))
+    for h in range(2):
+        want = _reference(*ins[h], *sets[h], pts)
+        for got, w in zip(out, want):
+            _close(got[h], w, 2e-3)
+
+
+def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
+    """K = 5 heads x 16,384 rows, T = 20, the 256-wide policy, 4 TIDE points: one launch for
+    all heads (and for two seeds of them), within an H100 SM's shared memory."""
+    H, T = 256, 20
+    dims = (D_S + D_A + TEMB, H, H, H, D_A)
+    heads = lambda shape: jnp.zeros((5, *shape))  # noqa: E731
+    ks = [heads((a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bs = [heads((b,)) for b in dims[1:]]
+    run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=(4, 9, 14, 19),  # noqa
+                                                     interpret=False, approx_math=True)
+    args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
+    text = kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
+    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+    assert "ex2.approx" in text
+    assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
+
+
+def test_shared_memory_count_by_hand():
+    # 128 rows: s and [x | e] tiles 128 x 64, h 128 x 256, W_out 256 x 64, 2 slots of 64 x 256
+    # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
+    bf16 = 2 * (2 * 8192 + 32768 + 16384 + 2 * 16384)
+    assert kc.smem_bytes(20, 256, 3, 8, 2) == bf16 + 4 * (768 + 64 + 1280 + 2 * 1024)
+
+
+def test_refusals_name_the_value():
+    ks, bs = _params(jax.random.PRNGKey(0))
+    s, x0, e = _inputs(jax.random.PRNGKey(1), (8,), 4)
+    with pytest.raises(ValueError, match=r"points=\(0, 4\)"):
+        kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(0, 4))
+    with pytest.raises(ValueError, match=r"d_state=70"):
+        kc.check_shapes(70, 8, 16, (256, 256, 8), 20, 2)
+    with pytest.raises(ValueError, match=r"\[256, 128\]"):
+        kc.check_shapes(27, 8, 16, (256, 128, 8), 20, 2)
+    with pytest.raises(ValueError, match=r"slots=3"):
+        kc.check_shapes(27, 8, 16, (256, 256, 8), 20, 3)
+    with pytest.raises(ValueError, match=r"slots=4.*needs \d+ bytes"):
+        kc.check_shapes(27, 8, 16, (256, 256, 8), 20, 4)
