@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from benchmarks.profile import matmul_ceilings, mlp_flops, timeit
 from benchmarks.rows import emit_row, error_row
-from esac_mjx import kernels, kernels_mosaic, presets
+from esac_mjx import kernels, kernels_chain, kernels_mosaic, presets
 from esac_mjx.networks import MLP
 
 
@@ -55,10 +55,14 @@ def main(argv=None) -> int:
     p.add_argument("--mosaic", default="2x2,2x2a,1x2,1x3",
                    help="kernels_mosaic.mosaic_mlp variants (bf16), warpgroups x slots, an 'a' "
                         "after it for approx_math (2x2a), an 'n' for narrow_out (2x2an); '' none")
+    p.add_argument("--whole-chain", default="",
+                   help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
+                        "launch: warpgroups x slots, 'a' for approx_math (2x2a); '' none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     try:
         mosaic = [_mosaic_variant(v) for v in a.mosaic.split(",")] if a.mosaic else []
+        whole = [_mosaic_variant(v) for v in a.whole_chain.split(",")] if a.whole_chain else []
     except ValueError as e:
         p.error(str(e))
     cfg = presets.get("esac_flow")
@@ -91,6 +95,11 @@ def main(argv=None) -> int:
             _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx, "narrow_out": narrow}, hopper,
                      plain, params, (x, ks, bs), gpu)
+        for wgs, slots, approx, _ in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx)
+            _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
+                            "slots": slots, "approx_math": approx}, jax.jit(jax.vmap(one)),
+                     plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
@@ -113,6 +122,17 @@ def _mosaic_variant(text: str) -> tuple[int, int, bool, bool]:
     if m is None:
         raise ValueError(f"--mosaic {text!r}: give warpgroups x slots, e.g. 2x2, 2x2a or 2x2an")
     return int(m[1]), int(m[2]), bool(m[3]), bool(m[4])
+
+
+def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool):
+    """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
+    no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
+    def one(x, ks, bs):
+        xT, _, _ = kernels_chain.mosaic_flow_chain(
+            x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
+            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx)
+        return xT
+    return one
 
 
 def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:

@@ -18,7 +18,8 @@ FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
-EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "hoist_first_layer")
+EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
+                  "hoist_first_layer")
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:
@@ -108,6 +109,11 @@ class ESACConfig:
                            "precision bf16, hidden layers of one width, a multiple of 64 up to "
                            "256) or 'mosaic_approx' (the same kernel with Mish on approximate "
                            "exp2 / rsqrt instructions, ~2^-22 relative error, below bf16's)")
+    fused_chain: bool = _f(False, "with fused_kernel 'mosaic*' and the flow backbone: each "
+                           "no-gradient sampling chain runs whole, all T Euler steps in one "
+                           "kernel launch (kernels_chain: x stays on chip between steps), not one "
+                           "launch per step; the same function up to the order of the first "
+                           "layer's f32 sums; needs prior_scale=0")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "
@@ -217,6 +223,13 @@ class ESACConfig:
                 raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
                                  f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")
+        if self.fused_chain and not (self.fused_sampling and self.fused_kernel.startswith("mosaic")
+                                     and self.backbone == "flow" and self.prior_scale == 0):
+            raise ValueError(f"fused_chain=True needs fused_sampling=True, fused_kernel 'mosaic' "
+                             f"or 'mosaic_approx', backbone='flow' and prior_scale=0; got "
+                             f"fused_sampling={self.fused_sampling!r}, fused_kernel="
+                             f"{self.fused_kernel!r}, backbone={self.backbone!r}, "
+                             f"prior_scale={self.prior_scale!r}")
         if self.hoist_first_layer and (self.fused_sampling or self.backbone == "gaussian"):
             raise ValueError(f"hoist_first_layer=True needs a generative backbone and "
                              f"fused_sampling=False (the kernel runs its own first layer); got "

@@ -82,6 +82,7 @@ class PolicyNet(nn.Module):
     fused: bool = False  # policy_forward runs the MLP through kernels.fused_mlp (no gradient)
     kernel: str = "triton"  # which fused kernel: "mosaic*" = kernels_mosaic.mosaic_mlp
     hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
+    chain: bool = False  # with a mosaic kernel: flow chains run whole (`policy_flow_chain`)
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
@@ -126,6 +127,21 @@ def policy_forward(net: PolicyNet, params: Params, x: jax.Array, time: jax.Array
         return kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx")
     cd = jnp.bfloat16 if net.precision == "bf16" else jnp.float32
     return kernels.fused_mlp(rows, ks, bs, compute_dtype=cd)
+
+
+def policy_flow_chain(net: PolicyNet, params: Params, s: jax.Array, x0: jax.Array,
+                      times: jax.Array, points: tuple[int, ...]
+                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The Euler chain x <- x - net(x, times[i], s) / T from x0, all T steps in one
+    `kernels_chain` launch (net.fused with a mosaic kernel): the final x and x, v at the steps
+    `points` (increasing), as kernels_chain.mosaic_flow_chain returns them."""
+    from esac_mjx import kernels, kernels_chain
+
+    p = params["params"]
+    ks, bs = kernels.mlp_layers(p["MLP_0"])
+    return kernels_chain.mosaic_flow_chain(
+        s, x0, _time_embedding(net, p, times, x0.dtype), ks, bs, points=points,
+        approx_math=net.kernel == "mosaic_approx")
 
 
 def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Array:
@@ -236,7 +252,8 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
                              cfg.log_std_max, cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
     net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale,
-                    cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer)
+                    cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer,
+                    cfg.fused_chain)
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 

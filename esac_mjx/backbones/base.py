@@ -53,6 +53,9 @@ class Generative(NamedTuple):
     invert: Callable[[jax.Array, jax.Array, jax.Array], jax.Array]  # (x_t, time, eps) -> a0
     # (chain net, key, shape) -> as sample; sample(f, s, ...) is run(plain_chain(f, s), ...)
     run: Callable[[ChainNet, jax.Array, tuple[int, ...]], tuple[jax.Array, Trajectory]]
+    # (net, one head's params, s, key, shape) -> as sample, the whole chain in one kernel
+    # launch (net.chain); None where the backbone has no such kernel
+    run_fused: Callable[..., tuple[jax.Array, Trajectory]] | None = None
 
 
 def tide_indices(cfg: ESACConfig) -> jax.Array:
@@ -75,6 +78,8 @@ def sample_heads(gen: Generative, net: PolicyNet, params: dict, s: jax.Array, ke
     s_full = s if hoist else jnp.broadcast_to(s, shape[:-1] + s.shape[-1:])
 
     def one(p, k):
+        if getattr(net, "chain", False) and net.fused and gen.run_fused is not None:
+            return gen.run_fused(net, p, s_full, k, shape)
         if hoist:
             return gen.run(hoisted_chain(net, p, s), k, shape)
         return gen.sample(lambda x, t, ss: policy_forward(net, p, x, t, ss), s_full, k, shape)

@@ -13,6 +13,7 @@ from esac_mjx.backbones.base import (
     tide_indices,
 )
 from esac_mjx.config import ESACConfig
+from esac_mjx.networks import policy_flow_chain
 
 # (x_t - t eps) / (1 - t) blows up at t = 1; candidates from "reverse" draw t below this.
 T_MAX_INVERT = 0.999
@@ -47,6 +48,16 @@ def make(cfg: ESACConfig) -> Generative:
         t = jnp.asarray(t)[..., None]
         return jnp.clip((x - t * eps) / (1.0 - t), -1.0, 1.0)
 
+    # the TIDE points in call order, and the kernel's increasing order of them
+    calls = [T - 1 - n for n in cfg.tide_points]
+    order = tuple(sorted(set(calls)))
+    back = jnp.asarray([order.index(c) for c in calls])
+
+    def run_fused(net, params, s, key, shape):
+        xT, xs, vs = policy_flow_chain(net, params, s, jax.random.normal(key, shape), times,
+                                       order)
+        return jnp.clip(xT, -1.0, 1.0), Trajectory(xs[back], times[points], vs[back])
+
     return Generative(
         sample=sample,
         noise=noise,
@@ -55,4 +66,5 @@ def make(cfg: ESACConfig) -> Generative:
         draw_time=lambda key, shape: T_MAX_INVERT * (1.0 - jax.random.uniform(key, shape)),
         invert=invert,
         run=run,
+        run_fused=run_fused,
     )
