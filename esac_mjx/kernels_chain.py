@@ -2,11 +2,11 @@
 
 Why: `kernels_mosaic.mosaic_mlp` runs one chain step per launch, so every step also pays XLA's
 concatenation of [s, x, e(t)], its padding and bf16 cast, the padded f32 output's round trip
-through HBM and the Euler update. Here a program keeps its rows' x in registers (f32) across all
-T steps: each step writes the bf16 operand tile [x | e(t)] to shared memory, runs the MLP as
-`mosaic_mlp` does (weights streamed from L2 through a ring of shared-memory slots, wgmma with f32
-accumulation, both warpgroups reading each tile), and updates x <- x - v / T. Only the TIDE
-points' (x, v) and the final x go back to HBM.
+through HBM and the Euler update. Here a program keeps its rows' x in registers (f32) across all T
+steps (one loop in the kernel): each step writes the bf16 operand tile [x | e(t)] to shared memory,
+runs the MLP as `mosaic_mlp` does (weights streamed from L2 through a ring of shared-memory slots,
+wgmma with f32 accumulation, both warpgroups reading each tile), and updates x <- x - v / T. Only
+the TIDE points' (x, v) and the final x go back to HBM.
 
 The first layer reads two 64-column tiles: the state s (loaded once) and [x | e(t)] (rewritten
 each step); the policy's first-layer weights are split by rows to match (zero rows for the
@@ -51,6 +51,12 @@ def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
     return bf16 + f32
 
 
+def tiles_per_step(widths: Sequence[int]) -> int:
+    """Weight tiles a chain step streams: W0's two (the s rows, the [x | e] rows), then
+    hidden / 64 for each hidden-to-hidden layer (W_out stays resident)."""
+    return 2 + (len(widths) - 2) * widths[0] // TILE_K
+
+
 def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
                  slots: int, warpgroups: int = WARPGROUPS) -> None:
     """ValueError naming what the chain kernel cannot run."""
@@ -62,9 +68,11 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
         raise ValueError(f"mosaic_flow_chain needs d_state <= {TILE_K}, d_act + temb <= {TILE_K} "
                          f"and an output of d_act; got d_state={d_state}, d_act={d_act}, "
                          f"temb={temb}, d_out={widths[-1]}")
-    if warpgroups not in (1, 2) or slots < 1 or slots % 2 and slots != 1:
-        raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and 1 or an even number of "
-                         f"slots; got warpgroups={warpgroups}, slots={slots}")
+    per_step = tiles_per_step(widths)
+    if warpgroups not in (1, 2) or slots < 1 or per_step % slots:
+        raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and a number of slots that "
+                         f"divides the {per_step} weight tiles of a step; got "
+                         f"warpgroups={warpgroups}, slots={slots}")
     need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups)
     if need > SMEM_LIMIT:
         raise ValueError(f"mosaic_flow_chain at hidden={hidden[0]}, T={T}, slots={slots}, "
@@ -123,29 +131,30 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
     hidden, d_o = h_s.shape[1], ox_s.shape[1]
     act = mish_rsqrt if approx else mish
     # one step's streamed tiles in order, (layer, K tile): W0's two are its s rows and its
-    # [x | e] rows; every step streams the same sequence again
-    step_tiles = [(layer, k) for layer in range(len(w_g))
-                  for k in range(w_g[layer].shape[1] // TILE_K)]
-    n_tiles = T * len(step_tiles)
+    # [x | e] rows; every step streams the same n tiles again, tile j through slot j % slots
+    # (slots divides n), so the steps can be one loop
+    tiles = [(layer, k) for layer in range(len(w_g)) for k in range(w_g[layer].shape[1] // TILE_K)]
+    n = len(tiles)
 
-    def issue(i: int) -> None:
-        layer, k = step_tiles[i % len(step_tiles)]
-        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[i % slots],
-                                full.at[i % slots])
+    def issue(j: int) -> None:
+        layer, k = tiles[j % n]
+        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[j % slots],
+                                full.at[j % slots])
 
-    def release(i: int) -> None:
-        """This warpgroup is done reading tile i; once both are, its slot takes tile i + slots."""
-        plgpu.barrier_arrive(empty.at[i % slots])
-        if i + slots < n_tiles:
-            @pl.when(wg == 0)
-            def _refill():
-                plgpu.barrier_wait(empty.at[i % slots])
-                issue(i + slots)
+    def release(j: int, step) -> None:
+        """This warpgroup is done reading tile j of `step`; once both are, its slot takes the
+        tile `slots` later (in the next step's sequence where j + slots >= n)."""
+        plgpu.barrier_arrive(empty.at[j % slots])
+
+        @pl.when((wg == 0) & ((j + slots < n) | (step < T - 1)))
+        def _refill():
+            plgpu.barrier_wait(empty.at[j % slots])
+            issue(j + slots)
 
     @pl.when(wg == 0)
     def _fill():
-        for i in range(min(slots, n_tiles)):
-            issue(i)
+        for j in range(slots):
+            issue(j)
 
     def stage(buf, value, col: int) -> None:
         plgpu.wait_smem_to_gmem(0)  # this buffer's last copy out has read it
@@ -153,44 +162,47 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
         plgpu.commit_smem()
         plgpu.copy_smem_to_gmem(buf.at[mine], out_g.at[g, pl.ds(row0, ROWS), pl.ds(col, d_o)])
 
-    def layer_acc(srcs, i0: int):
+    def layer_acc(srcs, j0: int, step):
         def run(acc):
             for k, (src, col) in enumerate(srcs):
-                plgpu.barrier_wait(full.at[(i0 + k) % slots])
-                plgpu.wgmma(acc, src.at[mine, pl.ds(col, TILE_K)], ring.at[(i0 + k) % slots])
+                plgpu.barrier_wait(full.at[(j0 + k) % slots])
+                plgpu.wgmma(acc, src.at[mine, pl.ds(col, TILE_K)], ring.at[(j0 + k) % slots])
                 plgpu.wgmma_wait(0)
-                release(i0 + k)
+                release(j0 + k, step)
             return acc[...]
         return pl.run_scoped(run, plgpu.ACC((ROWS, hidden), jnp.float32))
 
-    i = 0
-    for step in range(T):
+    def one_step(step, x):
         e = _columns(e_s.at[step], interpreted)
         xe_s[mine] = (x + jax.lax.broadcast_in_dim(e, x.shape, [1])).astype(_DT)
         plgpu.commit_smem()  # the stores, before the tensor cores read them
+        j = 0
         for layer in range(len(w_g)):
             n_k = w_g[layer].shape[1] // TILE_K
             srcs = ([(s_s, 0), (xe_s, 0)] if layer == 0
                     else [(h_s, k * TILE_K) for k in range(n_k)])
-            acc = layer_acc(srcs, i)
-            i += n_k
+            acc = layer_acc(srcs, j, step)
+            j += n_k
             bias = _columns(b_s.at[layer], interpreted)
             # only this warpgroup's rows: the other's may still be read by its own wgmma
             h_s[mine] = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
             plgpu.commit_smem()
         v = _out_layer(h_s, w_out_s, mine)
         v = v + jax.lax.broadcast_in_dim(_columns(b_out_s.at[0], interpreted), v.shape, [1])
-        if step in points:
-            p = points.index(step)
-            stage(ox_s, x, (1 + 2 * p) * d_o)
-            stage(ov_s, v, (2 + 2 * p) * d_o)
-        x = x - v / T
+        for p, at in enumerate(points):
+            @pl.when(step == at)
+            def _point(p=p):
+                stage(ox_s, x, (1 + 2 * p) * d_o)
+                stage(ov_s, v, (2 + 2 * p) * d_o)
+        return x - v / T
+
+    x = jax.lax.fori_loop(0, T, one_step, x)
     stage(ox_s, x, 0)
     plgpu.wait_smem_to_gmem(0)
 
     @pl.when(wg == 0)
     def _drain():  # each slot's last reads (no refill waited for them), before the scope ends
-        for slot in range(min(slots, n_tiles)):
+        for slot in range(slots):
             plgpu.barrier_wait(empty.at[slot])
 
 
@@ -261,12 +273,15 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s
     (..., d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish
     MLP's layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation
-    (as `kernels_mosaic.mosaic_mlp`), the update in f32. Returns the final x (..., d_a),
-    unclipped, and x and v at the steps `points` (call order), each (P, ..., d_a). Under
-    jax.vmap the mapped weights (heads, seeds) become the kernel's chain axis: one launch."""
+    (as `kernels_mosaic.mosaic_mlp`), the update in f32. `slots`: weight tiles in flight, at
+    most; the largest number that divides a step's tiles (`tiles_per_step`) is used. Returns
+    the final x (..., d_a), unclipped, and x and v at the steps `points` (call order), each
+    (P, ..., d_a). Under jax.vmap the mapped weights (heads, seeds) become the kernel's chain
+    axis: one launch."""
     T = e.shape[0]
-    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], [k.shape[1] for k in kernels], T,
-                 slots, warpgroups)
+    widths = [k.shape[1] for k in kernels]
+    slots = max(d for d in range(1, slots + 1) if tiles_per_step(widths) % d == 0)
+    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], widths, T, slots, warpgroups)
     if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
         raise ValueError(f"points={points}: increasing step indices in [0, {T})")
     if interpret is None and jax.default_backend() == "cpu":

@@ -118,8 +118,11 @@ def test_refusals_name_the_value():
         kc.check_shapes(27, 8, 16, (256, 128, 8), 20, 2)
     with pytest.raises(ValueError, match=r"slots=3"):
         kc.check_shapes(27, 8, 16, (256, 256, 8), 20, 3)
-    with pytest.raises(ValueError, match=r"slots=4.*needs \d+ bytes"):
-        kc.check_shapes(27, 8, 16, (256, 256, 8), 20, 4)
+    with pytest.raises(ValueError, match=r"divides the 10 weight tiles.*slots=4"):
+        kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 20, 4)
+    with pytest.raises(ValueError, match=r"slots=5.*needs \d+ bytes"):
+        kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 20, 5)
+    assert kc.tiles_per_step((256, 256, 256, 8)) == 10 and kc.tiles_per_step((64, 64, 3)) == 3
 
 
 def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
