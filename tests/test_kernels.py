@@ -100,25 +100,32 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
         assert re.findall(r"num_stages = (\d+) : i32", text) == [str(stages)]
 
 
-@pytest.mark.parametrize("kernel,call", [("triton", r"custom_call @__gpu\$xla\.gpu\.triton"),
-                                         ("mosaic", r"custom_call @mosaic_gpu")])
-def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypatch, kernel, call):
+@pytest.mark.parametrize("kernel,chain,call", [
+    ("triton", False, r"custom_call @__gpu\$xla\.gpu\.triton"),
+    ("mosaic", False, r"custom_call @mosaic_gpu"),
+    ("mosaic", True, r"custom_call @mosaic_gpu")])
+def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypatch, kernel,
+                                                                        chain, call):
     """The whole epoch program of a fused_sampling config, lowered for CUDA here as on a GPU
     (the kernels read the default backend to choose their interpreter): each of the four
     no-gradient policy passes (acting chains, TIDE's cross-head passes, the TD target's a', the
-    policy loss's candidates, inside value_and_grad) is one kernel call, Triton's or Mosaic's."""
+    policy loss's candidates, inside value_and_grad) is one kernel call, Triton's or Mosaic's;
+    with fused_chain the three chains are each one whole-chain launch, not one per step."""
     import re
 
     from esac_mjx import envs
     from esac_mjx.train import make_train, seed_keys
     cfg = presets.get("quick", fused_sampling=True, fused_kernel=kernel, precision="bf16",
-                      hidden=(64, 64))
+                      hidden=(64, 64), fused_chain=chain)
     tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                     num_timesteps=200, num_eval_envs=2)
     ts = tr.init(seed_keys(0, 1))
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     text = kernels.lower_for_cuda(tr._epoch, ts, 2).as_text()
     assert len(re.findall(call, text)) == 4
+    if kernel == "mosaic":  # a step kernel reads x and 5 weight arrays, a chain s, x0, e and 5
+        operands = [len(a.split(",")) for a in re.findall(call + r"\w*\(([^)]*)\)", text)]
+        assert sorted(operands) == ([6, 8, 8, 8] if chain else [6] * 4), operands
 
 
 def test_policy_forward_fused_equals_apply_under_vmap():
