@@ -57,14 +57,17 @@ def main(argv=None) -> int:
                         "after it for approx_math (2x2a), an 'n' for narrow_out (2x2an); '' none")
     p.add_argument("--whole-chain", default="",
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
-                        "launch: warpgroups x slots, 'a' for approx_math (2x2a); '' none")
+                        "launch: warpgroups x slots, 'a' for approx_math, 'o' for overlap "
+                        "(2x2ao); '' none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
-    try:
-        mosaic = [_mosaic_variant(v) for v in a.mosaic.split(",")] if a.mosaic else []
-        whole = [_mosaic_variant(v) for v in a.whole_chain.split(",")] if a.whole_chain else []
-    except ValueError as e:
-        p.error(str(e))
+    variants = {}
+    for flag, text, last in (("--mosaic", a.mosaic, "n"), ("--whole-chain", a.whole_chain, "o")):
+        try:
+            variants[flag] = [_mosaic_variant(v, last) for v in text.split(",")] if text else []
+        except ValueError as e:
+            p.error(f"{flag} {e}")
+    mosaic, whole = variants["--mosaic"], variants["--whole-chain"]
     cfg = presets.get("esac_flow")
     K, hidden = cfg.num_heads, cfg.hidden
     flops = a.chain_steps * K * a.rows * mlp_flops(a.fan_in, hidden, a.out_dim)
@@ -95,10 +98,11 @@ def main(argv=None) -> int:
             _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx, "narrow_out": narrow}, hopper,
                      plain, params, (x, ks, bs), gpu)
-        for wgs, slots, approx, _ in (whole if prec == "bf16" else []):
-            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx)
+        for wgs, slots, approx, overlap in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, overlap)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
-                            "slots": slots, "approx_math": approx}, jax.jit(jax.vmap(one)),
+                            "slots": slots, "approx_math": approx, "overlap": overlap},
+                     jax.jit(jax.vmap(one)),
                      plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
@@ -115,22 +119,23 @@ def main(argv=None) -> int:
     return 0
 
 
-def _mosaic_variant(text: str) -> tuple[int, int, bool, bool]:
-    """'2x3' -> (2 warpgroups, 3 slots, exact math, padded output); an 'a' after it for
-    approx_math, an 'n' for narrow_out (2x2an: both)."""
-    m = re.fullmatch(r"(\d+)x(\d+)(a?)(n?)", text.strip())
+def _mosaic_variant(text: str, last: str = "n") -> tuple[int, int, bool, bool]:
+    """'2x3' -> (2 warpgroups, 3 slots, exact math, no `last` flag); an 'a' after it for
+    approx_math, then `last` ('n': narrow_out, 2x2an; 'o': the whole chain's overlap, 2x2ao)."""
+    m = re.fullmatch(rf"(\d+)x(\d+)(a?)({last}?)", text.strip())
     if m is None:
-        raise ValueError(f"--mosaic {text!r}: give warpgroups x slots, e.g. 2x2, 2x2a or 2x2an")
+        raise ValueError(f"{text!r}: give warpgroups x slots, e.g. 2x2, 2x2a or 2x2a{last}")
     return int(m[1]), int(m[2]), bool(m[3]), bool(m[4])
 
 
-def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool):
+def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, overlap: bool):
     """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
     no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
     def one(x, ks, bs):
         xT, _, _ = kernels_chain.mosaic_flow_chain(
             x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
-            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx)
+            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx,
+            overlap=overlap)
         return xT
     return one
 

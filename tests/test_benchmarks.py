@@ -220,10 +220,13 @@ def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, cap
     assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True, False)
     assert kernel_sweep._mosaic_variant("1x2") == (1, 2, False, False)
     assert kernel_sweep._mosaic_variant("2x2an") == (2, 2, True, True)
+    assert kernel_sweep._mosaic_variant("2x2ao", "o") == (2, 2, True, True)
     out = tmp_path / "k.jsonl"
-    with pytest.raises(SystemExit) as e:
-        kernel_sweep.main(["--mosaic", "2x2,2y", "--out", str(out)])
-    assert e.value.code == 2 and "'2y'" in capsys.readouterr().err and not out.exists()
+    for flag, bad in (("--mosaic", "2x2o"), ("--whole-chain", "2x2an")):
+        with pytest.raises(SystemExit) as e:
+            kernel_sweep.main([flag, f"2x2,{bad}", "--out", str(out)])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and f"{flag} '{bad}'" in err and not out.exists(), err
 
 
 def test_profile_times_each_named_kernel_where_it_runs(tmp_path, capsys):

@@ -56,14 +56,15 @@ def _inputs(key, lead, T, d_a=D_A):
     return s, x0, e
 
 
-def test_interpreted_chain_matches_float64_and_folds_vmap():
+@pytest.mark.parametrize("overlap", [False, True])
+def test_interpreted_chain_matches_float64_and_folds_vmap(overlap):
     """One warpgroup (see test_kernels_mosaic); 70 rows pad to a whole program; T = 4 steps of
-    6 streamed tiles through 2 slots; the points' x and v and the final x. A 3-wide action
-    (Hopper's) pads to 8 output columns."""
+    6 streamed tiles (by rows or by columns) through 2 slots; the points' x and v and the final
+    x. A 3-wide action (Hopper's) pads to 8 output columns."""
     key = jax.random.PRNGKey(0)
     pts = (0, 2)
     run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=pts,  # noqa: E731
-                                                     warpgroups=1)
+                                                     warpgroups=1, overlap=overlap)
     ks, bs = _params(key)
     s, x0, e = _inputs(key, (70,), 4)
     for got, want in zip(run(s, x0, e, ks, bs), _reference(s, x0, e, ks, bs, pts)):
@@ -91,13 +92,14 @@ def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     heads = lambda shape: jnp.zeros((5, *shape))  # noqa: E731
     ks = [heads((a, b)) for a, b in zip(dims[:-1], dims[1:])]
     bs = [heads((b,)) for b in dims[1:]]
-    run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=(4, 9, 14, 19),  # noqa
-                                                     interpret=False, approx_math=True)
-    args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
-    text = kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
-    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
-    assert "ex2.approx" in text
-    assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
+    for overlap in (False, True):
+        run = lambda s, x, e, k, b, o=overlap: kc.mosaic_flow_chain(  # noqa: E731
+            s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True, overlap=o)
+        args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
+        text = kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
+        assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+        assert "ex2.approx" in text
+        assert kc.smem_bytes(T, H, 3, D_A, 2, overlap=overlap) < kc.SMEM_LIMIT
 
 
 def test_shared_memory_count_by_hand():
@@ -105,6 +107,10 @@ def test_shared_memory_count_by_hand():
     # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
     bf16 = 2 * (2 * 8192 + 32768 + 16384 + 2 * 16384)
     assert kc.smem_bytes(20, 256, 3, 8, 2) == bf16 + 4 * (768 + 64 + 1280 + 2 * 1024)
+    # by columns a slot is 256 x 64, the same bytes; at hidden 64 it holds W0's 128 rows
+    assert kc.smem_bytes(20, 256, 3, 8, 2, overlap=True) == kc.smem_bytes(20, 256, 3, 8, 2)
+    assert kc.smem_bytes(4, 64, 2, 8, 1, 1, overlap=True) == 2 * (
+        2 * 4096 + 4096 + 4096 + 128 * 64) + 4 * (128 + 64 + 256 + 2 * 512)
 
 
 def test_refusals_name_the_value():
@@ -123,6 +129,7 @@ def test_refusals_name_the_value():
     with pytest.raises(ValueError, match=r"slots=5.*needs \d+ bytes"):
         kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 20, 5)
     assert kc.tiles_per_step((256, 256, 256, 8)) == 10 and kc.tiles_per_step((64, 64, 3)) == 3
+    assert kc.tiles_per_step((256, 256, 256, 8), overlap=True) == 12
 
 
 def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
