@@ -34,6 +34,7 @@ from esac_mjx.kernels_mosaic import (
     _pad8,
     _swizzled,
     folding,
+    launch,
     mish_rsqrt,
 )
 
@@ -295,7 +296,7 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     # e(t) in the [x | e] tile's columns, zero under x's
     e_cols = jnp.pad(e.astype(jnp.float32), ((0, 0), (0, 0), (d_a, TILE_K - d_a - temb)))
     sw = _swizzled()
-    call = plgpu.kernel(
+    call = launch(
         functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), overlap,
                           n_hidden),
         out_type=jax.ShapeDtypeStruct((G, Rp, (1 + 2 * len(points)) * d_o), jnp.float32),
@@ -313,12 +314,7 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
             plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
             plgpu.Barrier(num_barriers=6),
         ],
-        grid=(G, Rp // block), grid_names=("g", "r"),
-        num_threads=wgs, thread_name="wg",
-        compiler_params=plgpu.CompilerParams(
-            lowering_semantics=plgpu.LoweringSemantics.Warpgroup, approx_math=approx),
-        interpret=interpret,
-    )
+        grid=(G, Rp // block), wgs=wgs, approx=approx, interpret=interpret)
     return call(rows(s, _DT), rows(x0, jnp.float32), e_cols, *ws, w_out, b, b_out)[:, :R]
 
 

@@ -197,7 +197,7 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
     b = jnp.stack([bb.astype(jnp.float32) for bb in biases[:-1]], axis=1)      # (G, L, H)
     b_out = jnp.pad(biases[-1].astype(jnp.float32), ((0, 0), (0, dop - d_out)))[:, None]
     sw = _swizzled()
-    call = plgpu.kernel(
+    call = launch(
         functools.partial(_body, n_hidden, slots, wgs, approx, bool(interpret)),
         out_type=jax.ShapeDtypeStruct((G, Rp, _pad8(d_out) if narrow else dop), jnp.float32),
         scratch_types=[
@@ -210,13 +210,20 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
             plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
             plgpu.Barrier(num_barriers=4),
         ],
-        grid=(G, Rp // block), grid_names=("g", "r"),
+        grid=(G, Rp // block), wgs=wgs, approx=approx, interpret=interpret)
+    return call(xs, *ws, w_out, b, b_out)[:, :R, :d_out]
+
+
+def launch(body, *, out_type, scratch_types, grid: tuple[int, int], wgs: int, approx: bool,
+           interpret):
+    """`body` as a Mosaic GPU kernel over grid (MLP "g", row block "r") with `wgs` warpgroups
+    ("wg") per program, in warpgroup semantics; `approx` compiles with approx_math."""
+    return plgpu.kernel(
+        body, out_type=out_type, scratch_types=scratch_types, grid=grid, grid_names=("g", "r"),
         num_threads=wgs, thread_name="wg",
         compiler_params=plgpu.CompilerParams(
             lowering_semantics=plgpu.LoweringSemantics.Warpgroup, approx_math=approx),
-        interpret=interpret,
-    )
-    return call(xs, *ws, w_out, b, b_out)[:, :R, :d_out]
+        interpret=interpret)
 
 
 def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int = WARPGROUPS
