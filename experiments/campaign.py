@@ -71,6 +71,9 @@ CELLS: dict[int, Cell] = {
     # samples loses its spread, Q's pull on it vanishes and it can drift to the action bounds;
     # candidates inverted from one noised point keep a spread set by the noise level (cell 2).
     13: Cell("ant", "sdac", {"policy_candidates": "reverse"}, "cell 2 with the SDAC code's loss"),
+    14: Cell("walker2d", "esac_flow", {}, "Table 1"),
+    15: Cell("walker2d", "sdac", {}, "Table 1"),
+    16: Cell("walker2d", "sac", {}, "Table 1"),
 }
 
 
