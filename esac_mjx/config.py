@@ -19,7 +19,8 @@ FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "hoist_first_layer")
+                  "chain_layout", "hoist_first_layer")
+CHAIN_LAYOUTS = ("rows", "columns")  # kernels_chain's weight tiles (columns: overlap=True)
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:
@@ -114,6 +115,10 @@ class ESACConfig:
                            "kernel launch (kernels_chain: x stays on chip between steps), not one "
                            "launch per step; the same function up to the order of the first "
                            "layer's f32 sums; needs prior_scale=0")
+    chain_layout: str = _f("rows", "fused_chain's weight tiles: 'rows' (64-row slices summed into "
+                           "one accumulator, Mish once a layer is in) or 'columns' (64-column "
+                           "slices, each chunk's Mish while the next chunk's MMA runs); the same "
+                           "function")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "
@@ -223,6 +228,8 @@ class ESACConfig:
                 raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
                                  f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")
+        if self.chain_layout not in CHAIN_LAYOUTS:
+            raise ValueError(f"chain_layout={self.chain_layout!r}; allowed: {CHAIN_LAYOUTS}")
         if self.fused_chain and not (self.fused_sampling and self.fused_kernel.startswith("mosaic")
                                      and self.backbone == "flow" and self.prior_scale == 0):
             raise ValueError(f"fused_chain=True needs fused_sampling=True, fused_kernel 'mosaic' "

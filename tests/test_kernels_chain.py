@@ -132,10 +132,11 @@ def test_refusals_name_the_value():
     assert kc.tiles_per_step((256, 256, 256, 8), overlap=True) == 12
 
 
-def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
-    """fused_chain=True: sample_heads runs each head's flow chain as one kernels_chain launch, and
-    its actions and TIDE trajectory (x, time, v at each point, in TIDE order) are the per-step
-    mosaic path's; both interpreted, one warpgroup."""
+@pytest.mark.parametrize("layout", ["rows", "columns"])
+def test_sampling_chains_run_whole_under_fused_chain(monkeypatch, layout):
+    """fused_chain=True: sample_heads runs each head's flow chain as one kernels_chain launch (in
+    the config's chain_layout), and its actions and TIDE trajectory (x, time, v at each point, in
+    TIDE order) are the per-step mosaic path's; both interpreted, one warpgroup."""
     import functools
 
     from esac_mjx import kernels_mosaic, presets
@@ -147,18 +148,21 @@ def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
     monkeypatch.setattr(kernels_mosaic, "mosaic_mlp",
                         functools.partial(kernels_mosaic.mosaic_mlp, warpgroups=1))
     monkeypatch.setattr(kc, "mosaic_flow_chain",
-                        lambda *a, **k: calls.append(k["points"]) or whole(*a, warpgroups=1, **k))
+                        lambda *a, **k: calls.append((k["points"], k["overlap"]))
+                        or whole(*a, warpgroups=1, **k))
     out = []
     for chain in (False, True):
         cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
-                          fused_chain=chain, hidden=(64, 64), denoise_steps=4)
+                          fused_chain=chain, chain_layout=layout, hidden=(64, 64),
+                          denoise_steps=4)
         net = make_policy_net(cfg, 3)
         params = init_stacked(net, jax.random.PRNGKey(0), cfg.num_heads, jnp.zeros((1, 3)),
                               jnp.zeros((1,)), jnp.zeros((1, 6)))
         s = jax.random.normal(jax.random.PRNGKey(2), (5, 1, 6))
         out.append(sample_heads(make_generative(cfg), net, params, s, jax.random.PRNGKey(1),
                                 (5, 7, 3)))
-    assert calls == [(0, 1, 2, 3)]  # once, for all heads; TIDE's points n = 0..3 are calls 3..0
+    # once, for all heads; TIDE's points n = 0..3 are calls 3..0
+    assert calls == [((0, 1, 2, 3), layout == "columns")]
     (a0, t0), (a1, t1) = out
     assert a1.shape == (cfg.num_heads, 5, 7, 3) and t1.x.shape == (cfg.num_heads, 4, 5, 7, 3)
     np.testing.assert_allclose(np.asarray(t1.time), np.asarray(t0.time))
@@ -175,6 +179,8 @@ def test_fused_chain_refusals_name_the_values():
     with pytest.raises(ValueError, match=r"fused_chain=True needs.*backbone='diffusion'"):
         presets.get("quick", backbone="diffusion", precision="bf16", fused_sampling=True,
                     fused_kernel="mosaic", fused_chain=True)
+    with pytest.raises(ValueError, match=r"chain_layout='diagonal'; allowed: \('rows', "):
+        presets.get("quick", chain_layout="diagonal")
     with pytest.raises(ValueError, match=r"prior_scale=0.5"):
         presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
                     fused_chain=True, prior_scale=0.5)
