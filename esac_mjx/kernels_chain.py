@@ -211,10 +211,10 @@ def _steps(T, points, slots, approx, interpreted, overlap, w_g, out_g, s_s, xe_s
                 plgpu.barrier_wait(full.at[slot])
                 for a, row, k in srcs:
                     plgpu.wgmma(accs[c], a, ring.at[slot, pl.ds(row, k)])
-                if c:
-                    plgpu.wgmma_wait(len(srcs))  # chunk c - 1's MMAs are done
+                if c:  # chunk c - 1's MMAs done, chunk c's left in flight (acc[...] waits for all)
+                    done = plgpu.wgmma_accumulator_load(accs[c - 1], wait_n=len(srcs))
                     release(j0 + c - 1, step)
-                    outs.append(epilogue(accs[c - 1][...], c - 1))
+                    outs.append(epilogue(done, c - 1))
             plgpu.wgmma_wait(0)
             release(j0 + chunks - 1, step)
             return [*outs, epilogue(accs[-1][...], chunks - 1)]
