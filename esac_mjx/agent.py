@@ -80,6 +80,9 @@ class Agent:
 
     def __init__(self, cfg: ESACConfig, obs_dim: int, action_dim: int, total_updates: int):
         self.cfg, self.obs_dim, self.action_dim = cfg, obs_dim, action_dim
+        if cfg.fused_chain:  # the env's sizes, before anything compiles
+            from esac_mjx import kernels_chain
+            kernels_chain.check_dims(obs_dim, action_dim, cfg.time_embed_dim)
         self.policy_net = make_policy_net(cfg, action_dim)
         self.critic_net = make_critic_net(cfg)
         self.pairs = critic_pairs(cfg)

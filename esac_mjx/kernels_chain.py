@@ -66,6 +66,15 @@ def _slot_rows(hidden: int, overlap: bool) -> int:
     return max(hidden, 2 * TILE_K) if overlap else hidden
 
 
+def check_dims(d_state: int, d_act: int, temb: int) -> None:
+    """ValueError unless the state fits one 64-column tile and the action with the time
+    embedding another (Ant: 27; 8 + 16)."""
+    if d_state > TILE_K or d_act + temb > TILE_K:
+        raise ValueError(f"fused_chain needs an observation of at most {TILE_K} numbers and "
+                         f"action + time embedding of at most {TILE_K}; got obs {d_state}, "
+                         f"action {d_act}, time_embed_dim {temb}")
+
+
 def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
                  slots: int, warpgroups: int = WARPGROUPS, overlap: bool = False) -> None:
     """ValueError naming what the chain kernel cannot run."""
@@ -73,10 +82,9 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
     if not hidden or len(set(hidden)) != 1 or hidden[0] % TILE_K or hidden[0] > MAX_HIDDEN:
         raise ValueError(f"mosaic_flow_chain needs hidden layers of one width, a multiple of "
                          f"{TILE_K} up to {MAX_HIDDEN}; got {hidden}")
-    if widths[-1] != d_act or d_state > TILE_K or d_act + temb > TILE_K:
-        raise ValueError(f"mosaic_flow_chain needs d_state <= {TILE_K}, d_act + temb <= {TILE_K} "
-                         f"and an output of d_act; got d_state={d_state}, d_act={d_act}, "
-                         f"temb={temb}, d_out={widths[-1]}")
+    if widths[-1] != d_act:
+        raise ValueError(f"mosaic_flow_chain needs an output of d_act={d_act}; got {widths[-1]}")
+    check_dims(d_state, d_act, temb)
     per_step = tiles_per_step(widths, overlap)
     if warpgroups not in (1, 2) or slots < 1 or per_step % slots:
         raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and a number of slots that "

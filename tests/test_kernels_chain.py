@@ -118,7 +118,7 @@ def test_refusals_name_the_value():
     s, x0, e = _inputs(jax.random.PRNGKey(1), (8,), 4)
     with pytest.raises(ValueError, match=r"points=\(0, 4\)"):
         kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(0, 4))
-    with pytest.raises(ValueError, match=r"d_state=70"):
+    with pytest.raises(ValueError, match=r"got obs 70, action 8, time_embed_dim 16"):
         kc.check_shapes(70, 8, 16, (256, 256, 8), 20, 2)
     with pytest.raises(ValueError, match=r"\[256, 128\]"):
         kc.check_shapes(27, 8, 16, (256, 128, 8), 20, 2)
@@ -181,6 +181,11 @@ def test_fused_chain_refusals_name_the_values():
                     fused_kernel="mosaic", fused_chain=True)
     with pytest.raises(ValueError, match=r"chain_layout='diagonal'; allowed: \('rows', "):
         presets.get("quick", chain_layout="diagonal")
+    from esac_mjx.agent import Agent
+    chain = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
+                        fused_chain=True)
+    with pytest.raises(ValueError, match=r"got obs 244, action 17"):  # Humanoid's, at build time
+        Agent(chain, 244, 17, 100)
     with pytest.raises(ValueError, match=r"prior_scale=0.5"):
         presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
                     fused_chain=True, prior_scale=0.5)
