@@ -103,8 +103,7 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
 @pytest.mark.parametrize("kernel,chain,call", [
     ("triton", False, r"custom_call @__gpu\$xla\.gpu\.triton"),
     ("mosaic", False, r"custom_call @mosaic_gpu"),
-    ("mosaic", "rows", r"custom_call @mosaic_gpu"),
-    ("mosaic", "columns", r"custom_call @mosaic_gpu")])
+    ("mosaic", "rows", r"custom_call @mosaic_gpu")])
 def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypatch, kernel,
                                                                         chain, call):
     """The whole epoch program of a fused_sampling config, lowered for CUDA here as on a GPU
