@@ -187,6 +187,9 @@ def candidates(args: argparse.Namespace) -> int:
             status = 1
             continue
         cfg, _, params = load_params(os.path.join(group, "checkpoints"))
+        if cfg.backbone == "gaussian":  # SAC's one Gaussian head has no K x N candidates
+            print(f"cell {n}: a Gaussian actor, no candidates to save")
+            continue
         path = save_candidates(os.path.join(args.dir, "cands"), f"cell{n:02d}",
                                envs.make_env(args.env_as or CELLS[n].env), cfg, params)
         print(f"cell {n}: {path}")

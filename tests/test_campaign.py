@@ -88,6 +88,17 @@ def test_report_draws_returns_training_readings_and_the_ensembles_collapse_figur
                                                                  "hidden": [64, 64]}}) == 3
 
 
+def test_candidates_pass_over_a_gaussian_cell(tmp_path, monkeypatch, capsys):
+    """A finished SAC cell: `run` starts `candidates` after it, which says there are none to
+    save (one Gaussian head) and succeeds, writing nothing."""
+    from esac_mjx import checkpoint, presets
+    monkeypatch.setattr(campaign, "cell_group", lambda d, n: str(tmp_path))
+    monkeypatch.setattr(checkpoint, "load_params", lambda path: (presets.get("sac"), {}, {}))
+    assert campaign.main(["candidates", "--cells", "16", "--dir", str(tmp_path)]) == 0
+    assert "cell 16: a Gaussian actor" in capsys.readouterr().out
+    assert not os.path.exists(campaign.cands_path(str(tmp_path), 16))
+
+
 def test_a_finished_cell_leaves_its_candidates_and_the_report_draws_their_pca(tmp_path):
     """Cell 1 at toy sizes on point_mass_jax: run trains it, then (its own process) saves seed 0's
     end-of-run K x N candidates from the cell's checkpoint; report --cands draws their PCA."""
