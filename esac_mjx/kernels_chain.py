@@ -36,6 +36,7 @@ from esac_mjx.kernels_mosaic import (
     folding,
     launch,
     mish_rsqrt,
+    output_layer,
 )
 
 _DT = jnp.bfloat16
@@ -250,8 +251,7 @@ def _steps(T, points, slots, approx, interpreted, overlap, w_g, out_g, s_s, xe_s
             # only this warpgroup's rows: the other's may still be read by its own wgmma
             h_s[mine] = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
             plgpu.commit_smem()
-        v = _out_layer(h_s, w_out_s, mine)
-        v = v + jax.lax.broadcast_in_dim(_columns(b_out_s.at[0], interpreted), v.shape, [1])
+        v = output_layer(h_s, w_out_s, b_out_s, mine, interpreted)
         for p, at in enumerate(points):
             @pl.when(step == at)
             def _point(p=p):
@@ -267,14 +267,6 @@ def _steps(T, points, slots, approx, interpreted, overlap, w_g, out_g, s_s, xe_s
     def _drain():  # each slot's last reads (no refill waited for them), before the scope ends
         for slot in range(slots):
             plgpu.barrier_wait(empty.at[slot])
-
-
-def _out_layer(h_s, w_out_s, mine) -> jax.Array:
-    def run(acc):
-        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
-        plgpu.wgmma_wait(0)
-        return acc[...]
-    return pl.run_scoped(run, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
 
 
 def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int, wgs: int,
@@ -333,16 +325,15 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
                       warpgroups: int = WARPGROUPS, approx_math: bool = False,
                       overlap: bool = False, interpret=None
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s
-    (..., d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish
-    MLP's layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation
-    (as `kernels_mosaic.mosaic_mlp`), the update in f32. `overlap`: the hidden layers' weights
+    """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
+    d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
+    layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation (as
+    `kernels_mosaic.mosaic_mlp`), the update in f32. `overlap`: the hidden layers' weights
     stream by 64-column tiles, so each chunk's Mish overlaps the next chunk's MMA (`_steps`).
-    `slots`: weight tiles in flight, at
-    most; the largest number that divides a step's tiles (`tiles_per_step`) is used. Returns
-    the final x (..., d_a), unclipped, and x and v at the steps `points` (call order), each
-    (P, ..., d_a). Under jax.vmap the mapped weights (heads, seeds) become the kernel's chain
-    axis: one launch."""
+    `slots`: weight tiles in flight, at most; the largest number that divides a step's tiles
+    (`tiles_per_step`) is used. Returns the final x (..., d_a), unclipped, and x and v at the
+    steps `points` (call order), each (P, ..., d_a). Under jax.vmap the mapped weights (heads,
+    seeds) become the kernel's chain axis: one launch."""
     T = e.shape[0]
     widths = [k.shape[1] for k in kernels]
     slots = max(d for d in range(1, slots + 1) if tiles_per_step(widths, overlap) % d == 0)

@@ -106,15 +106,8 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
     plgpu.barrier_wait(fixed.at[1])
     plgpu.barrier_wait(fixed.at[3])
 
-    def out_layer(acc):
-        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
-        plgpu.wgmma_wait(0)
-        return acc[...]
-
     def store(o_s):
-        acc = pl.run_scoped(out_layer, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
-        bias = _columns(b_out_s.at[0], interpreted)
-        o_s[mine] = (acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1]))[:, :o_s.shape[1]]
+        o_s[mine] = output_layer(h_s, w_out_s, b_out_s, mine, interpreted)[:, :o_s.shape[1]]
         plgpu.commit_smem()
         row0 = r * ROWS * wgs + wg * ROWS
         plgpu.copy_smem_to_gmem(o_s.at[mine], o_g.at[g, pl.ds(row0, ROWS)])
@@ -122,6 +115,17 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
 
     pl.run_scoped(store, plgpu.SMEM((ROWS * wgs, o_g.shape[2]), jnp.float32),
                   collective_axes="wg")
+
+
+def output_layer(h_s, w_out_s, b_out_s, mine, interpreted: bool) -> jax.Array:
+    """This warpgroup's rows of the last layer, h_s[mine] @ W_out + b_out, in f32 registers."""
+    def run(acc):
+        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
+        plgpu.wgmma_wait(0)
+        return acc[...]
+    acc = pl.run_scoped(run, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
+    bias = _columns(b_out_s.at[0], interpreted)
+    return acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])
 
 
 def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, approx: bool,

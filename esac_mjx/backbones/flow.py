@@ -49,7 +49,7 @@ def make(cfg: ESACConfig) -> Generative:
         return jnp.clip((x - t * eps) / (1.0 - t), -1.0, 1.0)
 
     # the TIDE points in call order, and the kernel's increasing order of them
-    calls = [T - 1 - n for n in cfg.tide_points]
+    calls = points.tolist()
     order = tuple(sorted(set(calls)))
     back = jnp.asarray([order.index(c) for c in calls])
 
