@@ -151,12 +151,13 @@ def run(args: argparse.Namespace) -> int:
     return status
 
 
-def _cands_file(number: int) -> str:  # collapse.save_candidates' name for mode cellNN
-    return f"cands_cell{number:02d}.npy"
+def _mode(number: int) -> str:  # the mode name a cell's candidates are saved under
+    return f"cell{number:02d}"
 
 
 def cands_path(run_dir: str, number: int) -> str:
-    return os.path.join(run_dir, "cands", _cands_file(number))
+    from experiments.collapse import cands_file
+    return cands_file(os.path.join(run_dir, "cands"), _mode(number))
 
 
 def cell_group(run_dir: str, number: int) -> str | None:
@@ -190,7 +191,7 @@ def candidates(args: argparse.Namespace) -> int:
         if cfg.backbone == "gaussian":  # SAC's one Gaussian head has no K x N candidates
             print(f"cell {n}: a Gaussian actor, no candidates to save")
             continue
-        path = save_candidates(os.path.join(args.dir, "cands"), f"cell{n:02d}",
+        path = save_candidates(os.path.join(args.dir, "cands"), _mode(n),
                                envs.make_env(args.env_as or CELLS[n].env), cfg, params)
         print(f"cell {n}: {path}")
     return status
@@ -245,10 +246,10 @@ def _pca(cands_dir: str, out_dir: str) -> None:
     """pca.png: one panel per ensemble cell found in cands_dir (one head has no spread)."""
     import numpy as np
 
-    from experiments.collapse import pca_plot
+    from experiments.collapse import cands_file, pca_plot
     cands = {}
     for n, c in CELLS.items():
-        path = os.path.join(cands_dir, _cands_file(n))
+        path = cands_file(cands_dir, _mode(n))
         if os.path.exists(path) and (a := np.load(path)).shape[0] > 1:
             cands[f"cell {n} {c.name}"] = a
     if cands:

@@ -157,7 +157,7 @@ def main(argv=None) -> int:
         ckpt = {}
         if a.checkpoint_dir:
             mdir = os.path.join(a.checkpoint_dir, mode)
-            if os.path.exists(os.path.join(a.out_dir, f"cands_{mode}.npy")) and saved_steps(mdir):
+            if os.path.exists(cands_file(a.out_dir, mode)) and saved_steps(mdir):
                 print(f"{mode}: finished in {a.out_dir}, skipped")
                 continue
             restore, _ = resume_point(mdir)
@@ -176,6 +176,11 @@ def main(argv=None) -> int:
     return 0
 
 
+def cands_file(out_dir: str, mode: str) -> str:
+    """Where save_candidates puts a mode's candidates."""
+    return os.path.join(out_dir, f"cands_{mode}.npy")
+
+
 def save_candidates(out_dir: str, mode: str, env, cfg, params: dict) -> str:
     """out_dir/cands_<mode>.npy (returned; out_dir made if missing): seed 0's K x N candidates
     in one fixed probe state (same state and key for every mode, so the PCA panels compare like
@@ -185,7 +190,7 @@ def save_candidates(out_dir: str, mode: str, env, cfg, params: dict) -> str:
     agent = Agent(cfg, obs_dim, act_dim, 1)
     obs = np.asarray(jax.jit(env.reset)(jax.random.PRNGKey(123)).obs)
     os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, f"cands_{mode}.npy")
+    path = cands_file(out_dir, mode)
     np.save(path, final_candidates(agent, params, obs, jax.random.PRNGKey(7), cfg.num_particles))
     return path
 
@@ -259,8 +264,8 @@ def plot_dir(out_dir: str) -> int:
     with open(os.path.join(out_dir, "summary.md"), "w") as fh:
         fh.write(table)
     print(table, end="")
-    cands = {m: np.load(os.path.join(out_dir, f"cands_{m}.npy")) for m in ALL_MODES
-             if os.path.exists(os.path.join(out_dir, f"cands_{m}.npy"))}
+    cands = {m: np.load(cands_file(out_dir, m)) for m in ALL_MODES
+             if os.path.exists(cands_file(out_dir, m))}
     if cands:
         pca_plot(cands, os.path.join(out_dir, "pca.png"))
     return 0
