@@ -11,6 +11,7 @@ row: iteration_ms (ms per vectorised step of training: 5 envs, 1 update), env-st
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from typing import Any
@@ -112,7 +113,10 @@ def _measure(p: Any) -> tuple[dict[str, Any], Any]:
 
 
 def _commit() -> str:
+    """ESAC_MJX_COMMIT where set (a copy of the tree without its git history), else git's HEAD."""
     import subprocess
+    if os.environ.get("ESAC_MJX_COMMIT"):
+        return os.environ["ESAC_MJX_COMMIT"]
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                               text=True, timeout=10).stdout.strip()
