@@ -216,7 +216,7 @@ def _heads_of(preset: str, overrides_json: str) -> int:
 def report(args: argparse.Namespace) -> int:
     from experiments import main_table
     from experiments import report as rep
-    from experiments.sweep import read_rows, train_key
+    from experiments.sweep import TRAIN_FIELDS, read_rows, train_key
 
     rows = [r for path in args.rows for r in read_rows(path)]
     if not rows:
@@ -229,8 +229,8 @@ def report(args: argparse.Namespace) -> int:
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:
             fh.write(text)
         rep.curves(rows, args.out_dir)
-        for name in ("alpha", "q_mean", "weight_entropy", "candidate_std", "candidate_saturation",
-                     "train_episode_return"):
+        # not the losses: their scale moves with the temperature and Q's, so their curves mislead
+        for name in (f for f in TRAIN_FIELDS if not f.endswith("_loss")):
             rep.curves(rows, args.out_dir, field=train_key(name))
         # The collapse diagnostics (Fig. 2 / 4 / 7), for the ensembles: one head has no spread.
         ensembles = [r for r in rows if "error" not in r and _heads(r) > 1]
