@@ -26,10 +26,13 @@ def _pow2(n: int) -> int:
     return max(_MIN_DIM, 1 << (int(n) - 1).bit_length())
 
 
+# Above this x, Mish's tanh(softplus(x)) is 1 to float32 precision: clamp there, not overflow.
+MISH_CLAMP = 20.0
+
+
 def mish(x: jax.Array) -> jax.Array:
-    """x tanh(softplus(x)) with one exp: tanh(log(1 + e^x)) = n / (n + 2), n = e^x (e^x + 2).
-    Above x = 20 the ratio is 1 to float32 precision, so clamp there instead of overflowing."""
-    e = jnp.exp(jnp.minimum(x, 20.0))
+    """x tanh(softplus(x)) with one exp: tanh(log(1 + e^x)) = n / (n + 2), n = e^x (e^x + 2)."""
+    e = jnp.exp(jnp.minimum(x, MISH_CLAMP))
     n = e * (e + 2.0)
     return x * (n / (n + 2.0))
 

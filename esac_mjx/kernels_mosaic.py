@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
-from esac_mjx.kernels import mish
+from esac_mjx.kernels import MISH_CLAMP, mish
 
 ROWS = 64          # rows per warpgroup: the M of one wgmma
 WARPGROUPS = 2     # per program, by default: 128 rows share each weight tile
@@ -66,7 +66,7 @@ def mish_rsqrt(x: jax.Array) -> jax.Array:
     are one approximate special-function instruction each (ex2.approx, rsqrt.approx: ~2^-22
     relative error, below the bf16 rounding of the activation that follows). Mosaic GPU has no
     approximate division, and its approximate exp calls an exact exp2."""
-    e = jnp.exp2(jnp.minimum(x, 20.0) * 1.4426950408889634)
+    e = jnp.exp2(jnp.minimum(x, MISH_CLAMP) * 1.4426950408889634)
     n = e * (e + 2.0)
     r = jax.lax.rsqrt(n + 2.0)
     return x * (n * (r * r))
