@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from esac_mjx import losses
+from esac_mjx import losses, validation
 from esac_mjx.actors import Actor, make_actor, polyak
 from esac_mjx.config import ESACConfig
 from esac_mjx.critics import apply_all, critic_pairs
@@ -80,9 +80,7 @@ class Agent:
 
     def __init__(self, cfg: ESACConfig, obs_dim: int, action_dim: int, total_updates: int):
         self.cfg, self.obs_dim, self.action_dim = cfg, obs_dim, action_dim
-        if cfg.fused_chain:  # the env's sizes, before anything compiles
-            from esac_mjx import kernels_chain
-            kernels_chain.check_dims(obs_dim, action_dim, cfg.time_embed_dim)
+        validation.check_env_dims(cfg, obs_dim, action_dim)  # before anything compiles
         self.policy_net = make_policy_net(cfg, action_dim)
         self.critic_net = make_critic_net(cfg)
         self.pairs = critic_pairs(cfg)

@@ -104,7 +104,7 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
           ) -> tuple[str, ESACConfig, dict, dict, dict]:
     """Everything checked before anything is written: (run dir, config, overrides, the saved
     config.json of a resumed run or {}, the flags changed on resume). UsageError if refused."""
-    from esac_mjx.validation import check_train_args
+    from esac_mjx.validation import check_env_dims, check_train_args, needs_env_dims
 
     saved: dict[str, Any] = {}
     changed: dict[str, tuple[Any, Any]] = {}
@@ -159,6 +159,9 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
                          num_envs=args.num_envs, episode_length=args.episode_length,
                          num_seeds=args.num_seeds, num_evals=args.num_evals,
                          num_eval_envs=args.num_eval_envs, config=cfg)
+        if needs_env_dims(cfg):  # refused here, before the run directory is touched
+            from esac_mjx import envs
+            check_env_dims(cfg, *envs.env_dims(envs.make_env(args.env)))
         if not args.resume:
             rundir.check_new(run_dir, args.overwrite)
     except (ValueError, TypeError, rundir.RunDirError) as e:

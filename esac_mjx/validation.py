@@ -39,6 +39,18 @@ def check_train_args(*, environment: Any, num_timesteps: int, num_envs: int, epi
                          f"(min(buffer_size={config.buffer_size}, num_timesteps={num_timesteps}))")
 
 
+def needs_env_dims(config: ESACConfig) -> bool:
+    """Whether check_env_dims can refuse this config (only then is the env worth building early)."""
+    return config.fused_chain
+
+
+def check_env_dims(config: ESACConfig, obs_dim: int, action_dim: int) -> None:
+    """ValueError where the config cannot run on an env of these sizes."""
+    if config.fused_chain:
+        from esac_mjx import kernels_chain
+        kernels_chain.check_dims(obs_dim, action_dim, config.time_embed_dim)
+
+
 def estimate_bytes(trainer: Sized) -> dict[str, int]:
     """Per-seed device bytes of the replay buffer and of params + targets + Adam moments."""
     import jax

@@ -89,6 +89,14 @@ def test_cli_refuses_abbreviations_and_leaves_no_stub(capsys, tmp_path):
     assert "num_envs=0" in capsys.readouterr().err and not stub.exists()
     assert cli.main(["--num-evals", "99", "--num-timesteps", "8", "--logdir", str(stub)]) == 2
     assert "num_evals=99" in capsys.readouterr().err and not stub.exists()
+    # a refusal that needs the env's sizes: Humanoid's 244-number observation is too wide for
+    # the whole-chain kernel, said before the run directory exists
+    chain = ["--preset", "esac_flow", "--fused-sampling", "--fused-kernel", "mosaic",
+             "--precision", "bf16", "--fused-chain"]
+    assert cli.main(["--env", "humanoid", *chain, "--logdir", str(stub)]) == 2
+    err = capsys.readouterr().err
+    assert "got obs 244, action 17" in err and len(err.strip().splitlines()) == 1
+    assert not stub.exists()
 
 
 def test_widths_given_as_lists_are_held_as_tuples():
