@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from esac_mjx import exploration as xp
+from esac_mjx.networks import trained_params
 
 if TYPE_CHECKING:  # agent's side of the import order
     from esac_mjx.agent import Agent, AgentState
@@ -56,14 +57,6 @@ def function_distance(outputs: jax.Array) -> jax.Array:
     num = jnp.mean(jnp.linalg.norm(outputs[i] - outputs[j], axis=-1))
     den = jnp.mean(jnp.linalg.norm(outputs, axis=-1))
     return num / jnp.maximum(den, _EPS)
-
-
-def trained_params(policy: Params) -> Params:
-    """The heads' trained weights: without a randomized prior's fixed ones (prior_scale > 0),
-    which differ between heads by construction and never move."""
-    if isinstance(policy, dict) and "prior" in policy:
-        return {k: v for k, v in policy.items() if k != "prior"}
-    return policy
 
 
 def param_distance(stacked_params: Params) -> jax.Array:

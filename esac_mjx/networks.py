@@ -111,7 +111,7 @@ def policy_forward(net: PolicyNet, params: Params, x: jax.Array, time: jax.Array
     if jnp.ndim(time):
         time = jnp.broadcast_to(time, x.shape[:-1])
     if isinstance(net, WithPrior):  # the same two nets `WithPrior.apply` adds, fused or not
-        prior = {"params": jax.lax.stop_gradient(params["prior"])}
+        prior = {"params": jax.lax.stop_gradient(params[PRIOR_KEY])}
         return (policy_forward(net.net, {"params": params["params"]}, x, time, s)
                 + net.scale * policy_forward(net.net, prior, x, time, s))
     if not net.fused:
@@ -191,7 +191,7 @@ def split_policy(net: PolicyNet | WithPrior, params: Params) -> SplitPolicy:
     """`net`'s SplitPolicy at `params` (one head's); WithPrior splits both of its nets."""
     if isinstance(net, WithPrior):
         main = split_policy(net.net, {"params": params["params"]})
-        prior = split_policy(net.net, {"params": jax.lax.stop_gradient(params["prior"])})
+        prior = split_policy(net.net, {"params": jax.lax.stop_gradient(params[PRIOR_KEY])})
         return SplitPolicy(lambda s: (main.state(s), prior.state(s)),
                            lambda t: (main.time(t), prior.time(t)),
                            lambda x, hs, ht: (main.rest(x, hs[0], ht[0])
@@ -280,6 +280,17 @@ def param_count(params: Params) -> int:
 
 
 # ----------------------------------------------------------------------------- Theorem 1's variants
+PRIOR_KEY = "prior"  # where WithPrior keeps the fixed prior's weights, beside "params"
+
+
+def trained_params(policy: Params) -> Params:
+    """The heads' trained weights: without a randomized prior's fixed ones (prior_scale > 0),
+    which differ between heads by construction and never move."""
+    if isinstance(policy, dict) and PRIOR_KEY in policy:
+        return {k: v for k, v in policy.items() if k != PRIOR_KEY}
+    return policy
+
+
 class WithPrior:
     """Randomized prior functions (Osband et al. 2018): `net`'s output plus `scale` times the
     output of a fixed copy of `net` with its own initialisation. The prior's weights sit beside the
@@ -293,10 +304,10 @@ class WithPrior:
     def init(self, key: jax.Array, *example: jax.Array) -> Params:
         k_net, k_prior = jax.random.split(key)
         return {"params": self.net.init(k_net, *example)["params"],
-                "prior": self.net.init(k_prior, *example)["params"]}
+                PRIOR_KEY: self.net.init(k_prior, *example)["params"]}
 
     def apply(self, variables: Params, *inputs: jax.Array) -> jax.Array:
-        prior = jax.lax.stop_gradient(variables["prior"])
+        prior = jax.lax.stop_gradient(variables[PRIOR_KEY])
         return (self.net.apply({"params": variables["params"]}, *inputs)
                 + self.scale * self.net.apply({"params": prior}, *inputs))
 
