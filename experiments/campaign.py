@@ -155,9 +155,14 @@ def _mode(number: int) -> str:  # the mode name a cell's candidates are saved un
     return f"cell{number:02d}"
 
 
+def cands_dir(run_dir: str) -> str:
+    """Where a run's finished cells' candidates go (`report --cands` reads it)."""
+    return os.path.join(run_dir, "cands")
+
+
 def cands_path(run_dir: str, number: int) -> str:
     from experiments.collapse import cands_file
-    return cands_file(os.path.join(run_dir, "cands"), _mode(number))
+    return cands_file(cands_dir(run_dir), _mode(number))
 
 
 def cell_group(run_dir: str, number: int) -> str | None:
@@ -191,7 +196,7 @@ def candidates(args: argparse.Namespace) -> int:
         if cfg.backbone == "gaussian":  # SAC's one Gaussian head has no K x N candidates
             print(f"cell {n}: a Gaussian actor, no candidates to save")
             continue
-        path = save_candidates(os.path.join(args.dir, "cands"), _mode(n),
+        path = save_candidates(cands_dir(args.dir), _mode(n),
                                envs.make_env(args.env_as or CELLS[n].env), cfg, params)
         print(f"cell {n}: {path}")
     return status
