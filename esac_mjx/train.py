@@ -73,6 +73,7 @@ class Trainer:
                                 max(self.num_iterations * num_envs, cfg.batch_size)))
         self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
         self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
+        self._sharded: dict[jax.sharding.Mesh, Callable] = {}
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one))
         self._diagnose = jax.jit(jax.vmap(self._diagnose_one))
         self._init: dict[jax.sharding.Sharding, Callable] = {}
@@ -109,22 +110,40 @@ class Trainer:
     def compile_epoch(self, ts: TrainState, length: int) -> None:
         """Compile epoch(ts, length)'s program now (it is then cached, so the call itself does not
         compile): lets benchmarks compile several programs at once, in threads, before timing."""
-        self._epoch.lower(ts, length).compile()
+        self.program(ts).lower(ts, length).compile()
+
+    def program(self, ts: TrainState) -> Callable:
+        """The jitted epoch(ts, length) for ts's placement. On one device, the vmapped epoch. On
+        several, the same epoch under shard_map over the seed axis: each device runs the program
+        on its own seeds and nothing is partitioned across devices, so custom kernels (Pallas
+        calls, which XLA's partitioner would gather onto every device) stay per device too.
+        Its replication typing is off: the counters (out_specs P()) advance alike on every device,
+        and the conditionals' zero branches are built unvarying, which the typing would reject."""
+        mesh = getattr(ts.seeds.key.sharding, "mesh", None)
+        if mesh is None or mesh.size == 1:
+            return self._epoch
+        if mesh not in self._sharded:
+            P = jax.sharding.PartitionSpec
+            spec = TrainState(P(*mesh.axis_names), P(), P())
+            local = lambda t, length: jax.shard_map(
+                lambda t: self._epoch_impl(t, length), mesh=mesh, in_specs=(spec,),
+                out_specs=(spec, P(*mesh.axis_names)), check_vma=False)(t)
+            self._sharded[mesh] = jax.jit(local, static_argnums=1, donate_argnums=0)
+        return self._sharded[mesh]
 
     def epoch(self, ts: TrainState, length: int) -> tuple[TrainState, Metrics]:
-        sharding = ts.seeds.key.sharding
-        ts, m = self._epoch(ts, length)
-        if len(sharding.device_set) > 1:
-            ts = _placed(ts, sharding)
-        return ts, m
+        return self.program(ts)(ts, length)
 
     def _epoch_impl(self, ts: TrainState, length: int):
+        """Every metric has a leading seed axis: nothing in an epoch reduces across seeds."""
         pool = self._reset_pool(ts)
         ts, per_iter = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None,
                                     length=length)
-        # NaN guard: the first iteration (any seed) whose logged losses / Q values went non-finite.
-        bad = sum(~jnp.isfinite(m.total).reshape(length, -1).all(1) for m in per_iter.values())
-        first_bad = jnp.min(jnp.where(bad > 0, jnp.arange(length), length))
+        # NaN guard: each seed's first iteration whose logged losses / Q values went non-finite.
+        num_seeds = ts.seeds.key.shape[0]
+        bad = sum(~jnp.isfinite(m.total).reshape(length, num_seeds, -1).all(2)
+                  for m in per_iter.values())
+        first_bad = jnp.where(bad > 0, jnp.arange(length)[:, None], length).min(0)
         acc = jax.tree_util.tree_map(lambda x: x.sum(0), per_iter)
         # Means over the epoch; a quantity with no sample this epoch (losses in warm-up) reads 0.
         metrics = {k: m.total / jnp.maximum(m.count, 1.0) for k, m in acc.items()}
@@ -134,8 +153,9 @@ class Trainer:
         metrics["train_episodes"] = acc["train_episode_return"].count
         metrics["first_nonfinite_iter"] = first_bad
         params = (agent.policy, agent.critic, agent.log_alpha)
-        metrics["params_finite"] = jnp.all(jnp.stack(
-            [jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(params)]))
+        metrics["params_finite"] = jnp.stack(
+            [jnp.isfinite(x).reshape(num_seeds, -1).all(1)
+             for x in jax.tree_util.tree_leaves(params)]).all(0)
         return ts, metrics
 
     def _reset_pool(self, ts: TrainState) -> Any:

@@ -51,3 +51,51 @@ def test_two_processes_equal_one(tiny_run, tmp_path):
                     jax.tree_util.tree_leaves(single_params), strict=True):
         assert x.shape[0] == 4  # every seed's parameters, each process's shard among them
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+
+
+SHARDED_EPOCH = """
+import json, sys
+import jax, numpy as np
+sys.path.insert(0, {tests!r})
+from conftest import TINY, TINY_SIZES
+from esac_mjx import envs, presets
+from esac_mjx.train import make_train, seed_keys
+tr = make_train(presets.get("quick", **TINY, fused_sampling=True), envs.make_env("point_mass_jax"),
+                **TINY_SIZES)
+out = {{}}
+for name, devices in (("sharded", jax.devices()), ("one", jax.devices()[:1])):
+    ts = tr.init(seed_keys(0, 2), devices=devices)
+    for length in (6, 6):
+        ts, m = tr.epoch(ts, length)
+    out[name] = dict(
+        loss=np.asarray(m["critic_loss"]).tolist(),
+        first_bad=np.asarray(m["first_nonfinite_iter"]).tolist(),
+        params=[np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(ts.seeds.agent.policy)],
+        devices=len(ts.seeds.key.sharding.device_set), programs=tr.program(ts)._cache_size())
+    if name == "sharded":
+        out["hlo"] = tr.program(ts).lower(ts, 6).compile().as_text()
+print("RESULT", json.dumps(out))
+"""
+
+
+def test_sharded_epoch_runs_each_devices_seeds_alone():
+    """Two forced host devices, the fused-kernel config (Pallas interpreter): the seed-sharded
+    epoch (shard_map) matches the one-device epoch, compiles once for two epochs, and its program
+    holds no collective, so each device computes only its own seeds."""
+    import re
+
+    code = SHARDED_EPOCH.format(tests=os.path.dirname(__file__))
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.split("RESULT ", 1)[1])
+    sharded, one = out["sharded"], out["one"]
+    assert (sharded["devices"], one["devices"]) == (2, 1)
+    assert sharded["programs"] == 1, "epoch 2 must reuse epoch 1's sharded program"
+    assert sharded["first_bad"] == one["first_bad"] == [6, 6]  # per seed: no iteration went bad
+    np.testing.assert_allclose(sharded["loss"], one["loss"], rtol=1e-5)
+    for x, y in zip(sharded["params"], one["params"], strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    collectives = r"\b(all-gather|all-reduce|collective-permute|all-to-all|reduce-scatter)\b"
+    assert re.findall(collectives, out["hlo"]) == []
