@@ -99,3 +99,46 @@ def test_sharded_epoch_runs_each_devices_seeds_alone():
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     collectives = r"\b(all-gather|all-reduce|collective-permute|all-to-all|reduce-scatter)\b"
     assert re.findall(collectives, out["hlo"]) == []
+
+
+def _mosaic_blocks(text: str) -> list[int]:
+    """Each Mosaic launch's leading operand dimension (heads x the seeds it computes)."""
+    import re
+    return [int(m) for m in re.findall(r"custom_call @mosaic_gpu\w*\(.*? : \(tensor<(\d+)x", text)]
+
+
+def test_sharded_epoch_lowers_for_two_hoppers_with_each_kernel_on_its_own_seeds(monkeypatch):
+    """The Mosaic-kernel config lowered for CUDA on an abstract mesh of 2 H100s: the sharded epoch
+    holds the one-device epoch's kernel launches, each over one device's seed only (half the
+    one-device launch's blocks), and no collective."""
+    import re
+
+    from conftest import TINY, TINY_SIZES
+
+    from esac_mjx import envs, presets
+    from esac_mjx.train import TrainState, make_train, seed_keys
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the kernel, not the interpreter
+    cfg = presets.get("quick", **{**TINY, "hidden": (64, 64)}, fused_sampling=True,
+                      fused_kernel="mosaic", precision="bf16")
+    tr = make_train(cfg, envs.make_env("point_mass_jax"), **TINY_SIZES)
+    ts = tr.init(seed_keys(0, 2), devices=jax.devices()[:1])
+    h100 = jax.sharding.AbstractDevice(device_kind="NVIDIA H100 80GB HBM3", num_cores=132,
+                                       platform="gpu")
+    P = jax.sharding.PartitionSpec
+
+    def lowered(n: int) -> str:
+        mesh = jax.sharding.AbstractMesh((n,), ("seeds",), abstract_device=h100)
+        shape = lambda a, spec: jax.ShapeDtypeStruct(  # noqa: E731
+            a.shape, a.dtype, sharding=jax.sharding.NamedSharding(mesh, spec))
+        st = TrainState(jax.tree.map(lambda a: shape(a, P("seeds")), ts.seeds),
+                        shape(ts.env_steps, P()), shape(ts.grad_steps, P()))
+        with jax.sharding.use_abstract_mesh(mesh):
+            return tr.program(st).trace(st, 6).lower(lowering_platforms=("cuda",)).as_text()
+
+    one, two = lowered(1), lowered(2)
+    blocks_one, blocks_two = _mosaic_blocks(one), _mosaic_blocks(two)
+    assert blocks_one and len(blocks_two) == len(blocks_one)
+    assert blocks_two == [b // 2 for b in blocks_one], (blocks_one, blocks_two)
+    collectives = r"\b(all_gather|all_reduce|collective_permute|all_to_all|reduce_scatter)\b"
+    assert re.findall(collectives, two) == []
