@@ -20,6 +20,15 @@ FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f
 FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
                   "chain_layout", "hoist_first_layer")
+MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
+
+
+def mosaic_hidden_ok(hidden: tuple[int, ...] | list[int]) -> bool:
+    """Whether the Mosaic kernels run these hidden layers: one width, a multiple of 64 up to 256."""
+    return (len(hidden) > 0 and len(set(hidden)) == 1 and hidden[0] % MOSAIC_HIDDEN_STEP == 0
+            and hidden[0] <= MOSAIC_MAX_HIDDEN)
+
+
 CHAIN_LAYOUTS = ("rows", "columns")  # kernels_chain's weight tiles (columns: overlap=True)
 
 
@@ -224,7 +233,7 @@ class ESACConfig:
             raise ValueError(f"fused_kernel={self.fused_kernel!r}; allowed: {FUSED_KERNELS}")
         if self.fused_sampling and self.fused_kernel.startswith("mosaic"):
             h = self.hidden
-            if self.precision != "bf16" or len(set(h)) != 1 or h[0] % 64 or h[0] > 256:
+            if self.precision != "bf16" or not mosaic_hidden_ok(h):
                 raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
                                  f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")

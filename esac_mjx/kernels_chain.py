@@ -26,13 +26,14 @@ from jax.experimental.pallas import mosaic_gpu as plgpu
 
 from esac_mjx.kernels import mish
 from esac_mjx.kernels_mosaic import (
-    MAX_HIDDEN,
     ROWS,
+    SMEM_LIMIT,
     TILE_K,
     WARPGROUPS,
     _columns,
     _pad8,
     _swizzled,
+    check_hidden,
     folding,
     launch,
     mish_rsqrt,
@@ -40,7 +41,6 @@ from esac_mjx.kernels_mosaic import (
 )
 
 _DT = jnp.bfloat16
-SMEM_LIMIT = 232_448  # bytes of shared memory an H100 SM gives one program
 
 
 def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
@@ -79,10 +79,7 @@ def check_dims(d_state: int, d_act: int, temb: int) -> None:
 def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
                  slots: int, warpgroups: int = WARPGROUPS, overlap: bool = False) -> None:
     """ValueError naming what the chain kernel cannot run."""
-    hidden = list(widths[:-1])
-    if not hidden or len(set(hidden)) != 1 or hidden[0] % TILE_K or hidden[0] > MAX_HIDDEN:
-        raise ValueError(f"mosaic_flow_chain needs hidden layers of one width, a multiple of "
-                         f"{TILE_K} up to {MAX_HIDDEN}; got {hidden}")
+    hidden = check_hidden("mosaic_flow_chain", widths)
     if widths[-1] != d_act:
         raise ValueError(f"mosaic_flow_chain needs an output of d_act={d_act}; got {widths[-1]}")
     check_dims(d_state, d_act, temb)

@@ -28,12 +28,14 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import mosaic_gpu as plgpu
 
+from esac_mjx.config import MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN, mosaic_hidden_ok
 from esac_mjx.kernels import MISH_CLAMP, mish
 
 ROWS = 64          # rows per warpgroup: the M of one wgmma
 WARPGROUPS = 2     # per program, by default: 128 rows share each weight tile
-TILE_K = 64        # rows of a streamed weight tile: one 128-byte swizzle line of bf16
-MAX_HIDDEN = 256   # a 64 x 256 f32 accumulator is 128 registers per thread
+TILE_K = MOSAIC_HIDDEN_STEP  # rows of a streamed weight tile: one 128-byte swizzle line of bf16
+MAX_HIDDEN = MOSAIC_MAX_HIDDEN  # a 64 x 256 f32 accumulator is 128 registers per thread
+SMEM_LIMIT = 232_448  # bytes of shared memory an H100 SM gives one program
 _DT = jnp.bfloat16
 
 
@@ -230,24 +232,29 @@ def launch(body, *, out_type, scratch_types, grid: tuple[int, int], wgs: int, ap
         interpret=interpret)
 
 
+def check_hidden(kernel: str, widths: Sequence[int]) -> list[int]:
+    """widths' hidden layers, or a ValueError naming `kernel` if the Mosaic kernels cannot run
+    them (config.mosaic_hidden_ok's rule)."""
+    hidden = list(widths[:-1])
+    if not mosaic_hidden_ok(hidden):
+        raise ValueError(f"{kernel} needs hidden layers of one width, a multiple of {TILE_K} up "
+                         f"to {MAX_HIDDEN}; got {hidden}")
+    return hidden
+
+
 def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int = WARPGROUPS
                  ) -> None:
     """ValueError naming what the kernel cannot run: hidden widths that differ, are not a multiple
     of 64 or exceed 256; fewer than two layers; more shared memory than an H100 SM has."""
-    hidden = list(widths[:-1])
-    if not hidden:
-        raise ValueError("mosaic_mlp needs at least one hidden layer")
-    if len(set(hidden)) != 1 or hidden[0] % TILE_K or hidden[0] > MAX_HIDDEN:
-        raise ValueError(f"mosaic_mlp needs hidden layers of one width, a multiple of {TILE_K} up "
-                         f"to {MAX_HIDDEN}; got {hidden}")
+    hidden = check_hidden("mosaic_mlp", widths)
     if warpgroups not in (1, 2) or slots < 1:
         raise ValueError(f"mosaic_mlp runs 1 or 2 warpgroups and >= 1 slots; got "
                          f"warpgroups={warpgroups}, slots={slots}")
     need = smem_bytes(d_in, hidden[0], widths[-1], slots, warpgroups)
-    if need > 232_448:
+    if need > SMEM_LIMIT:
         raise ValueError(f"mosaic_mlp at d_in={d_in}, hidden={hidden[0]}, d_out={widths[-1]}, "
                          f"slots={slots}, warpgroups={warpgroups} needs {need} bytes of shared "
-                         f"memory; an H100 SM has 232448")
+                         f"memory; an H100 SM has {SMEM_LIMIT}")
 
 
 @functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "approx_math", "narrow_out",
