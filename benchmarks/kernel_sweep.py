@@ -23,6 +23,7 @@ from benchmarks.profile import matmul_ceilings, mlp_flops, timeit
 from benchmarks.rows import emit_row, error_row
 from esac_mjx import kernels, kernels_chain, kernels_mosaic, presets
 from esac_mjx.networks import MLP
+from esac_mjx.provenance import device_name
 
 
 def chain(mlp, x: jax.Array, steps: int, d: int) -> jax.Array:
@@ -73,7 +74,7 @@ def main(argv=None) -> int:
     flops = a.chain_steps * K * a.rows * mlp_flops(a.fan_in, hidden, a.out_dim)
     gpu = jax.default_backend() != "cpu"
     ceil = matmul_ceilings(8192 if gpu else 1024)
-    device = str(jax.devices()[0].device_kind)
+    device = device_name()
 
     def emit(row: dict[str, Any], dt: float | None = None) -> None:
         if dt is not None:

@@ -11,7 +11,6 @@ row: iteration_ms (ms per vectorised step of training: 5 envs, 1 update), env-st
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from typing import Any
@@ -21,6 +20,7 @@ import jax
 from benchmarks.rows import emit_row, error_row
 from benchmarks.throughput import SETTINGS, Prepared, measure_on, prepare_all
 from esac_mjx import envs
+from esac_mjx.provenance import code_commit, device_name
 from experiments.cli_args import add_flags
 
 # name -> config overrides; "a+b" on the command line merges a's and b's.
@@ -73,8 +73,8 @@ def main(argv=None) -> int:
     from benchmarks.profile import matmul_ceilings  # after the usage checks: imports jax work
 
     env = envs.make_env(a.env)
-    device = str(jax.devices()[0].device_kind)
-    commit = _commit()
+    device = device_name()
+    commit = code_commit()
 
     def emit(row: dict[str, Any]) -> None:
         emit_row(a.out, {"env": a.env, "preset": a.preset, "device": device, "commit": commit,
@@ -110,18 +110,6 @@ def _measure(p: Any) -> tuple[dict[str, Any], Any]:
     except Exception as e:  # keep measuring the others; the row says what broke
         row = error_row(e)
         return row, row
-
-
-def _commit() -> str:
-    """ESAC_MJX_COMMIT where set (a copy of the tree without its git history), else git's HEAD."""
-    import subprocess
-    if os.environ.get("ESAC_MJX_COMMIT"):
-        return os.environ["ESAC_MJX_COMMIT"]
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return ""
 
 
 if __name__ == "__main__":

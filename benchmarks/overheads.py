@@ -19,6 +19,7 @@ from benchmarks.profile import random_batch
 from benchmarks.rows import emit_row
 from esac_mjx import envs, presets
 from esac_mjx.agent import Agent
+from esac_mjx.provenance import device_name
 from experiments.cli_args import add_flags
 
 
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=200, help="env steps per timed call")
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
-    base = {"env": a.env, "device": str(jax.devices()[0].device_kind),
+    base = {"env": a.env, "device": device_name(),
             "date": time.strftime("%Y-%m-%d")}
     e = env_rows(env, a.num_envs, a.iters)
     for name in ("skip_idle_reset", "always_reset", "reset_pool"):

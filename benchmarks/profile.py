@@ -28,6 +28,7 @@ from esac_mjx import envs, presets, replay
 from esac_mjx.agent import Agent, Batch
 from esac_mjx.backbones import sample_heads
 from esac_mjx.config import FUSED_KERNELS, FUSED_PRECISIONS, ESACConfig
+from esac_mjx.provenance import device_name
 from experiments.cli_args import add_flags
 
 # Parts the fused kernel does not touch: not re-timed in the fused variant.
@@ -333,7 +334,7 @@ def main(argv=None) -> int:
                 print(json.dumps({"precision": prec, "hoist_first_layer": hoist,
                                   "part": "acting chain step ops", **ops}))
         return 0
-    device = str(jax.devices()[0].device_kind)
+    device = device_name()
     ceil = matmul_ceilings(8192 if jax.default_backend() != "cpu" else 1024)
 
     def emit(row: dict[str, Any]) -> None:

@@ -7,10 +7,13 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from esac_mjx.provenance import code_commit
+
 
 def emit_row(path: str, row: dict[str, Any]) -> None:
     """Print one result row and append it to the JSONL at `path` at once, so a run cut short
-    keeps every row it finished."""
+    keeps every row it finished. A row without a `commit` gets the code's."""
+    row = {**row, "commit": row.get("commit") or code_commit()}
     print(json.dumps(row), flush=True)
     with open(path, "a") as fh:
         fh.write(json.dumps(row) + "\n")

@@ -12,11 +12,10 @@ import argparse
 import sys
 import time
 
-import jax
-
 from benchmarks.rows import emit_row
 from benchmarks.throughput import SETTINGS, measure_or_error, prepare_all
 from esac_mjx import envs
+from esac_mjx.provenance import device_name
 from experiments.cli_args import add_flags
 
 
@@ -31,7 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=50)
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
-    device = str(jax.devices()[0].device_kind)
+    device = device_name()
 
     def emit(row):
         row = {"env": a.env, "preset": a.preset, "device": device,

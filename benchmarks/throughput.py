@@ -15,6 +15,7 @@ import numpy as np
 
 from benchmarks.rows import emit_row, error_row, run_concurrently
 from esac_mjx import envs, presets
+from esac_mjx.provenance import device_name
 from esac_mjx.train import make_train, seed_keys
 from experiments.cli_args import add_flags
 
@@ -139,7 +140,7 @@ def main(argv=None) -> int:
     p.add_argument("--brax", action=argparse.BooleanOptionalAction, default=True)
     a = p.parse_args(argv)
     env = envs.make_env(a.env)
-    device = str(jax.devices()[0].device_kind)
+    device = device_name()
 
     def emit(row: dict[str, Any]) -> None:
         row = {"env": a.env, "device": device, "date": time.strftime("%Y-%m-%d"), **row}

@@ -31,6 +31,7 @@ import esac_mjx
 from esac_mjx import envs, presets
 from esac_mjx.checkpoint import saved_steps
 from esac_mjx.policy import observe, stats_of
+from esac_mjx.provenance import device_name
 from experiments.cli_args import add_flags
 from experiments.sweep import parse_override, read_rows, resume_point
 
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
               "independent arm")
     if a.plot_only:
         return plot_dir(a.out_dir)
-    device = str(jax.devices()[0].device_kind)
+    device = device_name()
     for mode in modes:
         cfg = presets.get(a.preset, **{**arm_config(mode, a.prior_scale), **over})
 

@@ -36,6 +36,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from esac_mjx.provenance import device_name
+
 PROJECTIONS = ("auto", "umap", "pca")
 Q_RULES = ("mean", "min")
 
@@ -305,7 +307,7 @@ def run(a: argparse.Namespace) -> int:
     rows, maxima = [], []
     base = {"env": meta["env"], "run_dir": a.run_dir, "env_steps": int(meta["num_timesteps"]),
             "num_heads": cfg.num_heads, "num_actions": a.num_actions, "knn": a.knn, "q": a.q,
-            "projection": name, "device": str(jax.devices()[0].device_kind),
+            "projection": name, "device": device_name(),
             "date": time.strftime("%Y-%m-%d"), "states_from": "deterministic rollout"}
     nearest = lambda x: np.argmin(np.linalg.norm(x[:, None] - actions[None], axis=-1), axis=1)
     for i in range(a.num_states):

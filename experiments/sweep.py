@@ -35,6 +35,7 @@ import uuid
 from collections.abc import Iterable, Sequence
 from typing import Any
 
+from esac_mjx.provenance import code_commit, device_name
 from experiments.cli_args import add_flags, csv
 
 KEY_FIELDS = ("preset", "env", "overrides", "num_timesteps", "num_envs", "episode_length")
@@ -227,8 +228,6 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
     subdirectory (`group_dir`), and a group cut short (killed, time limit) continues from its last
     finished epoch when the same sweep runs again. Rows carry the run's `diag_*` diagnostics.
     Returns the rows appended by this call (error rows included)."""
-    import jax
-
     from esac_mjx import envs, presets
     from esac_mjx.loop import train
     from esac_mjx.validation import check_train_args
@@ -252,7 +251,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
 
     writer = _Writer(out_jsonl)
     done = finished_seeds(read_rows(out_jsonl))
-    device = str(jax.devices()[0].device_kind)
+    device = device_name()
     seeds = list(range(seed, seed + num_seeds))
     appended: list[dict] = []
     for i, (preset, env, ov, cfg) in enumerate(groups, 1):
@@ -260,7 +259,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
         base = {"preset": preset, "env": env, "overrides": jsonable(ov), "label": label,
                 "num_timesteps": num_timesteps, "num_envs": num_envs,
                 "episode_length": episode_length, "num_evals": num_evals,
-                "num_eval_envs": num_eval_envs, "device": device}
+                "num_eval_envs": num_eval_envs, "device": device, "commit": code_commit()}
         if set(seeds) <= done.get(group_key(base), set()):
             print(f"[sweep] {i}/{len(groups)} {label} on {env}: complete in {out_jsonl}, skipped")
             continue

@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from esac_mjx.provenance import device_name
+
 PICKS = ("own", "mean")
 
 
@@ -250,7 +252,7 @@ def run(a: argparse.Namespace, cfg) -> int:
     base = {"env": meta["env"], "backbone": cfg.backbone, "pick": a.pick, "source": source,
             "run_dir": run_dir,
             "env_steps": int(meta.get("num_timesteps", 0)), "rollout_steps": a.rollout_steps,
-            "dt": dt, "device": str(jax.devices()[0].device_kind),
+            "dt": dt, "device": device_name(),
             "date": time.strftime("%Y-%m-%d"), "num_heads": cfg.num_heads}
     rows = []
     for k in range(cfg.num_heads):

@@ -17,6 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from esac_mjx import presets  # noqa: E402
 from esac_mjx.agent import Agent  # noqa: E402
 from esac_mjx.networks import param_count  # noqa: E402
+from esac_mjx.provenance import code_commit, device_name  # noqa: E402
 from experiments import capacity, exploration_ablation, main_table, report, sweep  # noqa: E402
 
 # buffer_size 48 < 64 keeps the replay below the diagnostics probe size (one compile fewer).
@@ -54,7 +55,7 @@ def test_sweep_rows(swept):
                 "wall_time_s", "num_timesteps", "device", "date"} <= set(r)
         assert r["preset"] == "quick" and r["env"] == "point_mass_jax" and r["num_timesteps"] == 64
         assert r["overrides"]["hidden"] == [16, 16]
-        assert r["device"] == str(jax.devices()[0].device_kind)
+        assert r["device"] == device_name() and r["commit"] == code_commit()
         assert math.isfinite(r["eval_return_mean"])
     for r in epochs:  # the training readings beside each evaluation
         assert {"train_alpha", "train_q_mean", "train_critic_loss", "train_weight_entropy",
