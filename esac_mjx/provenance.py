@@ -46,13 +46,23 @@ def device_name() -> str:
 @functools.cache  # one git call per process
 def code_commit() -> str:
     """The code's commit: ESAC_MJX_COMMIT where set (a copy of the tree without, or with stale,
-    git metadata), else git's short HEAD of the package's checkout, else ''."""
+    git metadata), else `git_commit` of the package's checkout."""
     if os.environ.get("ESAC_MJX_COMMIT"):
         return os.environ["ESAC_MJX_COMMIT"]
-    here = os.path.dirname(os.path.abspath(__file__))
+    return git_commit(os.path.dirname(os.path.abspath(__file__)))
+
+
+def git_commit(path: str) -> str:
+    """git's short HEAD at `path`, with '-dirty' when tracked files differ from it (the numbers
+    then come from code no commit holds), or '' outside a git checkout."""
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", path, *args], capture_output=True, text=True,
+                              timeout=10)
     try:
-        out = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"],
-                             capture_output=True, text=True, timeout=10)
+        head = git("rev-parse", "--short", "HEAD")
+        if head.returncode != 0:
+            return ""
+        dirty = git("status", "--porcelain", "--untracked-files=no").stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return ""
-    return out.stdout.strip() if out.returncode == 0 else ""
+    return head.stdout.strip() + ("-dirty" if dirty else "")

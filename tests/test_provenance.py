@@ -56,13 +56,27 @@ def test_code_commit_prefers_the_environment(no_commit_cache):
     assert provenance.code_commit() == "abc1234"
 
 
-def test_code_commit_is_the_checkouts_head(no_commit_cache):
+def test_git_commit_is_head_and_says_when_the_tree_differs(tmp_path):
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t",
+                               "-c", "user.email=t@t", *args], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    assert provenance.git_commit(str(tmp_path)) == ""  # not a checkout
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("commit", "-qm", "one")
+    head = git("rev-parse", "--short", "HEAD")
+    assert provenance.git_commit(str(tmp_path)) == head != ""
+    (tmp_path / "new.py").write_text("")  # untracked files do not change what ran
+    assert provenance.git_commit(str(tmp_path)) == head
+    (tmp_path / "a.py").write_text("x = 2\n")
+    assert provenance.git_commit(str(tmp_path)) == head + "-dirty"
+
+
+def test_code_commit_is_the_packages_checkout(no_commit_cache):
     here = os.path.dirname(os.path.abspath(provenance.__file__))
-    git = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True,
-                         text=True)
-    if git.returncode != 0:
-        pytest.skip("not a git checkout")
-    assert provenance.code_commit() == git.stdout.strip() != ""
+    assert provenance.code_commit() == provenance.git_commit(here)
 
 
 def test_emit_row_adds_the_commit_and_keeps_a_given_one(tmp_path, no_commit_cache):
