@@ -20,7 +20,7 @@ import jax
 from benchmarks.rows import emit_row, error_row
 from benchmarks.throughput import SETTINGS, Prepared, measure_on, prepare_all
 from esac_mjx import envs
-from esac_mjx.provenance import code_commit, device_name
+from esac_mjx.provenance import device_name
 from experiments.cli_args import add_flags
 
 # name -> config overrides; "a+b" on the command line merges a's and b's.
@@ -74,10 +74,9 @@ def main(argv=None) -> int:
 
     env = envs.make_env(a.env)
     device = device_name()
-    commit = code_commit()
 
     def emit(row: dict[str, Any]) -> None:
-        emit_row(a.out, {"env": a.env, "preset": a.preset, "device": device, "commit": commit,
+        emit_row(a.out, {"env": a.env, "preset": a.preset, "device": device,
                          "date": time.strftime("%Y-%m-%d"), **row})
 
     setting = {**SETTINGS["paper"], "iters": a.iters}
