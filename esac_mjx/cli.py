@@ -100,11 +100,23 @@ class UsageError(Exception):
     """A refused invocation: one line for the user, exit code 2, nothing written."""
 
 
+def _distributed(args: argparse.Namespace) -> bool:
+    """Whether jax.distributed starts (before which no jax backend may be touched)."""
+    return bool(args.distributed or args.coordinator or args.num_processes
+                or args.process_id is not None)
+
+
 def _plan(args: argparse.Namespace, argv: Sequence[str]
           ) -> tuple[str, ESACConfig, dict, dict, dict]:
     """Everything checked before anything is written: (run dir, config, overrides, the saved
     config.json of a resumed run or {}, the flags changed on resume). UsageError if refused."""
-    from esac_mjx.validation import check_env_dims, check_train_args, needs_env_dims
+    from esac_mjx.validation import (
+        check_backend,
+        check_env_dims,
+        check_train_args,
+        needs_env_dims,
+        needs_gpu,
+    )
 
     saved: dict[str, Any] = {}
     changed: dict[str, tuple[Any, Any]] = {}
@@ -162,6 +174,9 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
         if needs_env_dims(cfg):  # refused here, before the run directory is touched
             from esac_mjx import envs
             check_env_dims(cfg, *envs.env_dims(envs.make_env(args.env)))
+        if needs_gpu(cfg) and not _distributed(args):  # (a distributed run's make_train refuses it)
+            import jax
+            check_backend(cfg, jax.default_backend())
         if not args.resume:
             rundir.check_new(run_dir, args.overwrite)
     except (ValueError, TypeError, rundir.RunDirError) as e:
@@ -183,7 +198,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     from esac_mjx import hosts
 
-    if args.distributed or args.coordinator or args.num_processes or args.process_id is not None:
+    if _distributed(args):
         try:
             hosts.initialize(args.coordinator, args.num_processes, args.process_id)
         except ValueError as e:

@@ -18,6 +18,7 @@ from esac_mjx.config import ESACConfig
 from esac_mjx.evaluation import episode_returns
 from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
 from esac_mjx.policy import observe, policy_factory, seed_slice
+from esac_mjx.validation import check_backend
 
 __all__ = ["Trainer", "make_train", "params_of", "policy_factory", "seed_keys", "seed_slice"]
 
@@ -332,7 +333,8 @@ def seed_sharding(num_seeds: int, devices: list | None = None) -> jax.sharding.N
 
 
 def make_train(config: ESACConfig, env: envs.Env, **kwargs: Any) -> Trainer:
-    return Trainer(config.validate(), env, **kwargs)
+    check_backend(config.validate(), jax.default_backend())
+    return Trainer(config, env, **kwargs)
 
 
 def seed_keys(seed: int, num_seeds: int) -> jax.Array:

@@ -1,6 +1,8 @@
 """Config validation (before any compile) and the CLI's refusals; its run directory: test_runlog."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 import esac_mjx
@@ -97,6 +99,13 @@ def test_cli_refuses_abbreviations_and_leaves_no_stub(capsys, tmp_path):
     err = capsys.readouterr().err
     assert "got obs 244, action 17" in err and len(err.strip().splitlines()) == 1
     assert not stub.exists()
+    # the Mosaic kernels on a machine without a GPU: one line, before the run directory exists
+    mosaic = ["--fused-sampling", "--fused-kernel", "mosaic_approx", "--precision", "bf16",
+              "--hidden", "64,64", "--logdir", str(stub)]
+    assert cli.main(mosaic) == 2
+    err = capsys.readouterr().err
+    assert ("fused_kernel='mosaic_approx' runs Hopper GPU kernels; this backend is 'cpu'" in err
+            and len(err.strip().splitlines()) == 1 and not stub.exists())
 
 
 def test_widths_given_as_lists_are_held_as_tuples():
@@ -104,3 +113,26 @@ def test_widths_given_as_lists_are_held_as_tuples():
     listed, declared = presets.get("quick", hidden=[16, 16]), presets.get("quick", hidden=(16, 16))
     assert listed == declared and hash(listed) == hash(declared) and listed.hidden == (16, 16)
     assert ESACConfig(critic_hidden=[8]).critic_hidden == (8,)
+
+
+def test_mosaic_kernels_refused_off_the_gpu_by_every_entry_point(monkeypatch):
+    """train() and make_train refuse the Mosaic kernels on a CPU before building anything; the
+    Triton kernel (Pallas' interpreter) and a GPU backend pass."""
+    import jax
+
+    from esac_mjx import envs, validation
+    from esac_mjx.train import make_train
+    cfg = presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="bf16",
+                      hidden=(64, 64))
+    with pytest.raises(ValueError, match=r"fused_kernel='mosaic' runs Hopper GPU kernels; this "
+                                         r"backend is 'cpu'"):
+        esac_mjx.train("point_mass_jax", 256, config=cfg, num_envs=2, num_evals=1)
+    with pytest.raises(ValueError, match="use fused_kernel='triton'"):
+        make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
+                   num_timesteps=64, num_eval_envs=2)
+    validation.check_backend(cfg, "gpu")
+    validation.check_backend(dataclasses.replace(cfg, fused_kernel="triton"), "cpu")
+    validation.check_backend(dataclasses.replace(cfg, fused_sampling=False), "cpu")
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
+                      num_timesteps=64, num_eval_envs=2).agent is not None
