@@ -13,7 +13,7 @@ import optax
 from esac_mjx import losses, validation
 from esac_mjx.actors import Actor, make_actor, polyak
 from esac_mjx.config import ESACConfig
-from esac_mjx.critics import apply_all, critic_pairs
+from esac_mjx.critics import critic_pairs, read_all
 from esac_mjx.exploration import ExploreState
 from esac_mjx.networks import (
     init_stacked,
@@ -41,7 +41,7 @@ def make_losses(cfg: ESACConfig, actor: Actor, critic_net: Any, target_entropy: 
         min over a random subset of target critics of (Q'(s', a') - alpha log pi(a' | s'))."""
         k_next, k_subset = jax.random.split(key)
         a2, logp2 = actor.next_action(st, b.next_obs, k_next)
-        q2 = apply_all(critic_net, st.critic_target, b.next_obs, a2)
+        q2 = read_all(critic_net, st.critic_target, b.next_obs, a2)
         q2 = q2 - jnp.exp(st.log_alpha) * logp2[None]
         subset = losses.redq_subset(k_subset, cfg.num_critics, cfg.redq_subset)
         y = jax.lax.stop_gradient(losses.redq_target(q2, subset, b.reward, b.terminal,

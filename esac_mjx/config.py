@@ -19,7 +19,7 @@ FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "chain_layout", "hoist_first_layer")
+                  "chain_layout", "hoist_first_layer", "fused_critic")
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
 
 
@@ -124,6 +124,12 @@ class ESACConfig:
                            "kernel launch (kernels_chain: x stays on chip between steps), not one "
                            "launch per step; the same function up to the order of the first "
                            "layer's f32 sums; needs prior_scale=0")
+    fused_critic: bool = _f(False, "with fused_kernel 'mosaic*': the critic reads taken under no "
+                            "gradient (the policy loss's candidate weights and the reverse "
+                            "loss's pool, the TD target's Q' and best-of-N, acting's and "
+                            "evaluation's scores) run the same Mosaic MLP kernel; the critic "
+                            "loss and SAC's actor loss stay differentiable XLA. Needs "
+                            "critic_hidden of one width, a multiple of 64 up to 256")
     chain_layout: str = _f("rows", "fused_chain's weight tiles: 'rows' (64-row slices summed into "
                            "one accumulator, Mish once a layer is in) or 'columns' (64-column "
                            "slices, each chunk's Mish while the next chunk's MMA runs); the same "
@@ -237,6 +243,13 @@ class ESACConfig:
                 raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
                                  f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")
+        if self.fused_critic and not (self.fused_sampling and self.fused_kernel.startswith("mosaic")
+                                      and mosaic_hidden_ok(self.critic_hidden)):
+            raise ValueError(f"fused_critic=True needs fused_sampling=True, fused_kernel 'mosaic' "
+                             f"or 'mosaic_approx' and critic_hidden of one width, a multiple of "
+                             f"64 up to 256; got fused_sampling={self.fused_sampling!r}, "
+                             f"fused_kernel={self.fused_kernel!r}, "
+                             f"critic_hidden={self.critic_hidden!r}")
         if self.chain_layout not in CHAIN_LAYOUTS:
             raise ValueError(f"chain_layout={self.chain_layout!r}; allowed: {CHAIN_LAYOUTS}")
         if self.fused_chain and not (self.fused_sampling and self.fused_kernel.startswith("mosaic")

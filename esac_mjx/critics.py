@@ -2,12 +2,14 @@
 best of a set of candidates by a pair's min Q."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from esac_mjx.config import ESACConfig
-from esac_mjx.networks import CriticNet
+from esac_mjx.networks import CriticNet, critic_forward
 from esac_mjx.types import Params
 
 
@@ -36,8 +38,16 @@ def take_heads(params: Params, idx: jax.Array) -> Params:
 
 def apply_all(critic_net: CriticNet, critic_params: Params, s: jax.Array, a: jax.Array
               ) -> jax.Array:
-    """Every critic on the same (s, a): (C, ...)."""
+    """Every critic on the same (s, a): (C, ...). Differentiable (the plain MLP)."""
     return jax.vmap(critic_net.apply, in_axes=(0, None, None))(critic_params, s, a)
+
+
+def read_all(critic_net: CriticNet, critic_params: Params, s: jax.Array, a: jax.Array
+             ) -> jax.Array:
+    """apply_all for a read no gradient flows through: a fused critic runs its kernel, one
+    launch for all C critics."""
+    return jax.vmap(functools.partial(critic_forward, critic_net),
+                    in_axes=(0, None, None))(critic_params, s, a)
 
 
 def pair_min_q(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,
@@ -45,9 +55,10 @@ def pair_min_q(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s
     """q_k = min(Q_{pairs[k,0]}, Q_{pairs[k,1]})(s[k], a[k]); s, a carry a leading K axis
     -> (K, ...). Both columns of the pairs run in one vmapped call, so each layer is one batched
     matmul over the 2K gathered critics (the inputs shared by a pair's two critics, not
-    copied)."""
+    copied). A read under no gradient: a fused critic runs its kernel."""
     both = jax.tree_util.tree_map(lambda p: p[pairs.T], critic_params)   # (2, K, ...)
-    q = jax.vmap(jax.vmap(critic_net.apply), in_axes=(0, None, None))(both, s, a)
+    one = functools.partial(critic_forward, critic_net)
+    q = jax.vmap(jax.vmap(one), in_axes=(0, None, None))(both, s, a)
     return jnp.minimum(q[0], q[1])
 
 
@@ -55,7 +66,7 @@ def all_q(critic_net: CriticNet, critic_params: Params, s: jax.Array, cands: jax
           ) -> jax.Array:
     """Every critic on every candidate: s (E, obs), cands (K, E, N, d) -> (C, K, E, N)."""
     sb = jnp.broadcast_to(s[None, :, None], cands.shape[:-1] + s.shape[-1:])
-    return apply_all(critic_net, critic_params, sb, cands)
+    return read_all(critic_net, critic_params, sb, cands)
 
 
 def own_pair_score(critic_net: CriticNet, critic_params: Params, pairs: jax.Array, s: jax.Array,

@@ -224,11 +224,26 @@ class CriticNet(nn.Module):
     hidden: Sequence[int]
     act: str = "mish"
     precision: str = "tf32"
+    fused: bool = False  # critic_forward runs the MLP through kernels_mosaic (no gradient)
+    kernel: str = "mosaic"  # "mosaic" or "mosaic_approx"
 
     @nn.compact
     def __call__(self, s: jax.Array, a: jax.Array) -> jax.Array:
         return MLP(self.hidden, 1, self.act, self.precision)(
             jnp.concatenate([s, a], axis=-1))[..., 0]
+
+
+def critic_forward(net: CriticNet, params: Params, s: jax.Array, a: jax.Array) -> jax.Array:
+    """net.apply(params, s, a); with `net.fused` through the Mosaic MLP kernel, forward only: for
+    reads whose result no gradient flows through (the kernel has no VJP)."""
+    if not net.fused:
+        return net.apply(params, s, a)
+    from esac_mjx import kernels, kernels_mosaic
+
+    ks, bs = kernels.mlp_layers(params["params"]["MLP_0"])
+    rows = jnp.concatenate([s, a], axis=-1)
+    q = kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx")
+    return q[..., 0]
 
 
 class GaussianActor(nn.Module):
@@ -259,7 +274,8 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
 
 
 def make_critic_net(cfg: ESACConfig) -> CriticNet:
-    return CriticNet(cfg.critic_hidden, cfg.activation, cfg.precision)
+    return CriticNet(cfg.critic_hidden, cfg.activation, cfg.precision, cfg.fused_critic,
+                     cfg.fused_kernel)
 
 
 def init_stacked(module: nn.Module, key: jax.Array, num: int, *example: jax.Array) -> Params:
