@@ -49,6 +49,10 @@ class Cell:
         return f"{self.env}_{self.preset}" + (f"_{extra}" if extra else "")
 
 
+# The Mosaic sampling kernel with approximate-math Mish (bf16): a 300k Ant cell took ~11 minutes
+# on an H200; at the paper protocol the plain XLA path is 2.43x slower (H100).
+KERNEL = {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic_approx"}
+
 CELLS: dict[int, Cell] = {
     1: Cell("ant", "esac_flow", {}, "Table 1, Table 3; the collapse experiment's independent arm"),
     2: Cell("ant", "sdac", {}, "Table 1"),
@@ -64,9 +68,7 @@ CELLS: dict[int, Cell] = {
     # A speed lever becomes the default only after its learning curve matches the old default's
     # (cell 1) at the paper's sizes: this is that run for the fastest one, the Mosaic sampling
     # kernel with approximate-math Mish.
-    12: Cell("ant", "esac_flow",
-             {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic_approx"},
-             "the Mosaic kernel's parity with cell 1"),
+    12: Cell("ant", "esac_flow", KERNEL, "the Mosaic kernel's parity with cell 1"),
     # SDAC with the reference code's candidates: where a K = 1 self-fit on the policy's own
     # samples loses its spread, Q's pull on it vanishes and it can drift to the action bounds;
     # candidates inverted from one noised point keep a spread set by the noise level (cell 2).
@@ -74,6 +76,14 @@ CELLS: dict[int, Cell] = {
     14: Cell("walker2d", "esac_flow", {}, "Table 1"),
     15: Cell("walker2d", "sdac", {}, "Table 1"),
     16: Cell("walker2d", "sac", {}, "Table 1"),
+    # Cell 12's policy-loss weights stayed uniform over the candidates (entropy log 64) while its
+    # exploration noise was 0.1 alpha from alpha = 5 and its Q fell below zero. Two readings of
+    # why, each one field off cell 12 (the kernel does not flatten them: the plain path's 75k
+    # run had the same weights): less noise from the start, and Q on a 5x larger scale.
+    17: Cell("ant", "esac_flow", {**KERNEL, "init_alpha": "1.0"},
+             "cell 12 with alpha from its equilibrium (noise std 0.1, not 0.5)"),
+    18: Cell("ant", "esac_flow", {**KERNEL, "reward_scale": "1.0"},
+             "cell 12 with unscaled rewards: 5x the Q spread the weights see"),
 }
 
 
