@@ -84,6 +84,13 @@ CELLS: dict[int, Cell] = {
              "cell 12 with alpha from its equilibrium (noise std 0.1, not 0.5)"),
     18: Cell("ant", "esac_flow", {**KERNEL, "reward_scale": "1.0"},
              "cell 12 with unscaled rewards: 5x the Q spread the weights see"),
+    # The weights' temperature alone (c = 50 kept the quick preset's heads from drifting on
+    # point_mass, where c = 5 left its weights flat too), and the quick preset's three changes.
+    19: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "50.0"},
+             "cell 12 with c = 50: 10x sharper weights"),
+    20: Cell("ant", "esac_flow", {**KERNEL, "reward_scale": "1.0", "init_alpha": "1.0",
+                                  "weight_temperature": "50.0"},
+             "cell 12 with cells 17-19's three changes (the quick preset's)"),
 }
 
 
