@@ -287,15 +287,18 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
 
-def profile_variants(precisions: list[str], kernels: list[str], backbone: str
-                     ) -> list[tuple[str, str | None]]:
-    """(precision, fused kernel) pairs to time: the plain path (None) at every precision, then
-    each kernel at each precision it runs (the Mosaic ones at bf16 only; none for a Gaussian
-    actor, which has no sampling chains)."""
-    out: list[tuple[str, str | None]] = [(p, None) for p in precisions]
+def profile_variants(precisions: list[str], kernels: list[str], backbone: str,
+                     fused_critic: bool = False) -> list[tuple[str, str | None, bool]]:
+    """(precision, fused kernel, fused_critic) to time: the plain path (None) at every precision,
+    then each kernel at each precision it runs (the Mosaic ones at bf16 only; none for a Gaussian
+    actor, which has no sampling chains), then with `fused_critic` each Mosaic one again with the
+    critic reads fused too."""
+    out: list[tuple[str, str | None, bool]] = [(p, None, False) for p in precisions]
     if backbone != "gaussian":
-        out += [(p, k) for p in precisions if p in FUSED_PRECISIONS for k in kernels
+        out += [(p, k, False) for p in precisions if p in FUSED_PRECISIONS for k in kernels
                 if p == "bf16" or not k.startswith("mosaic")]
+    if fused_critic:
+        out += [(p, k, True) for p, k, _ in out if (k or "").startswith("mosaic")]
     return out
 
 
@@ -308,6 +311,9 @@ def main(argv=None) -> int:
     p.add_argument("--fused-kernel", default="triton",
                    help="comma list of config.FUSED_KERNELS the fused parts run (the mosaic "
                         "ones at bf16 only)")
+    p.add_argument("--fused-critic", action="store_true",
+                   help="each Mosaic variant again with fused_critic (the no-gradient critic "
+                        "reads through the kernel too)")
     p.add_argument("--flops-only", action="store_true",
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run "
                         "nothing")
@@ -345,22 +351,22 @@ def main(argv=None) -> int:
     emit({"part": "matmul_ceiling_tflops", **ceil})
     emit({"part": "bandwidth_ceiling_gb_per_s", "gb_per_s": bw})
     variants = profile_variants(a.precision.split(","), kernels_named if a.fused else [],
-                                presets.get(a.preset).backbone)
+                                presets.get(a.preset).backbone, a.fused_critic)
     todo = {}
     obs_dim, d = envs.env_dims(env)
     nbytes = {}
-    for prec, kernel in variants:
+    for prec, kernel, critic in variants:
         cfg = presets.get(a.preset, precision=prec, fused_sampling=kernel is not None,
-                          fused_kernel=kernel or "triton")
+                          fused_kernel=kernel or "triton", fused_critic=critic)
         nbytes[(prec, kernel)] = byte_counts(cfg, obs_dim, d, a.num_envs)
         for name, part in parts(cfg, env, a.num_envs).items():
             if not (kernel and name in FUSED_SKIP):
-                todo[(prec, kernel, name)] = part
+                todo[(prec, kernel, critic, name)] = part
     # Every part compiles at once, and only then is anything timed (rows.run_concurrently).
     compiled = run_concurrently({k: (lambda fn=fn, args=args: fn.lower(*args).compile())
                                  for k, (fn, args, _) in todo.items()}, a.compile_workers)
-    for (prec, kernel, name), (fn, args, flops) in todo.items():
-        failed = compiled[(prec, kernel, name)]
+    for (prec, kernel, critic, name), (fn, args, flops) in todo.items():
+        failed = compiled[(prec, kernel, critic, name)]
         if isinstance(failed, Exception):
             row = error_row(failed)
         else:
@@ -375,7 +381,8 @@ def main(argv=None) -> int:
             except Exception as e:  # keep measuring the other parts; the row says what broke
                 row = error_row(e)
         emit({"preset": a.preset, "precision": prec, "fused_sampling": kernel is not None,
-              **({"fused_kernel": kernel} if kernel else {}), "num_envs": a.num_envs,
+              **({"fused_kernel": kernel} if kernel else {}),
+              **({"fused_critic": True} if critic else {}), "num_envs": a.num_envs,
               "part": name, **row})
     return 0
 

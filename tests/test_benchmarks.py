@@ -231,10 +231,15 @@ def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, cap
 
 def test_profile_times_each_named_kernel_where_it_runs(tmp_path, capsys):
     from benchmarks import profile
-    assert profile.profile_variants(["tf32", "bf16", "bf16_act"], ["triton", "mosaic"], "flow") == [
+    assert [v[:2] for v in profile.profile_variants(["tf32", "bf16", "bf16_act"],
+                                                    ["triton", "mosaic"], "flow")] == [
         ("tf32", None), ("bf16", None), ("bf16_act", None), ("tf32", "triton"), ("bf16", "triton"),
         ("bf16", "mosaic")]
-    assert profile.profile_variants(["bf16"], ["mosaic"], "gaussian") == [("bf16", None)]
+    assert profile.profile_variants(["bf16"], ["mosaic"], "gaussian") == [("bf16", None, False)]
+    # fused_critic: each Mosaic variant once more with the critic reads fused, and no other
+    assert profile.profile_variants(["bf16"], ["triton", "mosaic_approx"], "flow", True) == [
+        ("bf16", None, False), ("bf16", "triton", False), ("bf16", "mosaic_approx", False),
+        ("bf16", "mosaic_approx", True)]
     out = tmp_path / "p.jsonl"
     with pytest.raises(SystemExit) as e:
         profile.main(["--fused-kernel", "mosaic,cuda", "--out", str(out)])
