@@ -110,13 +110,7 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
           ) -> tuple[str, ESACConfig, dict, dict, dict]:
     """Everything checked before anything is written: (run dir, config, overrides, the saved
     config.json of a resumed run or {}, the flags changed on resume). UsageError if refused."""
-    from esac_mjx.validation import (
-        check_backend,
-        check_env_dims,
-        check_train_args,
-        needs_env_dims,
-        needs_gpu,
-    )
+    from esac_mjx.validation import check_backend, check_env_dims, check_train_args, needs_env_dims
 
     saved: dict[str, Any] = {}
     changed: dict[str, tuple[Any, Any]] = {}
@@ -174,7 +168,8 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
         if needs_env_dims(cfg):  # refused here, before the run directory is touched
             from esac_mjx import envs
             check_env_dims(cfg, *envs.env_dims(envs.make_env(args.env)))
-        if needs_gpu(cfg) and not _distributed(args):  # (a distributed run's make_train refuses it)
+        # a distributed run's make_train refuses it, once jax.distributed has started
+        if cfg.mosaic_sampling and not _distributed(args):
             import jax
             check_backend(cfg, jax.default_backend())
         if not args.resume:

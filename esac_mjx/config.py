@@ -180,6 +180,11 @@ class ESACConfig:
                 object.__setattr__(self, f.name, tuple(getattr(self, f.name)))
 
     @property
+    def mosaic_sampling(self) -> bool:
+        """Whether the sampling chains run a Mosaic kernel (Hopper GPUs only)."""
+        return self.fused_sampling and self.fused_kernel.startswith("mosaic")
+
+    @property
     def chain_scan_unroll(self) -> int:
         """chain_unroll as the chains' lax.scan gets it: at most T (a full unroll)."""
         return min(self.chain_unroll, self.denoise_steps)
@@ -237,13 +242,13 @@ class ESACConfig:
                              f"precision={self.precision!r})")
         if self.fused_kernel not in FUSED_KERNELS:
             raise ValueError(f"fused_kernel={self.fused_kernel!r}; allowed: {FUSED_KERNELS}")
-        if self.fused_sampling and self.fused_kernel.startswith("mosaic"):
+        if self.mosaic_sampling:
             h = self.hidden
             if self.precision != "bf16" or not mosaic_hidden_ok(h):
                 raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
                                  f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")
-        if self.fused_critic and not (self.fused_sampling and self.fused_kernel.startswith("mosaic")
+        if self.fused_critic and not (self.mosaic_sampling
                                       and mosaic_hidden_ok(self.critic_hidden)):
             raise ValueError(f"fused_critic=True needs fused_sampling=True, fused_kernel 'mosaic' "
                              f"or 'mosaic_approx' and critic_hidden of one width, a multiple of "
@@ -252,8 +257,8 @@ class ESACConfig:
                              f"critic_hidden={self.critic_hidden!r}")
         if self.chain_layout not in CHAIN_LAYOUTS:
             raise ValueError(f"chain_layout={self.chain_layout!r}; allowed: {CHAIN_LAYOUTS}")
-        if self.fused_chain and not (self.fused_sampling and self.fused_kernel.startswith("mosaic")
-                                     and self.backbone == "flow" and self.prior_scale == 0):
+        if self.fused_chain and not (self.mosaic_sampling and self.backbone == "flow"
+                                     and self.prior_scale == 0):
             raise ValueError(f"fused_chain=True needs fused_sampling=True, fused_kernel 'mosaic' "
                              f"or 'mosaic_approx', backbone='flow' and prior_scale=0; got "
                              f"fused_sampling={self.fused_sampling!r}, fused_kernel="

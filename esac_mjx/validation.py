@@ -51,16 +51,11 @@ def check_env_dims(config: ESACConfig, obs_dim: int, action_dim: int) -> None:
         kernels_chain.check_dims(obs_dim, action_dim, config.time_embed_dim)
 
 
-def needs_gpu(config: ESACConfig) -> bool:
-    """Whether the config runs kernels written for Hopper GPUs only (the Mosaic ones)."""
-    return config.fused_sampling and config.fused_kernel.startswith("mosaic")
-
-
 def check_backend(config: ESACConfig, backend: str) -> None:
     """ValueError where the config cannot train on `backend` (jax.default_backend()). Pallas'
     GPU interpreter runs the Mosaic kernels on a CPU for their tests, but not inside a training
     epoch, whose acting step is a conditional under the seed vmap."""
-    if needs_gpu(config) and backend != "gpu":
+    if config.mosaic_sampling and backend != "gpu":
         raise ValueError(f"fused_kernel={config.fused_kernel!r} runs Hopper GPU kernels; this "
                          f"backend is {backend!r}: use fused_kernel='triton' (any backend) or "
                          "fused_sampling=False")
