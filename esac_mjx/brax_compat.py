@@ -204,7 +204,8 @@ class Evaluator:
 # the non-finite report never reaches progress_fn (train raises first).
 _RENAMED = {"env_steps_per_s": "training/sps", "wall_time_s": "training/walltime"}
 _PER_ENV_STEP = ("env_steps_per_s", "env_steps")
-_DROPPED = ("eval_return_mean", "eval_return_std", "nonfinite", "first_nonfinite_env_step")
+_DROPPED = ("eval_return_mean", "eval_return_std", "eval_episode_length", "nonfinite",
+            "first_nonfinite_env_step")
 
 
 def brax_metrics(evaluation: dict[str, Any], native: dict[str, Any] | None, num_seeds: int,

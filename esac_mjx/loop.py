@@ -176,8 +176,10 @@ def _evaluation(trainer: Trainer, ts: TrainState, ep: int, seed: int, num_seeds:
     `evaluate`: the counters alone (Brax's metrics come from Brax's own evaluation)."""
     out = {"epoch": ep, "env_steps": int(ts.env_steps), "grad_steps": int(ts.grad_steps)}
     if evaluate:
-        returns = hosts.to_host(trainer.evaluate(ts, _eval_keys(seed, num_seeds, ep)))
-        out.update(eval_return_mean=returns.mean(axis=1), eval_return_std=returns.std(axis=1))
+        returns, lengths = hosts.to_host(
+            trainer.evaluate_stats(ts, _eval_keys(seed, num_seeds, ep)))
+        out.update(eval_return_mean=returns.mean(axis=1), eval_return_std=returns.std(axis=1),
+                   eval_episode_length=lengths.mean(axis=1))
     return out
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from esac_mjx import diagnostics, envs, hosts, normalization, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
-from esac_mjx.evaluation import episode_returns
+from esac_mjx.evaluation import episode_stats
 from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
 from esac_mjx.policy import observe, policy_factory, seed_slice
 from esac_mjx.validation import check_backend
@@ -203,8 +203,11 @@ class Trainer:
         if stats is not None:
             stats = normalization.update(stats, tr.obs)
         n_done = done.sum()
+        # A finished episode's length is the step count it had before this step, plus this one.
+        lengths = jnp.where(done > 0, ss.env.steps + 1, 0).astype(jnp.float32)
         ended = {"train_episode_return": Mean(finished.sum() / jnp.maximum(n_done, 1.0) * n_done,
-                                              n_done)}
+                                              n_done),
+                 "train_episode_length": Mean(lengths.sum(), n_done)}
         metrics = merge(weighted(info, 1.0 - warm.astype(jnp.float32)), ended)
         return (ss.replace(env=env_c, explore=explore, replay=rb, key=key, normalizer=stats),
                 metrics, k_learn)
@@ -265,11 +268,11 @@ class Trainer:
         return observe(ss.normalizer, obs)
 
     # ---------------------------------------------------------------- evaluation
-    def _evaluate_one(self, policy, critic, stats, key: jax.Array) -> jax.Array:
-        """Return of the first episode of each of num_eval_envs envs under the deterministic
-        rule."""
+    def _evaluate_one(self, policy, critic, stats, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Return and length of the first episode of each of num_eval_envs envs under the
+        deterministic rule."""
         act = lambda obs, k: self.agent.deterministic_action(policy, critic, observe(stats, obs), k)
-        return episode_returns(act, self.eval_env, self.num_eval_envs, self.episode_length, key)
+        return episode_stats(act, self.eval_env, self.num_eval_envs, self.episode_length, key)
 
     def _diagnose_one(self, agent_state: AgentState, init_critic, stats, obs, act, key):
         obs = observe(stats, obs)  # the probe holds raw observations: today's statistics apply
@@ -293,6 +296,11 @@ class Trainer:
         return ts.seeds.probe.obs, ts.seeds.probe.action
 
     def evaluate(self, ts: TrainState, keys: jax.Array) -> jax.Array:
+        """Each seed's evaluation returns (S, num_eval_envs), one key a seed."""
+        return self.evaluate_stats(ts, keys)[0]
+
+    def evaluate_stats(self, ts: TrainState, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Each seed's evaluation returns and episode lengths, both (S, num_eval_envs)."""
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, ts.seeds.normalizer,
                               np.asarray(keys))

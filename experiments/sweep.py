@@ -10,11 +10,13 @@ is the preset unchanged. Values are parsed by the config field's type (tuples: c
 'x'-separated ints). Rerunning the same command skips groups whose final rows are all present.
 
 Row fields: preset, env, overrides, label, seed, epoch, env_steps, eval_return_mean (this seed's
-mean over eval episodes), eval_return_std, wall_time_s, num_timesteps, num_envs, episode_length,
-num_evals, num_eval_envs, device, date, run_id, final, and on epoch rows the epoch's training
-readings (TRAIN_FIELDS, each as train_<name>: the temperature, Q level, losses, importance-weight
-entropy and training episodes' return, what tells a policy that stalls from one that diverges)
-and the run's diag_* diagnostics (esac_mjx.diagnostics) once the replay holds the probe batch.
+mean over eval episodes), eval_return_std, eval_episode_length (their mean length), wall_time_s,
+num_timesteps, num_envs, episode_length, num_evals, num_eval_envs, device, date, run_id, final,
+and on epoch rows the epoch's training readings (TRAIN_FIELDS, each as train_<name>: the
+temperature, Q level, losses, importance-weight entropy, training episodes' return and length:
+what tells a policy that stalls from one that diverges, or one that falls early from one that
+stands still) and the run's diag_* diagnostics (esac_mjx.diagnostics) once the replay holds the
+probe batch.
 A group that raised writes one row with "error" (and seed None) and the sweep goes on. With
 --checkpoint-dir a group cut short continues from its last finished epoch when the command runs
 again (the final row's wall_time_s then counts only the last call).
@@ -41,7 +43,8 @@ from experiments.cli_args import add_flags, csv
 KEY_FIELDS = ("preset", "env", "overrides", "num_timesteps", "num_envs", "episode_length")
 # Per-seed training metrics copied into each epoch row (train_<name>; absent ones are skipped).
 TRAIN_FIELDS = ("alpha", "q_mean", "critic_loss", "policy_loss", "weight_entropy",
-                "candidate_std", "candidate_saturation", "train_episode_return")
+                "candidate_std", "candidate_saturation", "train_episode_return",
+                "train_episode_length")
 
 
 def train_key(name: str) -> str:
@@ -274,6 +277,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                 rows.append({**base, "seed": s, "epoch": int(m["epoch"]), "env_steps": int(step),
                              "eval_return_mean": float(m["eval_return_mean"][j]),
                              "eval_return_std": float(m["eval_return_std"][j]),
+                             "eval_episode_length": float(m["eval_episode_length"][j]),
                              "wall_time_s": float(m["wall_time_s"]), "date": _now(),
                              "run_id": run_id, "final": False,
                              **{train_key(k): float(m[k][j]) for k in TRAIN_FIELDS if k in m},
@@ -308,6 +312,7 @@ def run_sweep(grid: dict[str, Any], out_jsonl: str, *, num_timesteps: int, num_e
                  "env_steps": int(metrics["env_steps"]),
                  "eval_return_mean": float(metrics["eval_return_mean"][j]),
                  "eval_return_std": float(metrics["eval_return_std"][j]),
+                 "eval_episode_length": float(metrics["eval_episode_length"][j]),
                  "wall_time_s": wall, "date": _now(), "run_id": run_id, "final": True}
                 for j, s in enumerate(seeds)]
         writer.write(rows)

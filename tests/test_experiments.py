@@ -57,10 +57,12 @@ def test_sweep_rows(swept):
         assert r["overrides"]["hidden"] == [16, 16]
         assert r["device"] == device_name() and r["commit"] == code_commit()
         assert math.isfinite(r["eval_return_mean"])
+        assert r["eval_episode_length"] == RUN["episode_length"]  # point_mass only truncates
     for r in epochs:  # the training readings beside each evaluation
         assert {"train_alpha", "train_q_mean", "train_critic_loss", "train_weight_entropy",
                 "train_candidate_std", "train_candidate_saturation",
-                "train_episode_return"} <= set(r), sorted(r)
+                "train_episode_return", "train_episode_length"} <= set(r), sorted(r)
+        assert r["train_episode_length"] == RUN["episode_length"]
     assert epochs[0]["train_alpha"] > 0
     last = {r["seed"]: r["eval_return_mean"] for r in epochs if r["env_steps"] == 64}
     assert {r["seed"]: r["eval_return_mean"] for r in finals} == last

@@ -131,8 +131,41 @@ def test_training_updates_and_resets(trainer):
     assert int(ts.env_steps) == 60 and int(ts.grad_steps) == 60 // 2 - 8 // 2 + 1
     # episode_length 10 over 30 iterations of 2 envs
     assert m0["train_episodes"][0] + m["train_episodes"][0] >= 4
+    # point_mass never terminates: every episode is truncated at exactly episode_length
+    assert m0["train_episode_length"][0] == m["train_episode_length"][0] == 10.0
     assert np.isfinite(m["critic_loss"]).all() and m["policy_loss"][0] != 0.0
     assert 0 < int(ts.seeds.replay.size[0]) <= trainer.capacity
+
+
+class FallsAfter(Wrapper):
+    """Terminates each episode on its `n`-th step (a counter in the state's info)."""
+
+    def __init__(self, env, n):
+        super().__init__(env)
+        self.n = n
+
+    def reset(self, rng):
+        st = self.env.reset(rng)
+        return st.replace(info={**st.info, "t": jnp.zeros((), jnp.int32)})
+
+    def step(self, state, action):
+        t = state.info["t"] + 1
+        st = self.env.step(state, action)
+        return st.replace(done=(t >= self.n).astype(jnp.float32), info={**st.info, "t": t})
+
+
+def test_episode_lengths_count_to_the_terminal_step():
+    """Training and evaluation episodes that terminate on their 3rd step (time limit 10) read 3;
+    the returns are those of `evaluate`."""
+    tr = make_train(presets.get("quick", **TINY), FallsAfter(envs.make_env("point_mass_jax"), 3),
+                    **TINY_SIZES)
+    ts = tr.init(seed_keys(5, 2))
+    ts, m = tr.epoch(ts, 12)
+    np.testing.assert_array_equal(m["train_episode_length"], [3.0, 3.0])
+    np.testing.assert_array_equal(m["train_episodes"], [8.0, 8.0])  # 2 envs x 12 steps / 3
+    returns, lengths = tr.evaluate_stats(ts, seed_keys(9, 2))
+    np.testing.assert_array_equal(lengths, np.full((2, TINY_SIZES["num_eval_envs"]), 3.0))
+    np.testing.assert_array_equal(returns, tr.evaluate(ts, seed_keys(9, 2)))
 
 
 # On the plain-JAX twin of point_mass (its dynamics are MJX's to float32 rounding: test_envs).
