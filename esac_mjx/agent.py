@@ -48,7 +48,9 @@ def make_losses(cfg: ESACConfig, actor: Actor, critic_net: Any, target_entropy: 
                                                      cfg.reward_scale, cfg.gamma))
         loss, q = losses.critic_loss(critic, critic_net, b.obs, b.action, y)
         return loss, {"critic_loss": loss / cfg.num_critics, "q_mean": q.mean(),
-                      "target_mean": y.mean()}
+                      "target_mean": y.mean(),
+                      "target_pessimism": losses.target_pessimism(q2, subset, b.terminal,
+                                                                  cfg.gamma)}
 
     def actor_loss(policy: Params, st: AgentState, b: Batch, key: jax.Array):
         loss, info = actor.policy_loss(policy, st.critic, b.obs, jnp.exp(st.log_alpha), key)

@@ -27,6 +27,16 @@ def redq_target(q_next: jax.Array, subset: jax.Array, reward: jax.Array, termina
     return reward_scale * reward + gamma * (1.0 - terminal) * jnp.min(q_next[subset], axis=0)
 
 
+def target_pessimism(q_next: jax.Array, subset: jax.Array, terminal: jax.Array,
+                     gamma: float) -> jax.Array:
+    """How far the target's min over the subset sits below the critics' mean, as it enters y:
+    the batch mean of gamma (1 - terminal) (mean_i Qbar_i - min_{i in subset} Qbar_i)(s', a').
+    Repeated every backup, a gap g pulls Q's level down by up to g / (1 - gamma), so a Q drift
+    that follows it comes from the min, not from the returns."""
+    gap = jnp.mean(q_next, axis=0) - jnp.min(q_next[subset], axis=0)
+    return jnp.mean(gamma * (1.0 - terminal) * gap)
+
+
 def redq_subset(key: jax.Array, num_critics: int, size: int) -> jax.Array:
     return jax.random.permutation(key, num_critics)[:size]
 

@@ -13,10 +13,10 @@ Row fields: preset, env, overrides, label, seed, epoch, env_steps, eval_return_m
 mean over eval episodes), eval_return_std, eval_episode_length (their mean length), wall_time_s,
 num_timesteps, num_envs, episode_length, num_evals, num_eval_envs, device, date, run_id, final,
 and on epoch rows the epoch's training readings (TRAIN_FIELDS, each as train_<name>: the
-temperature, Q level, losses, importance-weight entropy, training episodes' return and length:
-what tells a policy that stalls from one that diverges, or one that falls early from one that
-stands still) and the run's diag_* diagnostics (esac_mjx.diagnostics) once the replay holds the
-probe batch.
+temperature, Q level and the TD target's pessimism, losses, importance-weight entropy, training
+episodes' return and length: what tells a policy that stalls from one that diverges, or one that
+falls early from one that stands still) and the run's diag_* diagnostics (esac_mjx.diagnostics)
+once the replay holds the probe batch.
 A group that raised writes one row with "error" (and seed None) and the sweep goes on. With
 --checkpoint-dir a group cut short continues from its last finished epoch when the command runs
 again (the final row's wall_time_s then counts only the last call).
@@ -42,9 +42,9 @@ from experiments.cli_args import add_flags, csv
 
 KEY_FIELDS = ("preset", "env", "overrides", "num_timesteps", "num_envs", "episode_length")
 # Per-seed training metrics copied into each epoch row (train_<name>; absent ones are skipped).
-TRAIN_FIELDS = ("alpha", "q_mean", "critic_loss", "policy_loss", "weight_entropy",
-                "candidate_std", "candidate_saturation", "train_episode_return",
-                "train_episode_length")
+TRAIN_FIELDS = ("alpha", "q_mean", "target_pessimism", "critic_loss", "policy_loss",
+                "weight_entropy", "candidate_std", "candidate_saturation",
+                "train_episode_return", "train_episode_length")
 
 
 def train_key(name: str) -> str:

@@ -59,7 +59,8 @@ def test_sweep_rows(swept):
         assert math.isfinite(r["eval_return_mean"])
         assert r["eval_episode_length"] == RUN["episode_length"]  # point_mass only truncates
     for r in epochs:  # the training readings beside each evaluation
-        assert {"train_alpha", "train_q_mean", "train_critic_loss", "train_weight_entropy",
+        assert {"train_alpha", "train_q_mean", "train_target_pessimism", "train_critic_loss",
+                "train_weight_entropy",
                 "train_candidate_std", "train_candidate_saturation",
                 "train_episode_return", "train_episode_length"} <= set(r), sorted(r)
         assert r["train_episode_length"] == RUN["episode_length"]

@@ -66,6 +66,11 @@ def test_redq_target_matches_numpy():
     # terminal rows carry no bootstrap at all
     np.testing.assert_allclose(np.asarray(got)[terminal == 1], 0.2 * reward[terminal == 1],
                                rtol=RTOL)
+    # the reading of how far that min sits below the critics' mean
+    gap = losses.target_pessimism(f32(q_next), jnp.asarray(subset), f32(terminal), 0.99)
+    want_gap = np.mean(0.99 * (1.0 - terminal) * (q_next.mean(0) - np.minimum(q_next[3],
+                                                                                q_next[1])))
+    np.testing.assert_allclose(float(gap), want_gap, rtol=RTOL, atol=ATOL)
 
 
 # ----------------------------------------------------------------------------- 3. weights
