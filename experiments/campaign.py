@@ -91,6 +91,10 @@ CELLS: dict[int, Cell] = {
     20: Cell("ant", "esac_flow", {**KERNEL, "reward_scale": "1.0", "init_alpha": "1.0",
                                   "weight_temperature": "50.0"},
              "cell 12 with cells 17-19's three changes (the quick preset's)"),
+    # Cell 12's Q fell as its critics drifted apart; the TD target's min over a random pair of
+    # them sits below their mean by about their spread. One critic's Q' instead of a min.
+    21: Cell("ant", "esac_flow", {**KERNEL, "redq_subset": "1"},
+             "cell 12 with a one-critic TD target: no min to pull Q down"),
 }
 
 
