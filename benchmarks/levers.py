@@ -2,12 +2,14 @@
 
 python -m benchmarks.levers --env ant --seeds 1,5 --out levers.jsonl
 python -m benchmarks.levers --variants default,hoist,hoist+bf16 --seeds 5
+python -m benchmarks.levers --setting massive --seeds 1 --variants default,mosaic_approx
 
 Every (variant, seed count) program compiles at once (rows.run_concurrently); then the matmul
 ceilings are measured, then each program is timed alone, seed count by seed count, the default
 first and once more at the end (`default_repeat`: the run-to-run drift the ratios carry). Each
-row: iteration_ms (ms per vectorised step of training: 5 envs, 1 update), env-steps/s and
-`vs_default`, the default's iteration_ms at the same seed count over the row's."""
+row: iteration_ms (ms per vectorised step of training: at the paper protocol 5 envs and 1 update;
+`--setting` takes throughput.SETTINGS' other sizes, e.g. massive's 4096 envs x 64 updates),
+env-steps/s and `vs_default`, the default's iteration_ms at the same seed count over the row's."""
 from __future__ import annotations
 
 import argparse
@@ -60,8 +62,14 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default=DEFAULT_VARIANTS,
                    help=f"comma list of {list(LEVERS)} or their '+' combinations; "
                    "'default' is always measured")
-    p.add_argument("--iters", type=int, default=100, help="iterations per timed epoch")
+    p.add_argument("--setting", default="paper", choices=sorted(SETTINGS),
+                   help="envs, updates per step and batch (throughput.SETTINGS)")
+    p.add_argument("--iters", type=int, default=None,
+                   help="iterations per timed epoch (default: 100 at the paper protocol, else the "
+                   "setting's own)")
     a = p.parse_args(argv)
+    if a.iters is None:
+        a.iters = 100 if a.setting == "paper" else SETTINGS[a.setting]["iters"]
     variants = ["default"] + [v for v in a.variants.split(",") if v and v != "default"]
     try:
         overrides = {v: overrides_of(v) for v in variants}
@@ -80,7 +88,7 @@ def main(argv=None) -> int:
         emit_row(a.out, {"env": a.env, "preset": a.preset, "device": device,
                          "date": time.strftime("%Y-%m-%d"), **row})
 
-    setting = {**SETTINGS["paper"], "iters": a.iters}
+    setting = {**SETTINGS[a.setting], "iters": a.iters}
     specs = {(v, n): (env, a.preset, overrides[v], setting, n) for n in seeds for v in variants}
     done = prepare_all(specs, a.compile_workers)
     ceil = matmul_ceilings(8192 if jax.default_backend() != "cpu" else 1024)
@@ -94,7 +102,8 @@ def main(argv=None) -> int:
                 base = row["iteration_ms"]
             if base and "iteration_ms" in row:
                 row["vs_default"] = base / row["iteration_ms"]
-            emit({"part": "iteration", "variant": v, "num_seeds": n, **overrides.get(v, {}),
+            emit({"part": "iteration", "variant": v, "num_seeds": n, "setting": a.setting,
+                  **overrides.get(v, {}),
                   "num_envs": setting["num_envs"], "updates_per_step": setting["updates_per_step"],
                   "compile_workers": a.compile_workers, **row})
     return 0

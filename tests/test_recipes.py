@@ -60,6 +60,9 @@ def test_levers_recipe_times_each_lever_at_1_and_5_seeds(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             levers.main(["--variants", bad, "--seeds", seeds, "--out", str(out)])
         assert e.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # the sizes come from throughput.SETTINGS only
+        levers.main(["--setting", "huge", "--out", str(out)])
+    assert e.value.code == 2 and "--setting: invalid choice: 'huge'" in capsys.readouterr().err
     assert not out.exists()
 
 
