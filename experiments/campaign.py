@@ -258,6 +258,7 @@ def report(args: argparse.Namespace) -> int:
         # not the losses: their scale moves with the temperature and Q's, so their curves mislead
         for name in (f for f in TRAIN_FIELDS if not f.endswith("_loss")):
             rep.curves(rows, args.out_dir, field=train_key(name))
+        rep.curves(rows, args.out_dir, field="eval_episode_length")
         # The collapse diagnostics (Fig. 2 / 4 / 7), for the ensembles: one head has no spread.
         ensembles = [r for r in rows if "error" not in r and _heads(r) > 1]
         for name in COLLAPSE_FIELDS:
