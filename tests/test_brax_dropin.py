@@ -84,7 +84,7 @@ def _check_reports(seen, x_data, steps):
 def test_brax_notebook_cell_unchanged_with_action_repeat_and_randomization(monkeypatch):
     from esac_mjx.train import Trainer
     native_evals = []  # Brax's metrics come from Brax's evaluation alone, not a second one
-    monkeypatch.setattr(Trainer, "evaluate", lambda *a: native_evals.append(a))
+    monkeypatch.setattr(Trainer, "evaluate_stats", lambda *a: native_evals.append(a))
     env = envs.make_env("point_mass")
     factors = jnp.array([0.5, 1.0, 4.0])
 
