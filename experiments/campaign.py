@@ -95,6 +95,10 @@ CELLS: dict[int, Cell] = {
     # them sits below their mean by about their spread. One critic's Q' instead of a min.
     21: Cell("ant", "esac_flow", {**KERNEL, "redq_subset": "1"},
              "cell 12 with a one-critic TD target: no min to pull Q down"),
+    # The fastest measured path (the whole-chain kernel and the fused critic reads on top of
+    # cell 12's): its learning-curve parity with cell 1 decides whether it can be the default.
+    22: Cell("ant", "esac_flow", {**KERNEL, "fused_chain": "True", "fused_critic": "True"},
+             "the fastest path's parity with cell 1"),
 }
 
 
