@@ -58,14 +58,15 @@ def main(argv=None) -> int:
                         "after it for approx_math (2x2a), an 'n' for narrow_out (2x2an); '' none")
     p.add_argument("--whole-chain", default="",
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
-                        "launch: warpgroups x slots, 'a' for approx_math, 'o' for overlap "
-                        "(2x2ao); '' none")
+                        "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a); "
+                        "'' none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     variants = {}
-    for flag, text, last in (("--mosaic", a.mosaic, "n"), ("--whole-chain", a.whole_chain, "o")):
+    for flag, text, narrow in (("--mosaic", a.mosaic, True),
+                               ("--whole-chain", a.whole_chain, False)):
         try:
-            variants[flag] = [_mosaic_variant(v, last) for v in text.split(",")] if text else []
+            variants[flag] = [_mosaic_variant(v, narrow) for v in text.split(",")] if text else []
         except ValueError as e:
             p.error(f"{flag} {e}")
     mosaic, whole = variants["--mosaic"], variants["--whole-chain"]
@@ -99,10 +100,10 @@ def main(argv=None) -> int:
             _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx, "narrow_out": narrow}, hopper,
                      plain, params, (x, ks, bs), gpu)
-        for wgs, slots, approx, overlap in (whole if prec == "bf16" else []):
-            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, overlap)
+        for wgs, slots, approx, _ in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
-                            "slots": slots, "approx_math": approx, "overlap": overlap},
+                            "slots": slots, "approx_math": approx},
                      jax.jit(jax.vmap(one)),
                      plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
@@ -120,23 +121,24 @@ def main(argv=None) -> int:
     return 0
 
 
-def _mosaic_variant(text: str, last: str = "n") -> tuple[int, int, bool, bool]:
-    """'2x3' -> (2 warpgroups, 3 slots, exact math, no `last` flag); an 'a' after it for
-    approx_math, then `last` ('n': narrow_out, 2x2an; 'o': the whole chain's overlap, 2x2ao)."""
-    m = re.fullmatch(rf"(\d+)x(\d+)(a?)({last}?)", text.strip())
+def _mosaic_variant(text: str, narrow: bool = True) -> tuple[int, int, bool, bool]:
+    """'2x3' -> (2 warpgroups, 3 slots, exact math, no narrow_out); an 'a' after it for
+    approx_math, then, where `narrow` (mosaic_mlp has the flag, the whole chain not), an 'n' for
+    narrow_out (2x2an)."""
+    m = re.fullmatch(r"(\d+)x(\d+)(a?)" + ("(n?)" if narrow else "()"), text.strip())
     if m is None:
-        raise ValueError(f"{text!r}: give warpgroups x slots, e.g. 2x2, 2x2a or 2x2a{last}")
+        eg = "2x2, 2x2a or 2x2an" if narrow else "2x2 or 2x2a"
+        raise ValueError(f"{text!r}: give warpgroups x slots, e.g. {eg}")
     return int(m[1]), int(m[2]), bool(m[3]), bool(m[4])
 
 
-def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, overlap: bool):
+def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool):
     """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
     no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
     def one(x, ks, bs):
         xT, _, _ = kernels_chain.mosaic_flow_chain(
             x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
-            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx,
-            overlap=overlap)
+            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx)
         return xT
     return one
 

@@ -37,7 +37,6 @@ LEVERS: dict[str, dict[str, Any]] = {
     "mosaic_approx": {"precision": "bf16", "fused_sampling": True,
                       "fused_kernel": "mosaic_approx"},
     "chain": {"fused_chain": True},  # with mosaic or mosaic_approx: chain+mosaic_approx
-    "chain_cols": {"fused_chain": True, "chain_layout": "columns"},
     "critic": {"fused_critic": True},  # with mosaic or mosaic_approx: critic+mosaic_approx
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"

@@ -168,16 +168,16 @@ RECIPES: dict[str, Recipe] = {
         params=(("seeds", "1,5"), ("variants", "default,hoist,bf16,bf16_act,unroll20"),
                 ("iters", "100"), ("workers", "5"))),
     "chain": Recipe(
-        "the whole-chain kernel (both layouts, exact and approx_math) alone against the per-step "
-        "one, then in training at 5 seeds beside the default and mosaic_approx, with and without "
-        "the fused critic reads; ~10 minutes",
+        "the whole-chain kernel (exact and approx_math) alone against the per-step one, then in "
+        "training at 5 seeds beside the default and mosaic_approx, with and without the fused "
+        "critic reads; ~10 minutes",
         (Step("benchmarks.kernel_sweep", "--block-rows 128 --col-tiles 0 --tile-loops 0 --mosaic "
-              "2x2a --whole-chain 2x2a,2x2ao,2x2,2x2o --out {out}/kernel_sweep.jsonl", 0.35,
+              "2x2a --whole-chain 2x2a,2x2 --out {out}/kernel_sweep.jsonl", 0.35,
               "kernel_sweep.log", env=tuple(CACHE_ENV.items())),
          Step("benchmarks.levers", "--env ant --seeds 5 --variants default,mosaic_approx,"
-              "critic+mosaic_approx,chain+mosaic_approx,chain+critic+mosaic_approx,"
-              "chain_cols+mosaic_approx --iters 100 --compile-workers 8 "
-              "--out {out}/levers.jsonl", 1.0, "levers.log", env=tuple(CACHE_ENV.items())))),
+              "critic+mosaic_approx,chain+mosaic_approx,chain+critic+mosaic_approx --iters 100 "
+              "--compile-workers 8 --out {out}/levers.jsonl", 1.0, "levers.log",
+              env=tuple(CACHE_ENV.items())))),
     "scaling": Recipe(
         "esac_flow throughput against seeds in one program (paper protocol; bf16 at 5) and envs",
         (Step("benchmarks.scaling", "--env ant --seeds {seeds} --num-envs {envs} --precision "

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from esac_mjx import cli_flags, presets, resume, rundir
-from esac_mjx.config import ESACConfig
+from esac_mjx.config import ESACConfig, without_retired
 from esac_mjx.envs import default_episode_length, known_envs
 
 DEFAULTS = {"env": "point_mass", "preset": "quick", "num_timesteps": 20_000, "num_envs": 4,
@@ -138,6 +138,8 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
             with open(os.path.join(args.resume, "config.json")) as fh:
                 saved = json.load(fh)
             saved["cli"], saved["config"], saved["overrides"]  # all three are needed
+            saved["config"] = without_retired(dict(saved["config"]))
+            saved["overrides"] = without_retired(dict(saved["overrides"]))
         except (OSError, ValueError, KeyError, TypeError):
             raise UsageError(f"--resume {args.resume!r}: its config.json is unreadable") from None
         try:

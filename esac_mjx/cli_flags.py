@@ -10,7 +10,7 @@ import os
 from typing import Any
 
 from esac_mjx import presets
-from esac_mjx.config import ESACConfig, field_docs
+from esac_mjx.config import ESACConfig, field_docs, without_retired
 
 WANDB_MODES = ("offline", "online", "disabled")
 # config.json's "cli": the esac-train arguments that, with the config, define a run.
@@ -140,6 +140,8 @@ def read_config_file(path: str) -> dict[str, Any]:
         entries = saved.get(part) or {}
         if not isinstance(entries, dict):
             raise ValueError(f"--config {path!r}: \"{part}\" is not an object")
+        if part != "cli":
+            entries = without_retired(entries)
         unknown = sorted(set(entries) - set(known))
         if unknown:
             raise ValueError(f"--config {path!r}: unknown \"{part}\" entries {unknown}; known: "

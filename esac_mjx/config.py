@@ -15,21 +15,26 @@ PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
 POLICY_SHARINGS = ("independent", "backbone")
 EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
+FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
-FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "chain_layout", "hoist_first_layer", "fused_critic")
+                  "hoist_first_layer", "fused_critic")
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
+# Execution-only fields since removed. Run directories that name them still load and resume:
+# whatever value they held, the function computed was the one computed today.
+RETIRED_FIELDS = ("chain_layout",)
+
+
+def without_retired(fields: dict[str, Any]) -> dict[str, Any]:
+    """`fields` (a saved config or its overrides) less RETIRED_FIELDS."""
+    return {k: v for k, v in fields.items() if k not in RETIRED_FIELDS}
 
 
 def mosaic_hidden_ok(hidden: tuple[int, ...] | list[int]) -> bool:
     """Whether the Mosaic kernels run these hidden layers: one width, a multiple of 64 up to 256."""
     return (len(hidden) > 0 and len(set(hidden)) == 1 and hidden[0] % MOSAIC_HIDDEN_STEP == 0
             and hidden[0] <= MOSAIC_MAX_HIDDEN)
-
-
-CHAIN_LAYOUTS = ("rows", "columns")  # kernels_chain's weight tiles (columns: overlap=True)
 
 
 def _f(default: Any, doc: str, **kw: Any) -> Any:
@@ -130,10 +135,6 @@ class ESACConfig:
                             "evaluation's scores) run the same Mosaic MLP kernel; the critic "
                             "loss and SAC's actor loss stay differentiable XLA. Needs "
                             "critic_hidden of one width, a multiple of 64 up to 256")
-    chain_layout: str = _f("rows", "fused_chain's weight tiles: 'rows' (64-row slices summed into "
-                           "one accumulator, Mish once a layer is in) or 'columns' (64-column "
-                           "slices, each chunk's Mish while the next chunk's MMA runs); the same "
-                           "function")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "
@@ -255,8 +256,6 @@ class ESACConfig:
                              f"64 up to 256; got fused_sampling={self.fused_sampling!r}, "
                              f"fused_kernel={self.fused_kernel!r}, "
                              f"critic_hidden={self.critic_hidden!r}")
-        if self.chain_layout not in CHAIN_LAYOUTS:
-            raise ValueError(f"chain_layout={self.chain_layout!r}; allowed: {CHAIN_LAYOUTS}")
         if self.fused_chain and not (self.mosaic_sampling and self.backbone == "flow"
                                      and self.prior_scale == 0):
             raise ValueError(f"fused_chain=True needs fused_sampling=True, fused_kernel 'mosaic' "

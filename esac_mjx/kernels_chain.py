@@ -44,27 +44,19 @@ _DT = jnp.bfloat16
 
 
 def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
-               warpgroups: int = WARPGROUPS, overlap: bool = False) -> int:
+               warpgroups: int = WARPGROUPS) -> int:
     """Shared memory of one program's buffers, barriers aside: the s and [x | e] tiles, the
     hidden activations, W_out, the ring, the biases and e(t) table, the x and v staging."""
     rows = ROWS * warpgroups
-    bf16 = 2 * (2 * rows * TILE_K + rows * hidden + hidden * TILE_K
-                + slots * _slot_rows(hidden, overlap) * TILE_K)
+    bf16 = 2 * (2 * rows * TILE_K + rows * hidden + hidden * TILE_K + slots * TILE_K * hidden)
     f32 = 4 * (n_hidden * hidden + TILE_K + T * TILE_K + 2 * rows * _pad8(d_act))
     return bf16 + f32
 
 
-def tiles_per_step(widths: Sequence[int], overlap: bool = False) -> int:
-    """Weight tiles a chain step streams (W_out stays resident): by rows, W0's two (the s rows,
-    the [x | e] rows) and hidden / 64 for each hidden-to-hidden layer; by columns (`overlap`),
-    hidden / 64 for every hidden layer."""
-    n = widths[0] // TILE_K
-    return (len(widths) - 1) * n if overlap else 2 + (len(widths) - 2) * n
-
-
-def _slot_rows(hidden: int, overlap: bool) -> int:
-    """A ring slot holds 64 x hidden (rows of W) or, by columns, hidden x 64 (W0's: 128 x 64)."""
-    return max(hidden, 2 * TILE_K) if overlap else hidden
+def tiles_per_step(widths: Sequence[int]) -> int:
+    """Weight tiles a chain step streams (W_out stays resident): W0's two (the s rows, the
+    [x | e] rows), then hidden / 64 for each hidden-to-hidden layer."""
+    return 2 + (len(widths) - 2) * (widths[0] // TILE_K)
 
 
 def check_dims(d_state: int, d_act: int, temb: int) -> None:
@@ -77,18 +69,18 @@ def check_dims(d_state: int, d_act: int, temb: int) -> None:
 
 
 def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
-                 slots: int, warpgroups: int = WARPGROUPS, overlap: bool = False) -> None:
+                 slots: int, warpgroups: int = WARPGROUPS) -> None:
     """ValueError naming what the chain kernel cannot run."""
     hidden = check_hidden("mosaic_flow_chain", widths)
     if widths[-1] != d_act:
         raise ValueError(f"mosaic_flow_chain needs an output of d_act={d_act}; got {widths[-1]}")
     check_dims(d_state, d_act, temb)
-    per_step = tiles_per_step(widths, overlap)
+    per_step = tiles_per_step(widths)
     if warpgroups not in (1, 2) or slots < 1 or per_step % slots:
         raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and a number of slots that "
                          f"divides the {per_step} weight tiles of a step; got "
                          f"warpgroups={warpgroups}, slots={slots}")
-    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups, overlap)
+    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups)
     if need > SMEM_LIMIT:
         raise ValueError(f"mosaic_flow_chain at hidden={hidden[0]}, T={T}, slots={slots}, "
                          f"warpgroups={warpgroups} needs {need} bytes of shared memory; an H100 SM "
@@ -96,7 +88,7 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
 
 
 def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
-          interpreted: bool, overlap: bool, n_layers: int, *refs):
+          interpreted: bool, n_layers: int, *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of chain g, all T steps."""
     s_g, x0_g, e_g = refs[:3]
     w_g = refs[3:3 + n_layers]
@@ -129,44 +121,33 @@ def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
                       collective_axes="wg")
     for b in range(5):
         plgpu.barrier_wait(fixed.at[b])
-    hidden = h_s.shape[1]
-    slot = (_slot_rows(hidden, True), TILE_K) if overlap else (TILE_K, hidden)
-    pl.run_scoped(functools.partial(_steps, T, points, slots, approx, interpreted, overlap, w_g,
-                                    out_g, s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s,
-                                    full, empty, g, r, wg, wgs, x),
-                  plgpu.SMEM((slots, *slot), _DT, transforms=_swizzled()),
+    pl.run_scoped(functools.partial(_steps, T, points, slots, approx, interpreted, w_g, out_g,
+                                    s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full,
+                                    empty, g, r, wg, wgs, x),
+                  plgpu.SMEM((slots, TILE_K, h_s.shape[1]), _DT, transforms=_swizzled()),
                   collective_axes="wg")
 
 
-def _steps(T, points, slots, approx, interpreted, overlap, w_g, out_g, s_s, xe_s, h_s, w_out_s,
-           b_s, b_out_s, e_s, ox_s, ov_s, full, empty, g, r, wg, wgs, x, ring) -> None:
+def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_out_s, b_s,
+           b_out_s, e_s, ox_s, ov_s, full, empty, g, r, wg, wgs, x, ring) -> None:
     """The T Euler steps of one program's rows, from x (f32 registers, WGMMA layout, padded to
     64 columns), their weights streamed through `ring`. out_g's columns: the final x, then x and
-    v at each TIDE point, d_o (d_act rounded up to 8) each. By rows, a layer's tiles are K
-    slices summed into one accumulator, and Mish runs once all are in; by columns (`overlap`),
-    each tile makes 64 output columns whole, so a chunk's Mish runs while the tensor cores work
-    on the next chunk's MMA."""
+    v at each TIDE point, d_o (d_act rounded up to 8) each. A layer's tiles are 64-row K slices
+    summed into one accumulator, and Mish runs once all are in."""
     mine = pl.ds(wg * ROWS, ROWS)
     row0 = r * ROWS * wgs + wg * ROWS
     hidden, d_o = h_s.shape[1], ox_s.shape[1]
     act = mish_rsqrt if approx else mish
-    # one step's streamed tiles in order, (layer, tile, its rows): by rows, W0's two are its s
-    # rows and its [x | e] rows; by columns, layer l's arrive as (columns, K, 64) blocks. Every
-    # step streams the same n tiles again, tile j through slot j % slots (slots divides n), so
-    # the steps can be one loop
-    if overlap:
-        tiles = [(layer, k, w_g[layer].shape[2]) for layer in range(len(w_g))
-                 for k in range(w_g[layer].shape[1])]
-    else:
-        tiles = [(layer, k, TILE_K) for layer in range(len(w_g))
-                 for k in range(w_g[layer].shape[1] // TILE_K)]
+    # one step's streamed tiles in order, (layer, K tile): W0's two are its s rows and its
+    # [x | e] rows; every step streams the same n tiles again, tile j through slot j % slots
+    # (slots divides n), so the steps can be one loop
+    tiles = [(layer, k) for layer in range(len(w_g)) for k in range(w_g[layer].shape[1] // TILE_K)]
     n = len(tiles)
 
     def issue(j: int) -> None:
-        layer, k, rows = tiles[j % n]
-        src = w_g[layer].at[g, k] if overlap else w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)]
-        dst = ring.at[j % slots, pl.ds(0, rows)] if overlap else ring.at[j % slots]
-        plgpu.copy_gmem_to_smem(src, dst, full.at[j % slots])
+        layer, k = tiles[j % n]
+        plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[j % slots],
+                                full.at[j % slots])
 
     def release(j: int, step) -> None:
         """This warpgroup is done reading tile j of `step`; once both are, its slot takes the
@@ -199,46 +180,12 @@ def _steps(T, points, slots, approx, interpreted, overlap, w_g, out_g, s_s, xe_s
             return acc[...]
         return pl.run_scoped(run, plgpu.ACC((ROWS, hidden), jnp.float32))
 
-    def by_columns(layer: int, j0: int, step) -> None:
-        """Layer `layer` as hidden / 64 column chunks, one tile each: chunk c's MMA in flight
-        while chunk c - 1's Mish runs; the outputs go to h_s once every MMA has read it."""
-        srcs = ([(s_s.at[mine], 0, TILE_K), (xe_s.at[mine], TILE_K, TILE_K)] if layer == 0
-                else [(h_s.at[mine], 0, hidden)])
-        chunks = hidden // TILE_K
-
-        def epilogue(acc, c: int):
-            bias = _columns(b_s.at[layer, pl.ds(c * TILE_K, TILE_K)], interpreted)
-            return act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
-
-        def run(*accs):
-            outs = []
-            for c in range(chunks):
-                slot = (j0 + c) % slots
-                plgpu.barrier_wait(full.at[slot])
-                for a, row, k in srcs:
-                    plgpu.wgmma(accs[c], a, ring.at[slot, pl.ds(row, k)])
-                if c:  # chunk c - 1's MMAs done, chunk c's left in flight (acc[...] waits for all)
-                    done = plgpu.wgmma_accumulator_load(accs[c - 1], wait_n=len(srcs))
-                    release(j0 + c - 1, step)
-                    outs.append(epilogue(done, c - 1))
-            plgpu.wgmma_wait(0)
-            release(j0 + chunks - 1, step)
-            return [*outs, epilogue(accs[-1][...], chunks - 1)]
-
-        outs = pl.run_scoped(run, *[plgpu.ACC((ROWS, TILE_K), jnp.float32)] * chunks)
-        for c, o in enumerate(outs):  # only this warpgroup's rows, as below
-            h_s[mine, pl.ds(c * TILE_K, TILE_K)] = o
-        plgpu.commit_smem()
-
     def one_step(step, x):
         e = _columns(e_s.at[step], interpreted)
         xe_s[mine] = (x + jax.lax.broadcast_in_dim(e, x.shape, [1])).astype(_DT)
         plgpu.commit_smem()  # the stores, before the tensor cores read them
         j = 0
-        for layer in range(len(w_g) if overlap else 0):
-            by_columns(layer, j, step)
-            j += hidden // TILE_K
-        for layer in range(0 if overlap else len(w_g)):
+        for layer in range(len(w_g)):
             n_k = w_g[layer].shape[1] // TILE_K
             srcs = ([(s_s, 0), (xe_s, 0)] if layer == 0
                     else [(h_s, k * TILE_K) for k in range(n_k)])
@@ -267,7 +214,7 @@ def _steps(T, points, slots, approx, interpreted, overlap, w_g, out_g, s_s, xe_s
 
 
 def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int, wgs: int,
-             approx: bool, overlap: bool, interpret) -> jax.Array:
+             approx: bool, interpret) -> jax.Array:
     """s (G, R, d_s), x0 (G, R, d_a), e (G, T, temb), kernels[i] (G, a, b) with W0's rows in
     the order [s, x, e], biases[i] (G, b) -> (G, R, (1 + 2 P) d_o) f32: the final x, then x and
     v at each of the P points."""
@@ -284,9 +231,6 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     w0_xe = jnp.pad(w0[:, d_s:], ((0, 0), (0, TILE_K - d_a - temb), (0, 0)))
     ws = [jnp.concatenate([w0_s, w0_xe], axis=1).astype(_DT)]
     ws += [k.astype(_DT) for k in kernels[1:-1]]
-    if overlap:  # (G, K, H) -> (G, H / 64, K, 64): one tile per 64 output columns
-        ws = [w.reshape(G, w.shape[1], hidden // TILE_K, TILE_K).transpose(0, 2, 1, 3)
-              for w in ws]
     w_out = jnp.pad(kernels[-1], ((0, 0), (0, 0), (0, TILE_K - d_a))).astype(_DT)
     b = jnp.stack([bb.astype(jnp.float32) for bb in biases[:-1]], axis=1)      # (G, L, H)
     b_out = jnp.pad(biases[-1].astype(jnp.float32), ((0, 0), (0, TILE_K - d_a)))[:, None]
@@ -294,8 +238,7 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     e_cols = jnp.pad(e.astype(jnp.float32), ((0, 0), (0, 0), (d_a, TILE_K - d_a - temb)))
     sw = _swizzled()
     call = launch(
-        functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), overlap,
-                          n_hidden),
+        functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), n_hidden),
         out_type=jax.ShapeDtypeStruct((G, Rp, (1 + 2 * len(points)) * d_o), jnp.float32),
         scratch_types=[
             plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # s
@@ -316,25 +259,23 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
 
 
 @functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
-                                             "overlap", "interpret"))
+                                             "interpret"))
 def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
                       biases: Sequence[jax.Array], *, points: tuple[int, ...], slots: int = 2,
-                      warpgroups: int = WARPGROUPS, approx_math: bool = False,
-                      overlap: bool = False, interpret=None
+                      warpgroups: int = WARPGROUPS, approx_math: bool = False, interpret=None
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
     d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
     layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation (as
-    `kernels_mosaic.mosaic_mlp`), the update in f32. `overlap`: the hidden layers' weights
-    stream by 64-column tiles, so each chunk's Mish overlaps the next chunk's MMA (`_steps`).
-    `slots`: weight tiles in flight, at most; the largest number that divides a step's tiles
-    (`tiles_per_step`) is used. Returns the final x (..., d_a), unclipped, and x and v at the
-    steps `points` (call order), each (P, ..., d_a). Under jax.vmap the mapped weights (heads,
-    seeds) become the kernel's chain axis: one launch."""
+    `kernels_mosaic.mosaic_mlp`), the update in f32. `slots`: weight tiles in flight, at most;
+    the largest number that divides a step's tiles (`tiles_per_step`) is used. Returns the final
+    x (..., d_a), unclipped, and x and v at the steps `points` (call order), each (P, ..., d_a).
+    Under jax.vmap the mapped weights (heads, seeds) become the kernel's chain axis: one
+    launch."""
     T = e.shape[0]
     widths = [k.shape[1] for k in kernels]
-    slots = max(d for d in range(1, slots + 1) if tiles_per_step(widths, overlap) % d == 0)
-    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], widths, T, slots, warpgroups, overlap)
+    slots = max(d for d in range(1, slots + 1) if tiles_per_step(widths) % d == 0)
+    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], widths, T, slots, warpgroups)
     if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
         raise ValueError(f"points={points}: increasing step indices in [0, {T})")
     if interpret is None and jax.default_backend() == "cpu":
@@ -342,7 +283,7 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
         interpret = InterpretGPUParams()
     lead, d_a = x0.shape[:-1], x0.shape[-1]
     s = jnp.broadcast_to(s, (*lead, s.shape[-1]))
-    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), bool(overlap), interpret)
+    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), interpret)
     out = grouped((s.reshape(1, -1, s.shape[-1]), x0.reshape(1, -1, d_a)),
                   (e[None], [k[None] for k in kernels], [b[None] for b in biases]))
     d_o = _pad8(d_a)
@@ -352,6 +293,5 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
 
 
 @functools.cache
-def _folding(T, points, slots, wgs, approx, overlap, interpret):
-    return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, overlap,
-                                            interpret))
+def _folding(T, points, slots, wgs, approx, interpret):
+    return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, interpret))

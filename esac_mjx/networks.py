@@ -83,7 +83,6 @@ class PolicyNet(nn.Module):
     kernel: str = "triton"  # which fused kernel: "mosaic*" = kernels_mosaic.mosaic_mlp
     hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
     chain: bool = False  # with a mosaic kernel: flow chains run whole (`policy_flow_chain`)
-    chain_layout: str = "rows"  # kernels_chain's weight tiles ("columns": overlap=True)
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
@@ -142,7 +141,7 @@ def policy_flow_chain(net: PolicyNet, params: Params, s: jax.Array, x0: jax.Arra
     ks, bs = kernels.mlp_layers(p["MLP_0"])
     return kernels_chain.mosaic_flow_chain(
         s, x0, _time_embedding(net, p, times, x0.dtype), ks, bs, points=points,
-        approx_math=net.kernel == "mosaic_approx", overlap=net.chain_layout == "columns")
+        approx_math=net.kernel == "mosaic_approx")
 
 
 def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Array:
@@ -269,7 +268,7 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
     net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale,
                     cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer,
-                    cfg.fused_chain, cfg.chain_layout)
+                    cfg.fused_chain)
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 

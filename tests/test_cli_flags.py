@@ -173,6 +173,26 @@ def test_config_file_plans_a_new_run(tiny_run, tmp_path, fake_wandb):
     assert changed == {"wandb": (None, True), "wandb_mode": (None, "offline")}
 
 
+def test_runs_that_name_a_retired_field_still_plan(tiny_run, tmp_path):
+    """A run directory written while an execution-only field existed (config.RETIRED_FIELDS)
+    plans a new run from its config.json, and resumes, as if the field were not there."""
+    import shutil
+
+    from esac_mjx.config import RETIRED_FIELDS
+    run = tmp_path / "old"
+    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("*.lock"))
+    saved = json.loads((run / "config.json").read_text())
+    want = presets.get(saved["cli"]["preset"], **saved["overrides"])
+    for part in ("config", "overrides"):
+        saved[part].update({f: "columns" for f in RETIRED_FIELDS})
+    (run / "config.json").write_text(json.dumps(saved))
+    for argv in (["--config", str(run), "--logdir", str(tmp_path / "new")],
+                 ["--resume", str(run)]):
+        args = cli.build_parser().parse_args(argv)
+        _, cfg, overrides, _, changed = cli._plan(args, argv)
+        assert cfg == want and not set(RETIRED_FIELDS) & set(overrides) and changed == {}, argv
+
+
 def test_wandb_refusals(tmp_path, capsys, monkeypatch):
     d = tmp_path / "run"
     monkeypatch.setitem(sys.modules, "wandb", None)  # `import wandb` fails as if absent

@@ -103,7 +103,7 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
 @pytest.mark.parametrize("kernel,chain,call", [
     ("triton", False, r"custom_call @__gpu\$xla\.gpu\.triton"),
     ("mosaic", False, r"custom_call @mosaic_gpu"),
-    ("mosaic", "rows", r"custom_call @mosaic_gpu")])
+    ("mosaic", True, r"custom_call @mosaic_gpu")])
 def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypatch, kernel,
                                                                         chain, call):
     """The whole epoch program of a fused_sampling config, lowered for CUDA here as on a GPU
@@ -117,8 +117,7 @@ def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypat
     from esac_mjx.train import make_train, seed_keys
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # as on a GPU, from the start
     cfg = presets.get("quick", fused_sampling=True, fused_kernel=kernel, precision="bf16",
-                      hidden=(64, 64), fused_chain=bool(chain),
-                      chain_layout=chain or "rows")
+                      hidden=(64, 64), fused_chain=chain)
     tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                     num_timesteps=200, num_eval_envs=2)
     ts = tr.init(seed_keys(0, 1))

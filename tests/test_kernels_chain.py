@@ -56,15 +56,14 @@ def _inputs(key, lead, T, d_a=D_A):
     return s, x0, e
 
 
-@pytest.mark.parametrize("overlap", [False, True])
-def test_interpreted_chain_matches_float64_and_folds_vmap(overlap):
+def test_interpreted_chain_matches_float64_and_folds_vmap():
     """One warpgroup (see test_kernels_mosaic); 70 rows pad to a whole program; T = 4 steps of
-    6 streamed tiles (by rows or by columns) through 2 slots; the points' x and v and the final
-    x. A 3-wide action (Hopper's) pads to 8 output columns."""
+    6 streamed tiles through 2 slots; the points' x and v and the final x. A 3-wide action
+    (Hopper's) pads to 8 output columns."""
     key = jax.random.PRNGKey(0)
     pts = (0, 2)
     run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=pts,  # noqa: E731
-                                                     warpgroups=1, overlap=overlap)
+                                                     warpgroups=1)
     ks, bs = _params(key)
     s, x0, e = _inputs(key, (70,), 4)
     for got, want in zip(run(s, x0, e, ks, bs), _reference(s, x0, e, ks, bs, pts)):
@@ -92,14 +91,13 @@ def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     heads = lambda shape: jnp.zeros((5, *shape))  # noqa: E731
     ks = [heads((a, b)) for a, b in zip(dims[:-1], dims[1:])]
     bs = [heads((b,)) for b in dims[1:]]
-    for overlap in (False, True):
-        run = lambda s, x, e, k, b, o=overlap: kc.mosaic_flow_chain(  # noqa: E731
-            s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True, overlap=o)
-        args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
-        text = kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
-        assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
-        assert "ex2.approx" in text
-        assert kc.smem_bytes(T, H, 3, D_A, 2, overlap=overlap) < kc.SMEM_LIMIT
+    run = lambda s, x, e, k, b: kc.mosaic_flow_chain(  # noqa: E731
+        s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True)
+    args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
+    text = kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
+    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+    assert "ex2.approx" in text
+    assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
 
 
 def test_shared_memory_count_by_hand():
@@ -107,10 +105,6 @@ def test_shared_memory_count_by_hand():
     # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
     bf16 = 2 * (2 * 8192 + 32768 + 16384 + 2 * 16384)
     assert kc.smem_bytes(20, 256, 3, 8, 2) == bf16 + 4 * (768 + 64 + 1280 + 2 * 1024)
-    # by columns a slot is 256 x 64, the same bytes; at hidden 64 it holds W0's 128 rows
-    assert kc.smem_bytes(20, 256, 3, 8, 2, overlap=True) == kc.smem_bytes(20, 256, 3, 8, 2)
-    assert kc.smem_bytes(4, 64, 2, 8, 1, 1, overlap=True) == 2 * (
-        2 * 4096 + 4096 + 4096 + 128 * 64) + 4 * (128 + 64 + 256 + 2 * 512)
 
 
 def test_refusals_name_the_value():
@@ -129,14 +123,12 @@ def test_refusals_name_the_value():
     with pytest.raises(ValueError, match=r"slots=5.*needs \d+ bytes"):
         kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 20, 5)
     assert kc.tiles_per_step((256, 256, 256, 8)) == 10 and kc.tiles_per_step((64, 64, 3)) == 3
-    assert kc.tiles_per_step((256, 256, 256, 8), overlap=True) == 12
 
 
-@pytest.mark.parametrize("layout", ["rows", "columns"])
-def test_sampling_chains_run_whole_under_fused_chain(monkeypatch, layout):
-    """fused_chain=True: sample_heads runs each head's flow chain as one kernels_chain launch (in
-    the config's chain_layout), and its actions and TIDE trajectory (x, time, v at each point, in
-    TIDE order) are the per-step mosaic path's; both interpreted, one warpgroup."""
+def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
+    """fused_chain=True: sample_heads runs each head's flow chain as one kernels_chain launch,
+    and its actions and TIDE trajectory (x, time, v at each point, in TIDE order) are the
+    per-step mosaic path's; both interpreted, one warpgroup."""
     import functools
 
     from esac_mjx import kernels_mosaic, presets
@@ -148,21 +140,18 @@ def test_sampling_chains_run_whole_under_fused_chain(monkeypatch, layout):
     monkeypatch.setattr(kernels_mosaic, "mosaic_mlp",
                         functools.partial(kernels_mosaic.mosaic_mlp, warpgroups=1))
     monkeypatch.setattr(kc, "mosaic_flow_chain",
-                        lambda *a, **k: calls.append((k["points"], k["overlap"]))
-                        or whole(*a, warpgroups=1, **k))
+                        lambda *a, **k: calls.append(k["points"]) or whole(*a, warpgroups=1, **k))
     out = []
     for chain in (False, True):
         cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
-                          fused_chain=chain, chain_layout=layout, hidden=(64, 64),
-                          denoise_steps=4)
+                          fused_chain=chain, hidden=(64, 64), denoise_steps=4)
         net = make_policy_net(cfg, 3)
         params = init_stacked(net, jax.random.PRNGKey(0), cfg.num_heads, jnp.zeros((1, 3)),
                               jnp.zeros((1,)), jnp.zeros((1, 6)))
         s = jax.random.normal(jax.random.PRNGKey(2), (5, 1, 6))
         out.append(sample_heads(make_generative(cfg), net, params, s, jax.random.PRNGKey(1),
                                 (5, 7, 3)))
-    # once, for all heads; TIDE's points n = 0..3 are calls 3..0
-    assert calls == [((0, 1, 2, 3), layout == "columns")]
+    assert calls == [(0, 1, 2, 3)]  # once, for all heads; TIDE's points n = 0..3 are calls 3..0
     (a0, t0), (a1, t1) = out
     assert a1.shape == (cfg.num_heads, 5, 7, 3) and t1.x.shape == (cfg.num_heads, 4, 5, 7, 3)
     np.testing.assert_allclose(np.asarray(t1.time), np.asarray(t0.time))
@@ -179,8 +168,6 @@ def test_fused_chain_refusals_name_the_values():
     with pytest.raises(ValueError, match=r"fused_chain=True needs.*backbone='diffusion'"):
         presets.get("quick", backbone="diffusion", precision="bf16", fused_sampling=True,
                     fused_kernel="mosaic", fused_chain=True)
-    with pytest.raises(ValueError, match=r"chain_layout='diagonal'; allowed: \('rows', "):
-        presets.get("quick", chain_layout="diagonal")
     from esac_mjx.agent import Agent
     chain = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
                         fused_chain=True)
