@@ -60,6 +60,11 @@ def main(argv=None) -> int:
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
                         "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a); "
                         "'' none")
+    p.add_argument("--critic-fan-in", type=int, default=0,
+                   help="also time one no-gradient critic read, 2K critics (esac_flow's "
+                        "critic_hidden, one output) on --rows rows each with this fan-in (Ant: "
+                        "27 + 8), XLA bf16 against each --mosaic variant (fused_critic's "
+                        "launch and its GPU parity check); 0: none")
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     variants = {}
@@ -100,6 +105,8 @@ def main(argv=None) -> int:
             _variant(emit, {"path": "mosaic", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx, "narrow_out": narrow}, hopper,
                      plain, params, (x, ks, bs), gpu)
+        if prec == "bf16" and a.critic_fan_in > 0:
+            _critic_reads(emit, cfg, a.rows, a.critic_fan_in, mosaic, gpu)
         for wgs, slots, approx, _ in (whole if prec == "bf16" else []):
             one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
@@ -141,6 +148,35 @@ def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool):
             [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx)
         return xT
     return one
+
+
+def _critic_reads(emit, cfg, rows: int, fan_in: int, mosaic, gpu: bool) -> None:
+    """One read of the policy loss's candidate weights: 2K critics, `rows` rows each, one output;
+    XLA bf16 and each Mosaic variant (rows: path xla_critic / mosaic_critic; `tflops_per_s`
+    there counts the policy chain's FLOPs, so only `ms` and `max_abs_diff` speak for the
+    read)."""
+    C = 2 * cfg.num_heads
+    net = MLP(cfg.critic_hidden, 1, cfg.activation, "bf16")
+    x = jax.random.normal(jax.random.PRNGKey(2), (C, rows, fan_in))
+    params = jax.vmap(lambda k: net.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(3), C))
+    plain = jax.jit(jax.vmap(net.apply))
+    base = {"precision": "bf16", "critics": C, "critic_fan_in": fan_in,
+            "critic_hidden": list(cfg.critic_hidden)}
+    emit({"path": "xla_critic", **base, "ms_read": 1e3 * timeit(plain, params, x)} if gpu
+         else {"path": "xla_critic", **base})
+    ks, bs = kernels.mlp_layers(params["params"])
+    for wgs, slots, approx, narrow in mosaic:
+        read = jax.jit(jax.vmap(lambda x_, k_, b_: kernels_mosaic.mosaic_mlp(
+            x_, k_, b_, slots=slots, warpgroups=wgs, approx_math=approx, narrow_out=narrow)))
+        try:
+            dt = timeit(read, x, ks, bs) if gpu else None
+            err = float(jnp.abs(read(x, ks, bs) - plain(params, x)).max())
+            emit({"path": "mosaic_critic", **base, "warpgroups": wgs, "slots": slots,
+                  "approx_math": approx, "narrow_out": narrow, "max_abs_diff": err,
+                  **({"ms_read": 1e3 * dt} if dt is not None else {})})
+        except Exception as e:  # says why a variant cannot run, and the sweep goes on
+            emit({"path": "mosaic_critic", **base, "warpgroups": wgs, "slots": slots,
+                  **error_row(e)})
 
 
 def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:

@@ -168,11 +168,12 @@ RECIPES: dict[str, Recipe] = {
         params=(("seeds", "1,5"), ("variants", "default,hoist,bf16,bf16_act,unroll20"),
                 ("iters", "100"), ("workers", "5"))),
     "chain": Recipe(
-        "the whole-chain kernel (exact and approx_math) alone against the per-step one, then in "
+        "the whole-chain kernel (exact and approx_math) alone against the per-step one, and the "
+        "fused critic read against XLA's (its GPU parity check), then in "
         "training at 5 seeds beside the default and mosaic_approx, with and without the fused "
         "critic reads; ~10 minutes",
         (Step("benchmarks.kernel_sweep", "--block-rows 128 --col-tiles 0 --tile-loops 0 --mosaic "
-              "2x2a --whole-chain 2x2a,2x2 --out {out}/kernel_sweep.jsonl", 0.35,
+              "2x2a --whole-chain 2x2a,2x2 --critic-fan-in 35 --out {out}/kernel_sweep.jsonl", 0.35,
               "kernel_sweep.log", env=tuple(CACHE_ENV.items())),
          Step("benchmarks.levers", "--env ant --seeds 5 --variants default,mosaic_approx,"
               "critic+mosaic_approx,chain+mosaic_approx,chain+critic+mosaic_approx --iters 100 "

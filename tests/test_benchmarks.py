@@ -215,6 +215,25 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
     assert all(r["ms"] > 0 for r in rows if r.get("path") == "xla")
 
 
+def test_kernel_sweep_critic_read_agrees_with_plain_xla(tmp_path):
+    """--critic-fan-in adds fused_critic's read: 2K critics through the interpreted Mosaic
+    kernel against XLA bf16 (on a GPU, the same row is the read's parity check)."""
+    import json
+
+    from benchmarks import kernel_sweep
+    from esac_mjx import presets
+    out = tmp_path / "k.jsonl"
+    assert kernel_sweep.main(["--rows", "16", "--fan-in", "11", "--out-dim", "3", "--block-rows",
+                              "16", "--col-tiles", "0", "--tile-loops", "0", "--chain-steps", "1",
+                              "--mosaic", "1x2", "--critic-fan-in", "5", "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    xla = [r for r in rows if r.get("path") == "xla_critic"]
+    fused = [r for r in rows if r.get("path") == "mosaic_critic"]
+    assert len(xla) == 1 and xla[0]["critics"] == 2 * presets.get("esac_flow").num_heads
+    assert len(fused) == 1 and fused[0]["critic_fan_in"] == 5, fused
+    assert fused[0]["max_abs_diff"] < 5e-2, fused  # bf16 roundings, summed in another order
+
+
 def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, capsys):
     from benchmarks import kernel_sweep
     assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True, False)
