@@ -11,6 +11,7 @@ which made the kernel look faster than it is there."""
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import sys
 import time
@@ -82,9 +83,9 @@ def main(argv=None) -> int:
     ceil = matmul_ceilings(8192 if gpu else 1024)
     device = device_name()
 
-    def emit(row: dict[str, Any], dt: float | None = None) -> None:
+    def emit(row: dict[str, Any], dt: float | None = None, work: float = flops) -> None:
         if dt is not None:
-            row |= {"ms": 1e3 * dt, "tflops_per_s": flops / dt / 1e12}
+            row |= {"ms": 1e3 * dt, "tflops_per_s": work / dt / 1e12}
         emit_row(a.out, {"device": device, "date": time.strftime("%Y-%m-%d"), "heads": K,
                          "rows_per_head": a.rows, "fan_in": a.fan_in, "hidden": list(hidden),
                          "chain_steps": a.chain_steps, **row})
@@ -152,31 +153,25 @@ def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool):
 
 def _critic_reads(emit, cfg, rows: int, fan_in: int, mosaic, gpu: bool) -> None:
     """One read of the policy loss's candidate weights: 2K critics, `rows` rows each, one output;
-    XLA bf16 and each Mosaic variant (rows: path xla_critic / mosaic_critic; `tflops_per_s`
-    there counts the policy chain's FLOPs, so only `ms` and `max_abs_diff` speak for the
-    read)."""
+    XLA bf16 and each Mosaic variant (rows: path xla_critic / mosaic_critic, their TFLOP/s the
+    read's own)."""
     C = 2 * cfg.num_heads
     net = MLP(cfg.critic_hidden, 1, cfg.activation, "bf16")
     x = jax.random.normal(jax.random.PRNGKey(2), (C, rows, fan_in))
     params = jax.vmap(lambda k: net.init(k, x[0]))(jax.random.split(jax.random.PRNGKey(3), C))
     plain = jax.jit(jax.vmap(net.apply))
+    work = C * rows * mlp_flops(fan_in, cfg.critic_hidden, 1)
+    critic_emit = functools.partial(emit, work=work)
     base = {"precision": "bf16", "critics": C, "critic_fan_in": fan_in,
             "critic_hidden": list(cfg.critic_hidden)}
-    emit({"path": "xla_critic", **base, "ms_read": 1e3 * timeit(plain, params, x)} if gpu
-         else {"path": "xla_critic", **base})
+    critic_emit({"path": "xla_critic", **base}, timeit(plain, params, x))
     ks, bs = kernels.mlp_layers(params["params"])
     for wgs, slots, approx, narrow in mosaic:
         read = jax.jit(jax.vmap(lambda x_, k_, b_: kernels_mosaic.mosaic_mlp(
             x_, k_, b_, slots=slots, warpgroups=wgs, approx_math=approx, narrow_out=narrow)))
-        try:
-            dt = timeit(read, x, ks, bs) if gpu else None
-            err = float(jnp.abs(read(x, ks, bs) - plain(params, x)).max())
-            emit({"path": "mosaic_critic", **base, "warpgroups": wgs, "slots": slots,
-                  "approx_math": approx, "narrow_out": narrow, "max_abs_diff": err,
-                  **({"ms_read": 1e3 * dt} if dt is not None else {})})
-        except Exception as e:  # says why a variant cannot run, and the sweep goes on
-            emit({"path": "mosaic_critic", **base, "warpgroups": wgs, "slots": slots,
-                  **error_row(e)})
+        _variant(critic_emit, {"path": "mosaic_critic", **base, "warpgroups": wgs,
+                               "slots": slots, "approx_math": approx, "narrow_out": narrow},
+                 read, plain, params, (x, ks, bs), gpu)
 
 
 def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:
