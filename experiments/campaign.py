@@ -279,10 +279,10 @@ def _pca(cands_dir: str, out_dir: str) -> None:
 
     from experiments.collapse import cands_file, pca_plot
     cands = {}
-    for n, c in CELLS.items():
+    for n in CELLS:
         path = cands_file(cands_dir, _mode(n))
         if os.path.exists(path) and (a := np.load(path)).shape[0] > 1:
-            cands[f"cell {n} {c.name}"] = a
+            cands[f"cell {n}"] = a
     if cands:
         pca_plot(cands, os.path.join(out_dir, "pca.png"))
 
