@@ -52,6 +52,11 @@ class Cell:
 # The Mosaic sampling kernel with approximate-math Mish (bf16): a 300k Ant cell took ~11 minutes
 # on an H200; at the paper protocol the plain XLA path is 2.43x slower (H100).
 KERNEL = {"precision": "bf16", "fused_sampling": "True", "fused_kernel": "mosaic_approx"}
+# The quick preset's reward scale, initial temperature and weight temperature in place of the
+# spec's 0.2, 5 and 5: with them ESAC (FM) learned on Ant (cell 20), with the spec's its weights
+# stayed flat and its returns fell (cell 12). Cells 23-28 rerun the comparisons at these values.
+LEARNS = {"reward_scale": "1.0", "init_alpha": "1.0", "weight_temperature": "50.0"}
+FASTEST = {**KERNEL, "fused_chain": "True", "fused_critic": "True"}
 
 CELLS: dict[int, Cell] = {
     1: Cell("ant", "esac_flow", {}, "Table 1, Table 3; the collapse experiment's independent arm"),
@@ -88,8 +93,7 @@ CELLS: dict[int, Cell] = {
     # point_mass, where c = 5 left its weights flat too), and the quick preset's three changes.
     19: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "50.0"},
              "cell 12 with c = 50: 10x sharper weights"),
-    20: Cell("ant", "esac_flow", {**KERNEL, "reward_scale": "1.0", "init_alpha": "1.0",
-                                  "weight_temperature": "50.0"},
+    20: Cell("ant", "esac_flow", {**KERNEL, **LEARNS},
              "cell 12 with cells 17-19's three changes (the quick preset's)"),
     # Cell 12's Q fell as its critics drifted apart; the TD target's min over a random pair of
     # them sits below their mean by about their spread. One critic's Q' instead of a min.
@@ -97,8 +101,19 @@ CELLS: dict[int, Cell] = {
              "cell 12 with a one-critic TD target: no min to pull Q down"),
     # The fastest measured path (the whole-chain kernel and the fused critic reads on top of
     # cell 12's): its learning-curve parity with cell 1 decides whether it can be the default.
-    22: Cell("ant", "esac_flow", {**KERNEL, "fused_chain": "True", "fused_critic": "True"},
-             "the fastest path's parity with cell 1"),
+    22: Cell("ant", "esac_flow", FASTEST, "the fastest path's parity with cell 1"),
+    # At values where ESAC learns, a speed lever's parity is a sharper test (two curves that
+    # climb, not two that fall), and the paper's ablations have something to separate.
+    23: Cell("ant", "esac_flow", LEARNS, "cell 20 on the plain XLA path (tf32): the parity"),
+    24: Cell("ant", "esac_flow", {**FASTEST, **LEARNS},
+             "cell 20 on the fastest path: its parity with cell 23"),
+    25: Cell("ant", "esac_flow", {**KERNEL, **LEARNS, "exploration": "ucb"},
+             "Table 3 at cell 20's values"),
+    26: Cell("ant", "esac_flow", {**KERNEL, **LEARNS, "exploration": "thompson"},
+             "Table 3 at cell 20's values"),
+    27: Cell("ant", "esac_flow", {**KERNEL, **LEARNS, "critic_mode": "shared"},
+             "the collapse arm at cell 20's values, Fig. 2 / 4 / 7"),
+    28: Cell("hopper", "esac_flow", {**KERNEL, **LEARNS}, "Table 1 at cell 20's values"),
 }
 
 
