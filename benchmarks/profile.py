@@ -287,18 +287,25 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
 
+Variant = tuple[str, str | None, bool, bool]  # precision, fused kernel, fused_critic, fused_chain
+
+
 def profile_variants(precisions: list[str], kernels: list[str], backbone: str,
-                     fused_critic: bool = False) -> list[tuple[str, str | None, bool]]:
-    """(precision, fused kernel, fused_critic) to time: the plain path (None) at every precision,
-    then each kernel at each precision it runs (the Mosaic ones at bf16 only; none for a Gaussian
-    actor, which has no sampling chains), then with `fused_critic` each Mosaic one again with the
-    critic reads fused too."""
-    out: list[tuple[str, str | None, bool]] = [(p, None, False) for p in precisions]
+                     fused_critic: bool = False, fused_chain: bool = False) -> list[Variant]:
+    """(precision, fused kernel, fused_critic, fused_chain) to time: the plain path (None) at
+    every precision, then each kernel at each precision it runs (the Mosaic ones at bf16 only;
+    none for a Gaussian actor, which has no sampling chains), then with `fused_critic` each
+    Mosaic one again with the critic reads fused too, then with `fused_chain` (flow only) each
+    Mosaic variant so far again with whole-chain launches."""
+    out: list[Variant] = [(p, None, False, False) for p in precisions]
     if backbone != "gaussian":
-        out += [(p, k, False) for p in precisions if p in FUSED_PRECISIONS for k in kernels
-                if p == "bf16" or not k.startswith("mosaic")]
+        out += [(p, k, False, False) for p in precisions if p in FUSED_PRECISIONS
+                for k in kernels if p == "bf16" or not k.startswith("mosaic")]
+    mosaic = lambda: [v for v in out if (v[1] or "").startswith("mosaic")]
     if fused_critic:
-        out += [(p, k, True) for p, k, _ in out if (k or "").startswith("mosaic")]
+        out += [(p, k, True, False) for p, k, _, _ in mosaic()]
+    if fused_chain and backbone == "flow":
+        out += [(p, k, c, True) for p, k, c, _ in mosaic()]
     return out
 
 
@@ -314,6 +321,9 @@ def main(argv=None) -> int:
     p.add_argument("--fused-critic", action="store_true",
                    help="each Mosaic variant again with fused_critic (the no-gradient critic "
                         "reads through the kernel too)")
+    p.add_argument("--fused-chain", action="store_true",
+                   help="each Mosaic variant (with --fused-critic, those too) again with "
+                        "fused_chain (each sampling chain in one launch; flow backbone)")
     p.add_argument("--flops-only", action="store_true",
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run "
                         "nothing")
@@ -351,22 +361,23 @@ def main(argv=None) -> int:
     emit({"part": "matmul_ceiling_tflops", **ceil})
     emit({"part": "bandwidth_ceiling_gb_per_s", "gb_per_s": bw})
     variants = profile_variants(a.precision.split(","), kernels_named if a.fused else [],
-                                presets.get(a.preset).backbone, a.fused_critic)
+                                presets.get(a.preset).backbone, a.fused_critic, a.fused_chain)
     todo = {}
     obs_dim, d = envs.env_dims(env)
     nbytes = {}
-    for prec, kernel, critic in variants:
+    for prec, kernel, critic, chain in variants:
         cfg = presets.get(a.preset, precision=prec, fused_sampling=kernel is not None,
-                          fused_kernel=kernel or "triton", fused_critic=critic)
+                          fused_kernel=kernel or "triton", fused_critic=critic,
+                          fused_chain=chain)
         nbytes[(prec, kernel)] = byte_counts(cfg, obs_dim, d, a.num_envs)
         for name, part in parts(cfg, env, a.num_envs).items():
             if not (kernel and name in FUSED_SKIP):
-                todo[(prec, kernel, critic, name)] = part
+                todo[(prec, kernel, critic, chain, name)] = part
     # Every part compiles at once, and only then is anything timed (rows.run_concurrently).
     compiled = run_concurrently({k: (lambda fn=fn, args=args: fn.lower(*args).compile())
                                  for k, (fn, args, _) in todo.items()}, a.compile_workers)
-    for (prec, kernel, critic, name), (fn, args, flops) in todo.items():
-        failed = compiled[(prec, kernel, critic, name)]
+    for (prec, kernel, critic, chain, name), (fn, args, flops) in todo.items():
+        failed = compiled[(prec, kernel, critic, chain, name)]
         if isinstance(failed, Exception):
             row = error_row(failed)
         else:
@@ -382,7 +393,8 @@ def main(argv=None) -> int:
                 row = error_row(e)
         emit({"preset": a.preset, "precision": prec, "fused_sampling": kernel is not None,
               **({"fused_kernel": kernel} if kernel else {}),
-              **({"fused_critic": True} if critic else {}), "num_envs": a.num_envs,
+              **({"fused_critic": True} if critic else {}),
+              **({"fused_chain": True} if chain else {}), "num_envs": a.num_envs,
               "part": name, **row})
     return 0
 

@@ -254,11 +254,18 @@ def test_profile_times_each_named_kernel_where_it_runs(tmp_path, capsys):
                                                     ["triton", "mosaic"], "flow")] == [
         ("tf32", None), ("bf16", None), ("bf16_act", None), ("tf32", "triton"), ("bf16", "triton"),
         ("bf16", "mosaic")]
-    assert profile.profile_variants(["bf16"], ["mosaic"], "gaussian") == [("bf16", None, False)]
+    assert profile.profile_variants(["bf16"], ["mosaic"], "gaussian", True, True) == [
+        ("bf16", None, False, False)]
     # fused_critic: each Mosaic variant once more with the critic reads fused, and no other
     assert profile.profile_variants(["bf16"], ["triton", "mosaic_approx"], "flow", True) == [
-        ("bf16", None, False), ("bf16", "triton", False), ("bf16", "mosaic_approx", False),
-        ("bf16", "mosaic_approx", True)]
+        ("bf16", None, False, False), ("bf16", "triton", False, False),
+        ("bf16", "mosaic_approx", False, False), ("bf16", "mosaic_approx", True, False)]
+    # fused_chain: each Mosaic variant so far (fused critic reads or not) again, flow only
+    assert profile.profile_variants(["bf16"], ["triton", "mosaic"], "flow", True, True)[3:] == [
+        ("bf16", "mosaic", True, False), ("bf16", "mosaic", False, True),
+        ("bf16", "mosaic", True, True)]
+    assert all(not v[3] for v in profile.profile_variants(["bf16"], ["mosaic"], "diffusion",
+                                                          True, True))
     out = tmp_path / "p.jsonl"
     with pytest.raises(SystemExit) as e:
         profile.main(["--fused-kernel", "mosaic,cuda", "--out", str(out)])
