@@ -39,6 +39,10 @@ METHODS = {
     "esac_flow_tide_fused_bf16": ("esac_flow", {"precision": "bf16", "fused_sampling": True}),
     "esac_flow_tide_fused_tf32": ("esac_flow", {"fused_sampling": True}),
     "esac_flow_tide_unrolled": ("esac_flow", {"chain_unroll": 20}),
+    # The fastest measured path (Hopper GPUs): bf16 Mosaic kernels, whole chains, fused reads.
+    "esac_flow_tide_fastest": ("esac_flow", {"precision": "bf16", "fused_sampling": True,
+                                             "fused_kernel": "mosaic_approx", "fused_chain": True,
+                                             "fused_critic": True}),
     # The default restarts from each seed's fixed pool of reset states; these draw a fresh reset
     # every step.
     "sac_fresh_reset": ("sac", {"reset_pool_size": 0}),

@@ -301,3 +301,13 @@ def test_prepare_all_compiles_ahead_and_keeps_errors_per_method():
         jax.monitoring.unregister_event_duration_listener(listen)
     assert events == [], events
     assert row["finite"] and row["env_steps_per_s"] > 0 and row["iteration_ms"] > 0
+
+
+def test_every_throughput_method_is_a_valid_config():
+    """A bad field or value in a method would otherwise surface only on the GPU machine."""
+    from benchmarks import throughput
+    from esac_mjx import presets
+    for name, (preset, overrides) in throughput.METHODS.items():
+        cfg = presets.get(preset, **overrides).validate()
+        assert all(getattr(cfg, k) == v for k, v in overrides.items()), name
+    assert throughput.METHODS["esac_flow_tide_fastest"][1]["fused_chain"] is True
