@@ -171,8 +171,11 @@ def _plan(args: argparse.Namespace, argv: Sequence[str]
             from esac_mjx import envs
             check_env_dims(cfg, *envs.env_dims(envs.make_env(args.env)))
         # a distributed run's make_train refuses it, once jax.distributed has started
-        if cfg.mosaic_sampling and not _distributed(args):
+        if (cfg.mosaic_sampling or cfg.fast_path == "on") and not _distributed(args):
             import jax
+
+            from esac_mjx import fastpath
+            fastpath.check(cfg, fastpath.is_hopper(jax.devices()[0]))
             check_backend(cfg, jax.default_backend())
         if not args.resume:
             rundir.check_new(run_dir, args.overwrite)

@@ -16,10 +16,11 @@ POLICY_SHARINGS = ("independent", "backbone")
 EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
 FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
+FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "hoist_first_layer", "fused_critic")
+                  "hoist_first_layer", "fused_critic", "fast_path")
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
 # Execution-only fields since removed. Run directories that name them still load and resume:
 # whatever value they held, the function computed was the one computed today.
@@ -141,6 +142,13 @@ class ESACConfig:
                                  "for the whole batch, W_x x per row and step; the same function "
                                  "up to the order of that layer's f32 sum (plain XLA path; not "
                                  "with fused_sampling)")
+    fast_path: str = _f("off", f"one of {FAST_PATHS}: 'on' trains on the fastest measured path, "
+                        "for Hopper GPUs: precision bf16 with the Mosaic kernels (fused_sampling, "
+                        "fused_kernel 'mosaic_approx', fused_critic, and fused_chain for the flow "
+                        "backbone), each where the nets' sizes allow it, whatever those fields "
+                        "say; 'auto' does so on a Hopper GPU and trains as set elsewhere; 'off' "
+                        "trains as set. bf16 operands instead of tf32: a numerical departure "
+                        "(campaign cells 20, 23 and 24 compare its learning with the plain path's)")
     # --- diffusion schedule
     beta_scale: float = _f(0.8, "DDPM betas = beta_scale * linspace(beta_min, beta_max, T)")
     beta_min: float = _f(1e-4, "first DDPM beta before scaling")
@@ -202,7 +210,7 @@ class ESACConfig:
             "backbone": BACKBONES, "exploration": EXPLORATIONS, "critic_mode": CRITIC_MODES,
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS,
             "activation": ACTIVATIONS, "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
-            "eval_reduce": EVAL_REDUCES,
+            "eval_reduce": EVAL_REDUCES, "fast_path": FAST_PATHS,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx import diagnostics, envs, hosts, normalization, replay
+from esac_mjx import diagnostics, envs, fastpath, hosts, normalization, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 from esac_mjx.evaluation import episode_stats
@@ -341,7 +341,10 @@ def seed_sharding(num_seeds: int, devices: list | None = None) -> jax.sharding.N
 
 
 def make_train(config: ESACConfig, env: envs.Env, **kwargs: Any) -> Trainer:
-    check_backend(config.validate(), jax.default_backend())
+    """The trainer of `config` on `env`, its fast_path resolved for the default device."""
+    config = fastpath.resolve(config.validate(), fastpath.is_hopper(jax.devices()[0]),
+                              *envs.env_dims(env))
+    check_backend(config, jax.default_backend())
     return Trainer(config, env, **kwargs)
 
 
