@@ -20,7 +20,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from benchmarks.profile import matmul_ceilings, mlp_flops, timeit
+from benchmarks.counts import mlp_flops
+from benchmarks.profile import matmul_ceilings, timeit
 from benchmarks.rows import emit_row, error_row
 from esac_mjx import kernels, kernels_chain, kernels_mosaic, presets
 from esac_mjx.networks import MLP

@@ -126,31 +126,31 @@ def profile_parts():
 
 
 def test_step_flops_adds_the_update_share():
-    from benchmarks import profile
+    from benchmarks import counts
     from esac_mjx import presets
     cfg = presets.get("esac_flow")
-    f = profile.flop_counts(cfg, 27, 8, 5)
+    f = counts.flop_counts(cfg, 27, 8, 5)
     want = f["act_tide"] + 3 * (f["critic_step"] + f["policy_step"] / cfg.policy_delay)
-    assert profile.step_flops(cfg, 27, 8, 5, 3) == pytest.approx(want)
+    assert counts.step_flops(cfg, 27, 8, 5, 3) == pytest.approx(want)
     # the paper protocol's hand-counted figure: ~73 PFLOP per 1M env steps per seed
-    assert profile.step_flops(cfg, 27, 8, 5, 1) / 5 * 1e6 == pytest.approx(72.4e15, rel=0.01)
+    assert counts.step_flops(cfg, 27, 8, 5, 1) / 5 * 1e6 == pytest.approx(72.4e15, rel=0.01)
 
 
 def test_byte_counts_are_the_unfused_traffic_of_the_flop_rows():
-    from benchmarks import profile
+    from benchmarks import counts
     from esac_mjx import presets
     # 51 -> 256 -> 256 -> 8 with bf16 operands, by hand: each layer reads its 2-byte operand and
     # writes an f32 result; each activation reads that f32 and writes a 2-byte operand
     by_hand = (51 * 2 + 256 * 4) + 256 * 6 + (256 * 2 + 256 * 4) + 256 * 6 + (256 * 2 + 8 * 4)
-    assert profile.mlp_bytes(51, (256, 256), 8, op_bytes=2) == by_hand
+    assert counts.mlp_bytes(51, (256, 256), 8, op_bytes=2) == by_hand
     for prec, op in (("bf16", 2), ("tf32", 4)):
         cfg = presets.get("esac_flow", precision=prec)
         rows = cfg.num_heads * cfg.batch_size * cfg.num_mc * cfg.denoise_steps
-        got = profile.byte_counts(cfg, 27, 8, 5)["candidate_sampling"]
-        assert got == rows * profile.mlp_bytes(27 + 8 + cfg.time_embed_dim, cfg.hidden, 8,
+        got = counts.byte_counts(cfg, 27, 8, 5)["candidate_sampling"]
+        assert got == rows * counts.mlp_bytes(27 + 8 + cfg.time_embed_dim, cfg.hidden, 8,
                                                op_bytes=op)
-    assert (profile.byte_counts(presets.get("sac"), 27, 8, 5)["act"]
-            == 5 * profile.mlp_bytes(27, (256, 256), 16))
+    assert (counts.byte_counts(presets.get("sac"), 27, 8, 5)["act"]
+            == 5 * counts.mlp_bytes(27, (256, 256), 16))
 
 
 def test_devices_benchmark_runs_and_compares(tmp_path):

@@ -234,7 +234,7 @@ def test_hoisted_counts_match_xla_cost_analysis(part):
     program (chains unrolled: XLA counts a while body once; a little above 1 for the elementwise
     ops and the time-embedding MLP the count leaves out), and below the plain count by exactly
     the first layer's concat columns, less W_s s once per state and the W_e e(t) table."""
-    from benchmarks import profile
+    from benchmarks import counts, profile
     from esac_mjx import envs
     cfg = presets.get("quick", chain_unroll=4, batch_size=32, num_mc=8, hoist_first_layer=True)
     env = envs.make_env("point_mass_jax")
@@ -243,7 +243,7 @@ def test_hoisted_counts_match_xla_cost_analysis(part):
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     assert 1.0 <= ca["flops"] / counted <= 1.25, (part, ca["flops"], counted)
     obs, d = envs.env_dims(env)
-    plain = profile.flop_counts(cfg.replace(hoist_first_layer=False), obs, d, 3)[part]
+    plain = counts.flop_counts(cfg.replace(hoist_first_layer=False), obs, d, 3)[part]
     K, T, B, M, h = cfg.num_heads, cfg.denoise_steps, cfg.batch_size, cfg.num_mc, cfg.hidden[0]
     if part == "candidate_sampling":
         saved = K * (B * M * T * 2 * (obs + cfg.time_embed_dim) * h
