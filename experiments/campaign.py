@@ -5,6 +5,8 @@ r"""The paper's comparisons as numbered cells at one budget, run one after anoth
     python -m experiments.campaign report runs/campaign/rows/*.jsonl --out-dir report/ \
         --cands runs/campaign/cands
 
+`report` also gives each of the paper's claims its verdict from the rows (experiments.claims).
+
 Protocol (every cell): 300k env steps per seed, seeds 0-2 vmapped in one program, the preset's
 paper settings, 20 envs x 4 updates per vectorised step (the paper's one update per 5 env steps
 with a quarter of its sequential acting steps), an evaluation every 10k env steps on 10 episodes.
@@ -267,12 +269,16 @@ def report(args: argparse.Namespace) -> int:
     if not rows:
         print("campaign report: no rows in the given files", file=sys.stderr)
         return 2
+    from experiments import claims
     text = rep.tables(rows, paper=main_table.PAPER_TABLE1, paper_names=main_table.PAPER_NAMES,
                       per_seed=True)
+    verdicts = claims.table(rows)
     if args.out_dir:
         os.makedirs(args.out_dir, exist_ok=True)
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:
             fh.write(text)
+        with open(os.path.join(args.out_dir, "claims.md"), "w") as fh:
+            fh.write(verdicts)
         rep.curves(rows, args.out_dir)
         # not the losses: their scale moves with the temperature and Q's, so their curves mislead
         for name in (f for f in TRAIN_FIELDS if not f.endswith("_loss")):
@@ -284,7 +290,7 @@ def report(args: argparse.Namespace) -> int:
             rep.curves(ensembles, args.out_dir, field=name)
         if args.cands:
             _pca(args.cands, args.out_dir)
-    print(text, end="")
+    print(text + "\n" + verdicts, end="")
     return 0
 
 

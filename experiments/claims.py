@@ -1,0 +1,142 @@
+"""The paper's claims as comparisons of campaign cells, each given its verdict by the rows alone.
+
+    python -m experiments.claims data/*campaign*.jsonl
+
+A row belongs to a cell when its env, preset and overrides are that cell's under the campaign's
+protocol (whatever its file is called). A cell's reading is, per seed, its field at that seed's
+last evaluation, the cell's mean and population std over seeds beside it. The rule, for "A > B":
+**holds** where mean_A - mean_B exceeds std_A + std_B, **does not hold** where mean_B - mean_A
+does (the order is reversed), and **not separable** otherwise; for "A ~ B", holds where the gap
+is within std_A + std_B. A claim whose cells have no rows, or fewer than two seeds, is **not
+tested**. Where a claim names alternatives for a side (cell 1, or its kernel twin cell 12), the
+first with rows stands for it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from experiments.campaign import CELLS, PROTOCOL
+from experiments.sweep import jsonable, parse_override, read_rows
+
+RETURN, COSINE = "eval_return_mean", "diag_head_cosine_state_mean"
+
+
+@dataclass(frozen=True)
+class Claim:
+    text: str
+    a: tuple[int, ...]  # cells standing for the left side, the first with rows used
+    b: tuple[int, ...]
+    field: str = RETURN
+    kind: str = ">"  # ">" or "~"
+
+
+CLAIMS = (
+    Claim("ESAC (FM) > SAC on Ant", (1, 12), (3,)),
+    Claim("ESAC (FM) > SAC on Ant, at cell 20's values", (20,), (3,)),
+    Claim("ESAC (FM) > SDAC on Ant", (1, 12), (2,)),
+    Claim("ESAC (FM) > SDAC on Ant, at cell 20's values", (20,), (2,)),
+    Claim("ESAC (FM) > SAC on Hopper", (7,), (9,)),
+    Claim("ESAC (FM) > SAC on Hopper, at cell 20's values", (28,), (9,)),
+    Claim("ESAC (FM) > SDAC on Hopper", (7,), (8,)),
+    Claim("TIDE > UCB on Ant", (1,), (4,)),
+    Claim("TIDE > UCB on Ant, at cell 20's values", (20,), (25,)),
+    Claim("TIDE > Thompson on Ant", (1,), (5,)),
+    Claim("TIDE > Thompson on Ant, at cell 20's values", (20,), (26,)),
+    Claim("UCB ~ Thompson on Ant", (4,), (5,), kind="~"),
+    Claim("UCB ~ Thompson on Ant, at cell 20's values", (25,), (26,), kind="~"),
+    Claim("a shared critic's heads agree more (head cosine) than independent critics'", (6,),
+          (1,), field=COSINE),
+    Claim("the same, at cell 20's values", (27,), (20,), field=COSINE),
+)
+
+
+def cell_key(number: int) -> tuple[str, str, str]:
+    """(env, preset, overrides as rows hold them) of a cell under the campaign's protocol."""
+    c = CELLS[number]
+    fields = {"updates_per_step": str(PROTOCOL["updates_per_step"]), **c.overrides}
+    ov = parse_override(" ".join(f"{k}={v}" for k, v in fields.items()))
+    return c.env, c.preset, json.dumps(jsonable(ov), sort_keys=True)
+
+
+def row_key(row: dict) -> tuple[str, str, str]:
+    return row["env"], row["preset"], json.dumps(jsonable(row.get("overrides") or {}),
+                                                  sort_keys=True)
+
+
+def reading(rows: list[dict], number: int, field: str,
+            num_timesteps: int = PROTOCOL["num_timesteps"]) -> dict | None:
+    """Cell `number`'s per-seed `field` at each seed's last evaluation holding it, from its runs
+    of `num_timesteps` env steps a seed, or None."""
+    key = cell_key(number)
+    last: dict[int, dict] = {}
+    for r in rows:
+        if (row_key(r) != key or r.get("seed") is None or field not in r
+                or r.get("num_timesteps") != num_timesteps):
+            continue
+        s = r["seed"]
+        if s not in last or r["env_steps"] >= last[s]["env_steps"]:
+            last[s] = r
+    if not last:
+        return None
+    values = [last[s][field] for s in sorted(last)]
+    mean = sum(values) / len(values)
+    std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
+    return {"cell": number, "values": values, "mean": mean, "std": std,
+            "env_steps": min(r["env_steps"] for r in last.values())}
+
+
+def verdict(claim: Claim, a: dict | None, b: dict | None) -> str:
+    if a is None or b is None or min(len(a["values"]), len(b["values"])) < 2:
+        return "not tested"
+    gap, spread = a["mean"] - b["mean"], a["std"] + b["std"]
+    if claim.kind == "~":
+        return "holds" if abs(gap) <= spread else "does not hold"
+    if gap > spread:
+        return "holds"
+    return "does not hold" if -gap > spread else "not separable"
+
+
+def _first(rows: list[dict], cells: tuple[int, ...], field: str, steps: int) -> dict | None:
+    return next((x for n in cells if (x := reading(rows, n, field, steps)) is not None), None)
+
+
+def _fmt(x: dict | None) -> str:
+    if x is None:
+        return "no rows"
+    m = abs(x["mean"])
+    d = 0 if m >= 100 else 1 if m >= 10 else 2 if m >= 1 else 3
+    return (f"cell {x['cell']}: {x['mean']:.{d}f} ± {x['std']:.{d}f} "
+            f"(n={len(x['values'])}, at {x['env_steps'] // 1000}k)")
+
+
+def table(rows: list[dict], num_timesteps: int = PROTOCOL["num_timesteps"]) -> str:
+    """The claims' markdown table: each side's reading and the verdict."""
+    lines = ["| claim | field | A | B | verdict |", "| --- | --- | --- | --- | --- |"]
+    for c in CLAIMS:
+        a, b = (_first(rows, cells, c.field, num_timesteps) for cells in (c.a, c.b))
+        lines.append(f"| {c.text} | `{c.field}` | {_fmt(a)} | {_fmt(b)} | "
+                     f"**{verdict(c, a, b)}** |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.claims", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("rows", nargs="+", help="campaign rows files (any names)")
+    p.add_argument("--num-timesteps", type=int, default=PROTOCOL["num_timesteps"],
+                   help="read the cells' runs of this many env steps a seed (300000)")
+    args = p.parse_args(argv)
+    rows = [r for path in args.rows for r in read_rows(path)]
+    if not rows:
+        print("claims: no rows in the given files", file=sys.stderr)
+        return 2
+    print(table(rows, args.num_timesteps), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""experiments.claims: which rows a cell owns, its reading, and the verdict rule."""
+import glob
+import json
+import os
+
+import pytest
+
+from experiments import claims
+from experiments.sweep import read_rows
+
+DATA = os.path.join(os.path.dirname(__file__), "..", "experiments", "data")
+
+
+def _rows(cell: int, values: list[float], steps: int = 300_000, field: str = claims.RETURN,
+          **extra) -> list[dict]:
+    env, preset, ov = claims.cell_key(cell)  # matching real rows: the test below
+    return [{"env": env, "preset": preset, "overrides": json.loads(ov), "seed": s,
+             "env_steps": steps, "num_timesteps": 300_000, field: v, **extra}
+            for s, v in enumerate(values)]
+
+
+def test_a_cell_owns_the_rows_its_campaign_run_wrote():
+    """Against rows the campaign wrote (files named otherwise): each cell finds its own."""
+    for path, cell in (("*cell20_ant_esac_flow*", 20), ("*cell03_ant_sac*", 3),
+                       ("*cell12_ant_esac_flow*", 12), ("*cell02_ant_sdac*", 2)):
+        [f] = glob.glob(os.path.join(DATA, path + ".jsonl"))
+        rows = read_rows(f)
+        assert {claims.row_key(r) for r in rows if r.get("seed") is not None} == {
+            claims.cell_key(cell)}, path
+        assert claims.reading(rows, 21, claims.RETURN) is None       # not another cell's
+
+
+def test_reading_takes_each_seeds_last_evaluation_of_the_protocol_run():
+    early = _rows(20, [1.0, 2.0, 3.0], steps=100_000)
+    late = _rows(20, [10.0, 20.0, 30.0])
+    longer = [dict(r, num_timesteps=1_000_000, env_steps=1_000_000) for r in _rows(20, [99.] * 3)]
+    x = claims.reading(late + early + longer, 20, claims.RETURN)
+    assert x["values"] == [10.0, 20.0, 30.0] and x["env_steps"] == 300_000
+    assert x["mean"] == pytest.approx(20.0) and x["std"] == pytest.approx((200 / 3) ** 0.5)
+    assert claims.reading(longer, 20, claims.RETURN, 1_000_000)["values"] == [99.0] * 3
+    # a diagnostic is read where it is present (final rows carry none)
+    cos = _rows(20, [0.5, 0.7], steps=290_000, field=claims.COSINE)
+    final = _rows(20, [700.0, 710.0], final=True)
+    assert claims.reading(cos + final, 20, claims.COSINE)["values"] == [0.5, 0.7]
+
+
+def test_the_verdict_rule():
+    r = lambda *v: {"values": list(v), "mean": sum(v) / len(v),
+                    "std": (sum((x - sum(v) / len(v)) ** 2 for x in v) / len(v)) ** 0.5}
+    gt, eq = claims.Claim("a > b", (1,), (3,)), claims.Claim("a ~ b", (4,), (5,), kind="~")
+    assert claims.verdict(gt, r(10, 12), r(1, 3)) == "holds"            # gap 9 > stds 2
+    assert claims.verdict(gt, r(1, 3), r(10, 12)) == "does not hold"
+    assert claims.verdict(gt, r(5, 9), r(4, 6)) == "not separable"      # gap 2 <= 3
+    assert claims.verdict(eq, r(5, 9), r(4, 6)) == "holds"
+    assert claims.verdict(eq, r(10, 12), r(1, 3)) == "does not hold"
+    assert claims.verdict(gt, r(10), r(1, 3)) == "not tested"           # one seed
+    assert claims.verdict(gt, None, r(1, 3)) == "not tested"
+
+
+def test_the_table_uses_the_first_side_with_rows():
+    rows = _rows(12, [17.0, 18.0, 19.0]) + _rows(3, [700.0, 760.0, 820.0])
+    line = next(s for s in claims.table(rows).splitlines() if s.startswith("| ESAC (FM) > SAC "
+                                                                           "on Ant |"))
+    assert "cell 12: 18.0 ± 0.8 (n=3, at 300k)" in line and "**does not hold**" in line
+    rows += _rows(1, [900.0, 1000.0, 1100.0])                           # cell 1 now stands
+    line = next(s for s in claims.table(rows).splitlines() if s.startswith("| ESAC (FM) > SAC "
+                                                                           "on Ant |"))
+    assert "cell 1: 1000 ± 82" in line and "**holds**" in line
+    assert claims.table([]).count("**not tested**") == len(claims.CLAIMS)
+
+
+def test_every_claim_names_real_cells():
+    for c in claims.CLAIMS:
+        assert all(n in claims.CELLS for n in c.a + c.b) and c.kind in (">", "~"), c
+        envs = {claims.CELLS[n].env for n in c.a + c.b}
+        assert len(envs) == 1, c                                        # one env a claim
