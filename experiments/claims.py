@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -130,6 +131,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--num-timesteps", type=int, default=PROTOCOL["num_timesteps"],
                    help="read the cells' runs of this many env steps a seed (300000)")
     args = p.parse_args(argv)
+    if missing := [path for path in args.rows if not os.path.isfile(path)]:
+        print(f"claims: no such rows file: {missing[0]}", file=sys.stderr)
+        return 2
     rows = [r for path in args.rows for r in read_rows(path)]
     if not rows:
         print("claims: no rows in the given files", file=sys.stderr)

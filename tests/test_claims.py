@@ -74,3 +74,15 @@ def test_every_claim_names_real_cells():
         assert all(n in claims.CELLS for n in c.a + c.b) and c.kind in (">", "~"), c
         envs = {claims.CELLS[n].env for n in c.a + c.b}
         assert len(envs) == 1, c                                        # one env a claim
+
+
+def test_the_command_refuses_a_missing_or_empty_rows_file(tmp_path, capsys):
+    assert claims.main([str(tmp_path / "nope.jsonl")]) == 2
+    assert "no such rows file: " in capsys.readouterr().err
+    (tmp_path / "empty.jsonl").write_text("")
+    assert claims.main([str(tmp_path / "empty.jsonl")]) == 2
+    assert "no rows" in capsys.readouterr().err
+    rows = tmp_path / "rows.jsonl"
+    rows.write_text("\n".join(json.dumps(r) for r in _rows(20, [700.0, 800.0])) + "\n")
+    assert claims.main([str(rows)]) == 0
+    assert "cell 20: 750 ± 50 (n=2, at 300k)" in capsys.readouterr().out
