@@ -116,6 +116,11 @@ CELLS: dict[int, Cell] = {
     27: Cell("ant", "esac_flow", {**KERNEL, **LEARNS, "critic_mode": "shared"},
              "the collapse arm at cell 20's values, Fig. 2 / 4 / 7"),
     28: Cell("hopper", "esac_flow", {**KERNEL, **LEARNS}, "Table 1 at cell 20's values"),
+    # The weights see softmax(c q / alpha), q on the scale of reward_scale r: c = 1250 with the
+    # spec's reward scale and alpha gives cell 20's c reward_scale / alpha (50) at the start
+    # while keeping the spec's noise (0.1 alpha from 5); on point_mass it matched cell 20's values.
+    29: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "1250.0"},
+             "cell 12 with cell 20's weight sharpness through c alone"),
 }
 
 
