@@ -121,6 +121,8 @@ CELLS: dict[int, Cell] = {
     # while keeping the spec's noise (0.1 alpha from 5); on point_mass it matched cell 20's values.
     29: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "1250.0"},
              "cell 12 with cell 20's weight sharpness through c alone"),
+    30: Cell("ant", "sdac", {"weight_temperature": "1250.0"},
+             "cell 2 with the same sharpness (SDAC's weights were flat too on point_mass)"),
 }
 
 
