@@ -23,11 +23,13 @@ def test_a_cell_owns_the_rows_its_campaign_run_wrote():
     """Against rows the campaign wrote (files named otherwise): each cell finds its own."""
     for path, cell in (("*cell20_ant_esac_flow*", 20), ("*cell03_ant_sac*", 3),
                        ("*cell12_ant_esac_flow*", 12), ("*cell02_ant_sdac*", 2)):
-        [f] = glob.glob(os.path.join(DATA, path + ".jsonl"))
-        rows = read_rows(f)
-        assert {claims.row_key(r) for r in rows if r.get("seed") is not None} == {
-            claims.cell_key(cell)}, path
-        assert claims.reading(rows, 21, claims.RETURN) is None       # not another cell's
+        files = glob.glob(os.path.join(DATA, path + ".jsonl"))
+        assert files, path
+        for f in files:
+            rows = read_rows(f)
+            assert {claims.row_key(r) for r in rows if r.get("seed") is not None} == {
+                claims.cell_key(cell)}, f
+            assert claims.reading(rows, 21, claims.RETURN) is None   # not another cell's
 
 
 def test_reading_takes_each_seeds_last_evaluation_of_the_protocol_run():
