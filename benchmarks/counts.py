@@ -103,15 +103,13 @@ def hoist_table(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> list[di
         row["flop_ratio"] = row["gflop_hoisted"] / row["gflop_plain"]
         row["byte_ratio"] = row["gbyte_hoisted"] / row["gbyte_plain"]
         rows.append(row)
-    op = 2 if cfg.precision.startswith("bf16") else 4
-    act = 2 if cfg.precision == "bf16_act" else 4
-    per = functools.partial(mlp_bytes, op_bytes=op, act_bytes=act)
+    per = _row_bytes(cfg)
     fan = obs_dim + d + cfg.time_embed_dim
     rows.append({"part": "one row-step", "flop_plain": mlp_flops(fan, cfg.hidden, d),
                  "flop_hoisted": mlp_flops(d, cfg.hidden, d), "byte_plain": per(fan, cfg.hidden, d),
                  "byte_hoisted": per(d, cfg.hidden, d),
                  # the plain path also writes its concat(s, x, e) operand (not in mlp_bytes)
-                 "concat_byte_plain": fan * op})
+                 "concat_byte_plain": fan * per.keywords["op_bytes"]})
     return rows
 
 
@@ -143,10 +141,14 @@ def _eqns(jaxpr):
 
 def byte_counts(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int) -> dict[str, float]:
     """Counted unfused HBM bytes of one call of each part (flop_counts' rows, mlp_bytes a row)."""
-    op = 2 if cfg.precision.startswith("bf16") else 4
-    act = 2 if cfg.precision == "bf16_act" else 4
-    return flop_counts(cfg, obs_dim, d, num_envs,
-                       functools.partial(mlp_bytes, op_bytes=op, act_bytes=act))
+    return flop_counts(cfg, obs_dim, d, num_envs, _row_bytes(cfg))
+
+
+def _row_bytes(cfg: ESACConfig) -> functools.partial:
+    """mlp_bytes at cfg.precision's operand (2 bytes in bf16) and activation (2 in bf16_act)
+    widths."""
+    return functools.partial(mlp_bytes, op_bytes=2 if cfg.precision.startswith("bf16") else 4,
+                             act_bytes=2 if cfg.precision == "bf16_act" else 4)
 
 
 def step_flops(cfg: ESACConfig, obs_dim: int, d: int, num_envs: int,
