@@ -130,11 +130,16 @@ def rows_path(run_dir: str, number: int) -> str:
     return os.path.join(run_dir, "rows", f"cell{number:02d}_{CELLS[number].name}.jsonl")
 
 
+def cell_override(number: int, p: dict) -> str:
+    """The --override text of one cell under protocol `p` (its fields after the protocol's)."""
+    fields = {"updates_per_step": str(p["updates_per_step"]), **CELLS[number].overrides}
+    return " ".join(f"{k}={v}" for k, v in fields.items())
+
+
 def cell_command(number: int, run_dir: str, p: dict, env_as: str | None, extra: str) -> list[str]:
     """The main_table command line of one cell under protocol `p`."""
     c = CELLS[number]
-    fields = {"updates_per_step": str(p["updates_per_step"]), **c.overrides}
-    override = " ".join(f"{k}={v}" for k, v in fields.items()) + (f" {extra}" if extra else "")
+    override = cell_override(number, p) + (f" {extra}" if extra else "")
     return [sys.executable, "-m", "experiments.main_table", "--envs", env_as or c.env,
             "--presets", c.preset, "--override", override,
             "--num-timesteps", str(p["num_timesteps"]), "--num-seeds", str(p["num_seeds"]),

@@ -20,7 +20,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from experiments.campaign import CELLS, PROTOCOL
+from experiments.campaign import CELLS, PROTOCOL, cell_override
 from experiments.sweep import jsonable, parse_override, read_rows
 
 RETURN, COSINE = "eval_return_mean", "diag_head_cosine_state_mean"
@@ -57,9 +57,7 @@ CLAIMS = (
 
 def cell_key(number: int) -> tuple[str, str, str]:
     """(env, preset, overrides as rows hold them) of a cell under the campaign's protocol."""
-    c = CELLS[number]
-    fields = {"updates_per_step": str(PROTOCOL["updates_per_step"]), **c.overrides}
-    ov = parse_override(" ".join(f"{k}={v}" for k, v in fields.items()))
+    c, ov = CELLS[number], parse_override(cell_override(number, PROTOCOL))
     return c.env, c.preset, json.dumps(jsonable(ov), sort_keys=True)
 
 
