@@ -40,6 +40,8 @@ CLAIMS = (
     Claim("ESAC (FM) > SAC on Ant, at cell 20's values", (20,), (3,)),
     Claim("ESAC (FM) > SDAC on Ant", (1, 12), (2,)),
     Claim("ESAC (FM) > SDAC on Ant, at cell 20's values", (20,), (2,)),
+    Claim("ESAC (FM) > SDAC on Ant, both weights at sharpness 50 (c x reward_scale / alpha)",
+          (29, 20), (30,)),
     Claim("ESAC (FM) > SAC on Hopper", (7,), (9,)),
     Claim("ESAC (FM) > SAC on Hopper, at cell 20's values", (28,), (9,)),
     Claim("ESAC (FM) > SDAC on Hopper", (7,), (8,)),
