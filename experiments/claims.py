@@ -1,6 +1,6 @@
 """The paper's claims as comparisons of campaign cells, each given its verdict by the rows alone.
 
-    python -m experiments.claims data/*campaign*.jsonl
+    python -m experiments.claims experiments/data/*campaign*.jsonl
 
 A row belongs to a cell when its env, preset and overrides are that cell's under the campaign's
 protocol (whatever its file is called). A cell's reading is, per seed, its field at that seed's
