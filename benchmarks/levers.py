@@ -28,6 +28,8 @@ from experiments.cli_args import add_flags
 # name -> config overrides; "a+b" on the command line merges a's and b's.
 LEVERS: dict[str, dict[str, Any]] = {
     "default": {},
+    # The plain XLA path whatever fast_path's default: the baseline of "the old default".
+    "plain": {"fast_path": "off"},
     "hoist": {"hoist_first_layer": True},
     "bf16": {"precision": "bf16"},
     "bf16_act": {"precision": "bf16_act"},

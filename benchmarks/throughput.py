@@ -31,6 +31,7 @@ METHODS = {
     "sac": ("sac", {}),
     "sdac": ("sdac", {}),
     "esac_flow_tide": ("esac_flow", {}),
+    "esac_flow_tide_plain": ("esac_flow", {"fast_path": "off"}),  # the plain XLA path
     "esac_flow_best_of_n": ("esac_flow", {"exploration": "best_of_n"}),
     "esac_flow_tide_bf16": ("esac_flow", {"precision": "bf16"}),
     "esac_flow_tide_bf16_act": ("esac_flow", {"precision": "bf16_act"}),

@@ -34,8 +34,10 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+# fast_path "off": each cell names its execution path field by field (the kernel cells their
+# levers), so no change of the config's default can move a cell's rows onto another path.
 PROTOCOL = {"num_timesteps": 300_000, "num_seeds": 3, "num_envs": 20, "updates_per_step": 4,
-            "eval_every": 10_000, "num_eval_envs": 10}
+            "eval_every": 10_000, "num_eval_envs": 10, "fast_path": "off"}
 
 
 @dataclass(frozen=True)
@@ -132,7 +134,8 @@ def rows_path(run_dir: str, number: int) -> str:
 
 def cell_override(number: int, p: dict) -> str:
     """The --override text of one cell under protocol `p` (its fields after the protocol's)."""
-    fields = {"updates_per_step": str(p["updates_per_step"]), **CELLS[number].overrides}
+    fields = {"updates_per_step": str(p["updates_per_step"]), "fast_path": p["fast_path"],
+              **CELLS[number].overrides}
     return " ".join(f"{k}={v}" for k, v in fields.items())
 
 

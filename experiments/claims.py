@@ -57,15 +57,21 @@ CLAIMS = (
 )
 
 
+def _overrides_key(ov: dict) -> str:
+    """Overrides as one string; fast_path "off" dropped, as rows from before the campaign named
+    it ran with that as the config's default."""
+    kept = {k: v for k, v in ov.items() if not (k == "fast_path" and v == "off")}
+    return json.dumps(jsonable(kept), sort_keys=True)
+
+
 def cell_key(number: int) -> tuple[str, str, str]:
     """(env, preset, overrides as rows hold them) of a cell under the campaign's protocol."""
     c, ov = CELLS[number], parse_override(cell_override(number, PROTOCOL))
-    return c.env, c.preset, json.dumps(jsonable(ov), sort_keys=True)
+    return c.env, c.preset, _overrides_key(ov)
 
 
 def row_key(row: dict) -> tuple[str, str, str]:
-    return row["env"], row["preset"], json.dumps(jsonable(row.get("overrides") or {}),
-                                                  sort_keys=True)
+    return row["env"], row["preset"], _overrides_key(row.get("overrides") or {})
 
 
 def reading(rows: list[dict], number: int, field: str,

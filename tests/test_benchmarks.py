@@ -311,3 +311,15 @@ def test_every_throughput_method_is_a_valid_config():
         cfg = presets.get(preset, **overrides).validate()
         assert all(getattr(cfg, k) == v for k, v in overrides.items()), name
     assert throughput.METHODS["esac_flow_tide_fastest"][1]["fused_chain"] is True
+
+
+def test_plain_stays_plain_on_a_hopper_gpu():
+    """'plain' (and the plain throughput method) is the old default's baseline: the fast path,
+    whatever its default, must not move it onto the kernels."""
+    from benchmarks import levers, throughput
+    from esac_mjx import fastpath, presets
+    for preset, overrides in (("esac_flow", levers.LEVERS["plain"]),
+                              throughput.METHODS["esac_flow_tide_plain"]):
+        cfg = presets.get(preset, **overrides).validate()
+        assert fastpath.resolve(cfg, True, 27, 8) == cfg
+        assert fastpath.resolve(cfg.replace(fast_path="auto"), True, 27, 8) != cfg  # it would move

@@ -19,7 +19,8 @@ def test_cell_commands_carry_protocol_and_overrides(tmp_path):
     assert len(names) == len(campaign.CELLS) == 30          # every cell its own rows file
     cmd = campaign.cell_command(4, str(tmp_path), p, None, "")
     assert _flag(cmd, "--envs") == "ant" and _flag(cmd, "--presets") == "esac_flow"
-    assert set(_flag(cmd, "--override").split()) == {"updates_per_step=4", "exploration=ucb"}
+    assert set(_flag(cmd, "--override").split()) == {"updates_per_step=4", "fast_path=off",
+                                                     "exploration=ucb"}
     assert _flag(cmd, "--num-timesteps") == "300000" and _flag(cmd, "--num-seeds") == "3"
     assert _flag(cmd, "--num-envs") == "20" and _flag(cmd, "--num-eval-envs") == "10"
     assert _flag(cmd, "--num-evals") == "30"                # one evaluation every 10k env steps
@@ -29,7 +30,8 @@ def test_cell_commands_carry_protocol_and_overrides(tmp_path):
     small = campaign.cell_command(9, str(tmp_path), p, "point_mass", "hidden=8,8")
     assert _flag(small, "--envs") == "point_mass" and _flag(small, "--presets") == "sac"
     assert _flag(small, "--num-evals") == "3"
-    assert _flag(small, "--override").split() == ["updates_per_step=4", "hidden=8,8"]
+    assert _flag(small, "--override").split() == ["updates_per_step=4", "fast_path=off",
+                                                 "hidden=8,8"]
 
 
 def test_every_cell_is_a_valid_config():

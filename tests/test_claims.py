@@ -89,3 +89,16 @@ def test_the_command_refuses_a_missing_or_empty_rows_file(tmp_path, capsys):
     rows.write_text("\n".join(json.dumps(r) for r in _rows(20, [700.0, 800.0])) + "\n")
     assert claims.main([str(rows)]) == 0
     assert "cell 20: 750 ± 50 (n=2, at 300k)" in capsys.readouterr().out
+
+
+def test_fast_path_off_is_the_key_of_rows_that_do_not_name_it():
+    """The campaign names fast_path=off; rows from before it did ran with that default."""
+    named = _rows(20, [1.0, 2.0])
+    assert named[0]["overrides"].get("fast_path") in (None, "off")
+    unnamed = [dict(r, overrides={k: v for k, v in r["overrides"].items() if k != "fast_path"})
+               for r in named]
+    explicit = [dict(r, overrides={**r["overrides"], "fast_path": "off"}) for r in named]
+    auto = [dict(r, overrides={**r["overrides"], "fast_path": "auto"}) for r in named]
+    assert claims.reading(unnamed, 20, claims.RETURN)["values"] == [1.0, 2.0]
+    assert claims.reading(explicit, 20, claims.RETURN)["values"] == [1.0, 2.0]
+    assert claims.reading(auto, 20, claims.RETURN) is None     # another path: not cell 20's
