@@ -5,11 +5,12 @@ python -m benchmarks.profile --env ant --precision tf32,bf16 --out profile.jsonl
 
 `--preset sac`: env step, act, critic / policy / alpha steps, buffer (the Gaussian actor's parts).
 
-Parts (one seed, the paper protocol unless overridden): env step, acting chains alone, the whole
-act step for best_of_n and for TIDE (their difference is TIDE's extra passes), the critic step
-(with its a' chains), the policy loss's candidate sampling alone, the whole policy step (sampling,
-critic weights, loss forward/backward, Adam, Polyak), replay insert + sample. FLOPs count only the
-MLP matmuls (2 * fan_in * fan_out per row per layer; backward counted as 2x forward)."""
+Parts (one seed, or --seeds N vmapped as training runs them; the paper protocol unless
+overridden): env step, acting chains alone, the whole act step for best_of_n and for TIDE (their
+difference is TIDE's extra passes), the critic step (with its a' chains), the policy loss's
+candidate sampling alone, the whole policy step (sampling, critic weights, loss
+forward/backward, Adam, Polyak), replay insert + sample. FLOPs count only the MLP matmuls
+(2 * fan_in * fan_out per row per layer; backward counted as 2x forward)."""
 from __future__ import annotations
 
 import argparse
@@ -148,6 +149,19 @@ def parts(cfg: ESACConfig, env, num_envs: int) -> dict[str, tuple[Callable, tupl
     return {k: (fn, args, flops[k]) for k, (fn, args) in fns.items()}
 
 
+def seeded(parts_: dict[str, tuple[Callable, tuple, float]], n: int
+           ) -> dict[str, tuple[Callable, tuple, float]]:
+    """The parts as n seeds run them in one program (training vmaps every seed's state): each
+    fn vmapped over a leading seed axis of n copies of its args (timings do not depend on the
+    values), its counted FLOPs n times one seed's."""
+    if n == 1:
+        return parts_
+    copies = lambda args: jax.tree_util.tree_map(  # noqa: E731
+        lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), args)
+    return {k: (jax.jit(jax.vmap(fn)), copies(args), n * flops)
+            for k, (fn, args, flops) in parts_.items()}
+
+
 Variant = tuple[str, str | None, bool, bool]  # precision, fused kernel, fused_critic, fused_chain
 
 
@@ -185,6 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--fused-chain", action="store_true",
                    help="each Mosaic variant (with --fused-critic, those too) again with "
                         "fused_chain (each sampling chain in one launch; flow backbone)")
+    p.add_argument("--seeds", type=int, default=1,
+                   help="seeds in one program: each part vmapped over them, as training runs them")
     p.add_argument("--flops-only", action="store_true",
                    help="print counted FLOPs and the env-steps/s they allow at --at TFLOP/s; run "
                         "nothing")
@@ -194,6 +210,8 @@ def main(argv=None) -> int:
                    help="print counted FLOPs and bytes of the sampling parts with and without "
                    "hoist_first_layer at each --precision; run nothing")
     a = p.parse_args(argv)
+    if a.seeds < 1:
+        p.error(f"--seeds {a.seeds}: give an integer >= 1")
     kernels_named = [k for k in a.fused_kernel.split(",") if k]
     if bad := [k for k in kernels_named if k not in FUSED_KERNELS]:
         p.error(f"--fused-kernel {','.join(bad)}: allowed {', '.join(FUSED_KERNELS)}")
@@ -230,8 +248,9 @@ def main(argv=None) -> int:
         cfg = presets.get(a.preset, precision=prec, fused_sampling=kernel is not None,
                           fused_kernel=kernel or "triton", fused_critic=critic,
                           fused_chain=chain)
-        nbytes[(prec, kernel)] = byte_counts(cfg, obs_dim, d, a.num_envs)
-        for name, part in parts(cfg, env, a.num_envs).items():
+        nbytes[(prec, kernel)] = {k: a.seeds * b
+                                  for k, b in byte_counts(cfg, obs_dim, d, a.num_envs).items()}
+        for name, part in seeded(parts(cfg, env, a.num_envs), a.seeds).items():
             if not (kernel and name in FUSED_SKIP):
                 todo[(prec, kernel, critic, chain, name)] = part
     # Every part compiles at once, and only then is anything timed (rows.run_concurrently).
@@ -256,7 +275,7 @@ def main(argv=None) -> int:
               **({"fused_kernel": kernel} if kernel else {}),
               **({"fused_critic": True} if critic else {}),
               **({"fused_chain": True} if chain else {}), "num_envs": a.num_envs,
-              "part": name, **row})
+              "num_seeds": a.seeds, "part": name, **row})
     return 0
 
 

@@ -323,3 +323,24 @@ def test_plain_stays_plain_on_a_hopper_gpu():
         cfg = presets.get(preset, **overrides).validate()
         assert fastpath.resolve(cfg, True, 27, 8) == cfg
         assert fastpath.resolve(cfg.replace(fast_path="auto"), True, 27, 8) != cfg  # it would move
+
+
+def test_seeded_parts_run_each_seed_as_one_seed_does(profile_parts):
+    """--seeds N: each part vmapped over N copies of its inputs (training's seed axis), every
+    seed's output the one-seed call's, the counted work N times one seed's."""
+    import jax
+    import numpy as np
+
+    from benchmarks import profile
+    two = profile.seeded(profile_parts, 2)
+    assert profile.seeded(profile_parts, 1) is profile_parts
+    for name in ("critic_step", "act_tide", "env_step"):
+        fn, args, flops = profile_parts[name]
+        fn2, args2, flops2 = two[name]
+        assert flops2 == 2 * flops
+        one, both = fn(*args), fn2(*args2)
+        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(both)):
+            assert b.shape == (2, *a.shape), name
+            np.testing.assert_allclose(b[1], a, rtol=1e-5, atol=1e-6, err_msg=name)
+    with pytest.raises(SystemExit):
+        profile.main(["--seeds", "0", "--out", "unused.jsonl"])
