@@ -60,8 +60,8 @@ def main(argv=None) -> int:
                         "after it for approx_math (2x2a), an 'n' for narrow_out (2x2an); '' none")
     p.add_argument("--whole-chain", default="",
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
-                        "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a); "
-                        "'' none")
+                        "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a), an "
+                        "'r' for the activations in registers (2x2ar); '' none")
     p.add_argument("--critic-fan-in", type=int, default=0,
                    help="also time one no-gradient critic read, 2K critics (esac_flow's "
                         "critic_hidden, one output) on --rows rows each with this fan-in (Ant: "
@@ -109,10 +109,11 @@ def main(argv=None) -> int:
                      plain, params, (x, ks, bs), gpu)
         if prec == "bf16" and a.critic_fan_in > 0:
             _critic_reads(emit, cfg, a.rows, a.critic_fan_in, mosaic, gpu)
-        for wgs, slots, approx, _ in (whole if prec == "bf16" else []):
-            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx)
+        for wgs, slots, approx, registers in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
-                            "slots": slots, "approx_math": approx},
+                            "slots": slots, "approx_math": approx,
+                            **({"registers": True} if registers else {})},
                      jax.jit(jax.vmap(one)),
                      plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
@@ -131,23 +132,24 @@ def main(argv=None) -> int:
 
 
 def _mosaic_variant(text: str, narrow: bool = True) -> tuple[int, int, bool, bool]:
-    """'2x3' -> (2 warpgroups, 3 slots, exact math, no narrow_out); an 'a' after it for
-    approx_math, then, where `narrow` (mosaic_mlp has the flag, the whole chain not), an 'n' for
-    narrow_out (2x2an)."""
-    m = re.fullmatch(r"(\d+)x(\d+)(a?)" + ("(n?)" if narrow else "()"), text.strip())
+    """'2x3' -> (2 warpgroups, 3 slots, exact math, False); an 'a' after it for approx_math,
+    then, where `narrow` (mosaic_mlp's variants), an 'n' for narrow_out (2x2an), else (the whole
+    chain's) an 'r' for its activations in registers (2x2ar): the last flag."""
+    m = re.fullmatch(r"(\d+)x(\d+)(a?)" + ("(n?)" if narrow else "(r?)"), text.strip())
     if m is None:
-        eg = "2x2, 2x2a or 2x2an" if narrow else "2x2 or 2x2a"
+        eg = "2x2, 2x2a or 2x2an" if narrow else "2x2, 2x2a or 2x2ar"
         raise ValueError(f"{text!r}: give warpgroups x slots, e.g. {eg}")
     return int(m[1]), int(m[2]), bool(m[3]), bool(m[4])
 
 
-def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool):
+def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, registers: bool = False):
     """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
     no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
     def one(x, ks, bs):
         xT, _, _ = kernels_chain.mosaic_flow_chain(
             x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
-            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx)
+            [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx,
+            registers=registers)
         return xT
     return one
 

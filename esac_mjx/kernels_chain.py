@@ -44,11 +44,13 @@ _DT = jnp.bfloat16
 
 
 def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
-               warpgroups: int = WARPGROUPS) -> int:
+               warpgroups: int = WARPGROUPS, registers: bool = False) -> int:
     """Shared memory of one program's buffers, barriers aside: the s and [x | e] tiles, the
-    hidden activations, W_out, the ring, the biases and e(t) table, the x and v staging."""
+    hidden activations (none with `registers`), W_out, the ring, the biases and e(t) table, the
+    x and v staging."""
     rows = ROWS * warpgroups
-    bf16 = 2 * (2 * rows * TILE_K + rows * hidden + hidden * TILE_K + slots * TILE_K * hidden)
+    h = 0 if registers else rows * hidden
+    bf16 = 2 * (2 * rows * TILE_K + h + hidden * TILE_K + slots * TILE_K * hidden)
     f32 = 4 * (n_hidden * hidden + TILE_K + T * TILE_K + 2 * rows * _pad8(d_act))
     return bf16 + f32
 
@@ -69,7 +71,7 @@ def check_dims(d_state: int, d_act: int, temb: int) -> None:
 
 
 def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
-                 slots: int, warpgroups: int = WARPGROUPS) -> None:
+                 slots: int, warpgroups: int = WARPGROUPS, registers: bool = False) -> None:
     """ValueError naming what the chain kernel cannot run."""
     hidden = check_hidden("mosaic_flow_chain", widths)
     if widths[-1] != d_act:
@@ -80,7 +82,7 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
         raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and a number of slots that "
                          f"divides the {per_step} weight tiles of a step; got "
                          f"warpgroups={warpgroups}, slots={slots}")
-    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups)
+    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups, registers)
     if need > SMEM_LIMIT:
         raise ValueError(f"mosaic_flow_chain at hidden={hidden[0]}, T={T}, slots={slots}, "
                          f"warpgroups={warpgroups} needs {need} bytes of shared memory; an H100 SM "
@@ -88,13 +90,15 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
 
 
 def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
-          interpreted: bool, n_layers: int, *refs):
+          interpreted: bool, n_layers: int, registers: bool, *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of chain g, all T steps."""
     s_g, x0_g, e_g = refs[:3]
     w_g = refs[3:3 + n_layers]
     w_out_g, b_g, b_out_g, out_g = refs[3 + n_layers:7 + n_layers]
-    s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full, empty, fixed = \
-        refs[7 + n_layers:]
+    scratch = list(refs[7 + n_layers:])
+    if registers:  # no activation buffer: each layer's output stays the next one's operand
+        scratch.insert(2, None)
+    s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full, empty, fixed = scratch
     g, r, wg = jax.lax.axis_index("g"), jax.lax.axis_index("r"), jax.lax.axis_index("wg")
     mine = pl.ds(wg * ROWS, ROWS)
     rows = pl.ds(r * ROWS * wgs, ROWS * wgs)
@@ -121,10 +125,11 @@ def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
                       collective_axes="wg")
     for b in range(5):
         plgpu.barrier_wait(fixed.at[b])
+    hidden = w_out_s.shape[0]
     pl.run_scoped(functools.partial(_steps, T, points, slots, approx, interpreted, w_g, out_g,
                                     s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full,
                                     empty, g, r, wg, wgs, x),
-                  plgpu.SMEM((slots, TILE_K, h_s.shape[1]), _DT, transforms=_swizzled()),
+                  plgpu.SMEM((slots, TILE_K, hidden), _DT, transforms=_swizzled()),
                   collective_axes="wg")
 
 
@@ -133,10 +138,12 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
     """The T Euler steps of one program's rows, from x (f32 registers, WGMMA layout, padded to
     64 columns), their weights streamed through `ring`. out_g's columns: the final x, then x and
     v at each TIDE point, d_o (d_act rounded up to 8) each. A layer's tiles are 64-row K slices
-    summed into one accumulator, and Mish runs once all are in."""
+    summed into one accumulator, and Mish runs once all are in. Without h_s (None) a hidden
+    layer's bf16 output stays in registers as the next wgmma's left operand (its WGMMA
+    layout), its 64-column K slices read from there."""
     mine = pl.ds(wg * ROWS, ROWS)
     row0 = r * ROWS * wgs + wg * ROWS
-    hidden, d_o = h_s.shape[1], ox_s.shape[1]
+    hidden, d_o = w_out_s.shape[0], ox_s.shape[1]
     act = mish_rsqrt if approx else mish
     # one step's streamed tiles in order, (layer, K tile): W0's two are its s rows and its
     # [x | e] rows; every step streams the same n tiles again, tile j through slot j % slots
@@ -172,9 +179,9 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
 
     def layer_acc(srcs, j0: int, step):
         def run(acc):
-            for k, (src, col) in enumerate(srcs):
+            for k, a in enumerate(srcs):
                 plgpu.barrier_wait(full.at[(j0 + k) % slots])
-                plgpu.wgmma(acc, src.at[mine, pl.ds(col, TILE_K)], ring.at[(j0 + k) % slots])
+                plgpu.wgmma(acc, a, ring.at[(j0 + k) % slots])
                 plgpu.wgmma_wait(0)
                 release(j0 + k, step)
             return acc[...]
@@ -184,18 +191,24 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
         e = _columns(e_s.at[step], interpreted)
         xe_s[mine] = (x + jax.lax.broadcast_in_dim(e, x.shape, [1])).astype(_DT)
         plgpu.commit_smem()  # the stores, before the tensor cores read them
-        j = 0
+        j, h = 0, None
         for layer in range(len(w_g)):
             n_k = w_g[layer].shape[1] // TILE_K
-            srcs = ([(s_s, 0), (xe_s, 0)] if layer == 0
-                    else [(h_s, k * TILE_K) for k in range(n_k)])
+            cols = [slice(k * TILE_K, (k + 1) * TILE_K) for k in range(n_k)]
+            srcs = ([s_s.at[mine, pl.ds(0, TILE_K)], xe_s.at[mine, pl.ds(0, TILE_K)]]
+                    if layer == 0 else
+                    [h[:, c] for c in cols] if h_s is None else
+                    [h_s.at[mine, pl.ds(c.start, TILE_K)] for c in cols])
             acc = layer_acc(srcs, j, step)
             j += n_k
             bias = _columns(b_s.at[layer], interpreted)
-            # only this warpgroup's rows: the other's may still be read by its own wgmma
-            h_s[mine] = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
-            plgpu.commit_smem()
-        v = output_layer(h_s, w_out_s, b_out_s, mine, interpreted)
+            h = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
+            if h_s is not None:
+                # only this warpgroup's rows: the other's may still be read by its own wgmma
+                h_s[mine] = h
+                plgpu.commit_smem()
+        v = (output_layer(h_s, w_out_s, b_out_s, mine, interpreted) if h_s is not None
+             else output_layer(None, w_out_s, b_out_s, mine, interpreted, lhs=h))
         for p, at in enumerate(points):
             @pl.when(step == at)
             def _point(p=p):
@@ -214,7 +227,7 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
 
 
 def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int, wgs: int,
-             approx: bool, interpret) -> jax.Array:
+             approx: bool, registers: bool, interpret) -> jax.Array:
     """s (G, R, d_s), x0 (G, R, d_a), e (G, T, temb), kernels[i] (G, a, b) with W0's rows in
     the order [s, x, e], biases[i] (G, b) -> (G, R, (1 + 2 P) d_o) f32: the final x, then x and
     v at each of the P points."""
@@ -237,13 +250,17 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     # e(t) in the [x | e] tile's columns, zero under x's
     e_cols = jnp.pad(e.astype(jnp.float32), ((0, 0), (0, 0), (d_a, TILE_K - d_a - temb)))
     sw = _swizzled()
+    # The interpreter's wgmma takes shared-memory operands only: it runs the buffer layout.
+    registers = registers and not interpret
+    h_s = [] if registers else [plgpu.SMEM((block, hidden), _DT, transforms=sw)]
     call = launch(
-        functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), n_hidden),
+        functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), n_hidden,
+                          registers),
         out_type=jax.ShapeDtypeStruct((G, Rp, (1 + 2 * len(points)) * d_o), jnp.float32),
         scratch_types=[
             plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # s
             plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # [x | e(t)]
-            plgpu.SMEM((block, hidden), _DT, transforms=sw),
+            *h_s,                                                 # activations (or registers)
             plgpu.SMEM((hidden, TILE_K), _DT, transforms=sw),
             plgpu.SMEM((n_hidden, hidden), jnp.float32),
             plgpu.SMEM((1, TILE_K), jnp.float32),
@@ -259,23 +276,28 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
 
 
 @functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
-                                             "interpret"))
+                                             "registers", "interpret"))
 def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
                       biases: Sequence[jax.Array], *, points: tuple[int, ...], slots: int = 2,
-                      warpgroups: int = WARPGROUPS, approx_math: bool = False, interpret=None
+                      warpgroups: int = WARPGROUPS, approx_math: bool = False,
+                      registers: bool = False, interpret=None
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
     d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
     layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation (as
     `kernels_mosaic.mosaic_mlp`), the update in f32. `slots`: weight tiles in flight, at most;
-    the largest number that divides a step's tiles (`tiles_per_step`) is used. Returns the final
+    the largest number that divides a step's tiles (`tiles_per_step`) is used. `registers`: the
+    hidden activations stay in registers as the next layer's wgmma operand instead of going
+    through shared memory (the same function; a layout the sweep times; the interpreter, whose
+    wgmma reads shared memory only, runs the buffer layout). Returns the final
     x (..., d_a), unclipped, and x and v at the steps `points` (call order), each (P, ..., d_a).
     Under jax.vmap the mapped weights (heads, seeds) become the kernel's chain axis: one
     launch."""
     T = e.shape[0]
     widths = [k.shape[1] for k in kernels]
     slots = max(d for d in range(1, slots + 1) if tiles_per_step(widths) % d == 0)
-    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], widths, T, slots, warpgroups)
+    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], widths, T, slots, warpgroups,
+                 registers)
     if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
         raise ValueError(f"points={points}: increasing step indices in [0, {T})")
     if interpret is None and jax.default_backend() == "cpu":
@@ -283,7 +305,8 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
         interpret = InterpretGPUParams()
     lead, d_a = x0.shape[:-1], x0.shape[-1]
     s = jnp.broadcast_to(s, (*lead, s.shape[-1]))
-    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), interpret)
+    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), bool(registers),
+                       interpret)
     out = grouped((s.reshape(1, -1, s.shape[-1]), x0.reshape(1, -1, d_a)),
                   (e[None], [k[None] for k in kernels], [b[None] for b in biases]))
     d_o = _pad8(d_a)
@@ -293,5 +316,6 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
 
 
 @functools.cache
-def _folding(T, points, slots, wgs, approx, interpret):
-    return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, interpret))
+def _folding(T, points, slots, wgs, approx, registers, interpret):
+    return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, registers,
+                                            interpret))

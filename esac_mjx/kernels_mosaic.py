@@ -119,10 +119,11 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
                   collective_axes="wg")
 
 
-def output_layer(h_s, w_out_s, b_out_s, mine, interpreted: bool) -> jax.Array:
-    """This warpgroup's rows of the last layer, h_s[mine] @ W_out + b_out, in f32 registers."""
+def output_layer(h_s, w_out_s, b_out_s, mine, interpreted: bool, lhs=None) -> jax.Array:
+    """This warpgroup's rows of the last layer, h_s[mine] @ W_out + b_out (or lhs @ W_out +
+    b_out, lhs its activations in registers), in f32 registers."""
     def run(acc):
-        plgpu.wgmma(acc, h_s.at[mine], w_out_s)
+        plgpu.wgmma(acc, h_s.at[mine] if lhs is None else lhs, w_out_s)
         plgpu.wgmma_wait(0)
         return acc[...]
     acc = pl.run_scoped(run, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))

@@ -100,6 +100,26 @@ def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
 
 
+def test_chain_kernel_with_activations_in_registers_lowers_at_the_papers_sizes():
+    """registers=True: each hidden layer's bf16 output is the next wgmma's left operand in
+    registers (its 64-column K slices), no activation buffer: Mosaic's lowering for CUDA
+    accepts the layouts at the paper's sizes, as one launch, 64 KB less shared memory."""
+    H, T = 256, 20
+    dims = (D_S + D_A + TEMB, H, H, H, D_A)
+    heads = lambda shape: jnp.zeros((5, *shape))  # noqa: E731
+    ks = [heads((a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bs = [heads((b,)) for b in dims[1:]]
+    args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
+    texts = [kernels.lower_for_cuda(jax.jit(jax.vmap(
+        lambda s, x, e, k, b, r=r: kc.mosaic_flow_chain(
+            s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True,
+            registers=r))), *args).as_text() for r in (False, True)]
+    assert all(len(re.findall(r"custom_call @mosaic_gpu", t)) == 1 for t in texts)
+    assert texts[0] != texts[1]
+    assert kc.smem_bytes(T, H, 3, D_A, 2) - kc.smem_bytes(T, H, 3, D_A, 2, registers=True) \
+        == 2 * 128 * H
+
+
 def test_shared_memory_count_by_hand():
     # 128 rows: s and [x | e] tiles 128 x 64, h 128 x 256, W_out 256 x 64, 2 slots of 64 x 256
     # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
