@@ -42,7 +42,7 @@ def test_every_cell_is_a_valid_config():
     for n, c in campaign.CELLS.items():
         cmd = campaign.cell_command(n, "runs", dict(campaign.PROTOCOL), None, "")
         cfg = presets.get(c.preset, **parse_override(_flag(cmd, "--override")))
-        assert cfg.updates_per_step == 4, n
+        assert cfg.updates_per_step == 4 and cfg.fast_path == "off", n  # the path named
         assert all(str(getattr(cfg, k)) == v for k, v in c.overrides.items()), (n, c.overrides)
 
 
