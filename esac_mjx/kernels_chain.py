@@ -195,10 +195,12 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
         for layer in range(len(w_g)):
             n_k = w_g[layer].shape[1] // TILE_K
             cols = [slice(k * TILE_K, (k + 1) * TILE_K) for k in range(n_k)]
-            srcs = ([s_s.at[mine, pl.ds(0, TILE_K)], xe_s.at[mine, pl.ds(0, TILE_K)]]
-                    if layer == 0 else
-                    [h[:, c] for c in cols] if h_s is None else
-                    [h_s.at[mine, pl.ds(c.start, TILE_K)] for c in cols])
+            if layer == 0:
+                srcs = [s_s.at[mine, pl.ds(0, TILE_K)], xe_s.at[mine, pl.ds(0, TILE_K)]]
+            elif h_s is None:
+                srcs = [h[:, c] for c in cols]
+            else:
+                srcs = [h_s.at[mine, pl.ds(c.start, TILE_K)] for c in cols]
             acc = layer_acc(srcs, j, step)
             j += n_k
             bias = _columns(b_s.at[layer], interpreted)
@@ -207,8 +209,7 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
                 # only this warpgroup's rows: the other's may still be read by its own wgmma
                 h_s[mine] = h
                 plgpu.commit_smem()
-        v = (output_layer(h_s, w_out_s, b_out_s, mine, interpreted) if h_s is not None
-             else output_layer(None, w_out_s, b_out_s, mine, interpreted, lhs=h))
+        v = output_layer(h if h_s is None else h_s.at[mine], w_out_s, b_out_s, interpreted)
         for p, at in enumerate(points):
             @pl.when(step == at)
             def _point(p=p):

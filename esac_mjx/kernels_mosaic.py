@@ -109,7 +109,7 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
     plgpu.barrier_wait(fixed.at[3])
 
     def store(o_s):
-        o_s[mine] = output_layer(h_s, w_out_s, b_out_s, mine, interpreted)[:, :o_s.shape[1]]
+        o_s[mine] = output_layer(h_s.at[mine], w_out_s, b_out_s, interpreted)[:, :o_s.shape[1]]
         plgpu.commit_smem()
         row0 = r * ROWS * wgs + wg * ROWS
         plgpu.copy_smem_to_gmem(o_s.at[mine], o_g.at[g, pl.ds(row0, ROWS)])
@@ -119,11 +119,11 @@ def _body(n_hidden: int, slots: int, wgs: int, approx: bool, interpreted: bool, 
                   collective_axes="wg")
 
 
-def output_layer(h_s, w_out_s, b_out_s, mine, interpreted: bool, lhs=None) -> jax.Array:
-    """This warpgroup's rows of the last layer, h_s[mine] @ W_out + b_out (or lhs @ W_out +
-    b_out, lhs its activations in registers), in f32 registers."""
+def output_layer(lhs, w_out_s, b_out_s, interpreted: bool) -> jax.Array:
+    """This warpgroup's rows of the last layer, lhs @ W_out + b_out, in f32 registers; lhs its
+    activations, in shared memory (its rows of the buffer) or in registers."""
     def run(acc):
-        plgpu.wgmma(acc, h_s.at[mine] if lhs is None else lhs, w_out_s)
+        plgpu.wgmma(acc, lhs, w_out_s)
         plgpu.wgmma_wait(0)
         return acc[...]
     acc = pl.run_scoped(run, plgpu.ACC((ROWS, w_out_s.shape[1]), jnp.float32))
