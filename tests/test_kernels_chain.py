@@ -83,18 +83,25 @@ def test_interpreted_chain_matches_float64_and_folds_vmap():
             _close(got[h], w, 2e-3)
 
 
-def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
-    """K = 5 heads x 16,384 rows, T = 20, the 256-wide policy, 4 TIDE points: one launch for
-    all heads (and for two seeds of them), within an H100 SM's shared memory."""
+def _papers_sizes_lowered(**kw) -> str:
+    """The chain kernel lowered for CUDA at K = 5 heads x 16,384 rows, T = 20, the 256-wide
+    policy and 4 TIDE points (approx_math), vmapped over the heads."""
     H, T = 256, 20
     dims = (D_S + D_A + TEMB, H, H, H, D_A)
     heads = lambda shape: jnp.zeros((5, *shape))  # noqa: E731
     ks = [heads((a, b)) for a, b in zip(dims[:-1], dims[1:])]
     bs = [heads((b,)) for b in dims[1:]]
     run = lambda s, x, e, k, b: kc.mosaic_flow_chain(  # noqa: E731
-        s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True)
+        s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True, **kw)
     args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
-    text = kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
+    return kernels.lower_for_cuda(jax.jit(jax.vmap(run)), *args).as_text()
+
+
+def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
+    """K = 5 heads x 16,384 rows, T = 20, the 256-wide policy, 4 TIDE points: one launch for
+    all heads (and for two seeds of them), within an H100 SM's shared memory."""
+    H, T = 256, 20
+    text = _papers_sizes_lowered()
     assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
     assert "ex2.approx" in text
     assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
@@ -105,15 +112,7 @@ def test_chain_kernel_with_activations_in_registers_lowers_at_the_papers_sizes()
     registers (its 64-column K slices), no activation buffer: Mosaic's lowering for CUDA
     accepts the layouts at the paper's sizes, as one launch, 64 KB less shared memory."""
     H, T = 256, 20
-    dims = (D_S + D_A + TEMB, H, H, H, D_A)
-    heads = lambda shape: jnp.zeros((5, *shape))  # noqa: E731
-    ks = [heads((a, b)) for a, b in zip(dims[:-1], dims[1:])]
-    bs = [heads((b,)) for b in dims[1:]]
-    args = (heads((16384, D_S)), heads((16384, D_A)), heads((T, TEMB)), ks, bs)
-    texts = [kernels.lower_for_cuda(jax.jit(jax.vmap(
-        lambda s, x, e, k, b, r=r: kc.mosaic_flow_chain(
-            s, x, e, k, b, points=(4, 9, 14, 19), interpret=False, approx_math=True,
-            registers=r))), *args).as_text() for r in (False, True)]
+    texts = [_papers_sizes_lowered(registers=r) for r in (False, True)]
     assert all(len(re.findall(r"custom_call @mosaic_gpu", t)) == 1 for t in texts)
     assert texts[0] != texts[1]
     assert kc.smem_bytes(T, H, 3, D_A, 2) - kc.smem_bytes(T, H, 3, D_A, 2, registers=True) \
