@@ -23,7 +23,8 @@ def test_a_cell_owns_the_rows_its_campaign_run_wrote():
     """Against rows the campaign wrote (files named otherwise): each cell finds its own."""
     for path, cell in (("*cell20_ant_esac_flow*", 20), ("*cell03_ant_sac*", 3),
                        ("*cell12_ant_esac_flow*", 12), ("*cell02_ant_sdac*", 2),
-                       ("*cell24_ant_esac_flow*", 24), ("*cell30_ant_sdac*", 30)):
+                       ("*cell24_ant_esac_flow*", 24), ("*cell30_ant_sdac*", 30),
+                       ("*cell23_ant_esac_flow*", 23)):
         files = glob.glob(os.path.join(DATA, path + ".jsonl"))
         assert files, path
         for f in files:
