@@ -61,7 +61,8 @@ def main(argv=None) -> int:
     p.add_argument("--whole-chain", default="",
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
                         "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a), an "
-                        "'r' for the activations in registers (2x2ar); '' none")
+                        "'r' for the activations in registers (2x2ar), an 's' for the split "
+                        "first layer, s and [x | e] in two tiles (2x2as); '' none")
     p.add_argument("--critic-fan-in", type=int, default=0,
                    help="also time one no-gradient critic read, 2K critics (esac_flow's "
                         "critic_hidden, one output) on --rows rows each with this fan-in (Ant: "
@@ -70,10 +71,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="kernel_sweep.jsonl")
     a = p.parse_args(argv)
     variants = {}
-    for flag, text, narrow in (("--mosaic", a.mosaic, True),
-                               ("--whole-chain", a.whole_chain, False)):
+    for flag, text, parse in (("--mosaic", a.mosaic, _mosaic_variant),
+                              ("--whole-chain", a.whole_chain, _chain_variant)):
         try:
-            variants[flag] = [_mosaic_variant(v, narrow) for v in text.split(",")] if text else []
+            variants[flag] = [parse(v) for v in text.split(",")] if text else []
         except ValueError as e:
             p.error(f"{flag} {e}")
     mosaic, whole = variants["--mosaic"], variants["--whole-chain"]
@@ -109,11 +110,12 @@ def main(argv=None) -> int:
                      plain, params, (x, ks, bs), gpu)
         if prec == "bf16" and a.critic_fan_in > 0:
             _critic_reads(emit, cfg, a.rows, a.critic_fan_in, mosaic, gpu)
-        for wgs, slots, approx, registers in (whole if prec == "bf16" else []):
-            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers)
+        for wgs, slots, approx, registers, split in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers, split)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx,
-                            **({"registers": True} if registers else {})},
+                            **({"registers": True} if registers else {}),
+                            "first_layer": "split" if split else "packed"},
                      jax.jit(jax.vmap(one)),
                      plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
@@ -131,25 +133,34 @@ def main(argv=None) -> int:
     return 0
 
 
-def _mosaic_variant(text: str, narrow: bool = True) -> tuple[int, int, bool, bool]:
-    """'2x3' -> (2 warpgroups, 3 slots, exact math, False); an 'a' after it for approx_math,
-    then, where `narrow` (mosaic_mlp's variants), an 'n' for narrow_out (2x2an), else (the whole
-    chain's) an 'r' for its activations in registers (2x2ar): the last flag."""
-    m = re.fullmatch(r"(\d+)x(\d+)(a?)" + ("(n?)" if narrow else "(r?)"), text.strip())
+def _parse_variant(text: str, flags: str, eg: str) -> tuple:
+    """'2x3' -> (2 warpgroups, 3 slots, exact math, then False for each letter of `flags`); an
+    'a' after it for approx_math, then each of `flags` that is set, in order."""
+    m = re.fullmatch(r"(\d+)x(\d+)(a?)" + "".join(f"({f}?)" for f in flags), text.strip())
     if m is None:
-        eg = "2x2, 2x2a or 2x2an" if narrow else "2x2, 2x2a or 2x2ar"
         raise ValueError(f"{text!r}: give warpgroups x slots, e.g. {eg}")
-    return int(m[1]), int(m[2]), bool(m[3]), bool(m[4])
+    return (int(m[1]), int(m[2]), *(bool(g) for g in m.groups()[2:]))
 
 
-def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, registers: bool = False):
+def _mosaic_variant(text: str) -> tuple[int, int, bool, bool]:
+    """mosaic_mlp's: (warpgroups, slots, approx_math, narrow_out), e.g. 2x2an."""
+    return _parse_variant(text, "n", "2x2, 2x2a or 2x2an")
+
+
+def _chain_variant(text: str) -> tuple[int, int, bool, bool, bool]:
+    """mosaic_flow_chain's: (warpgroups, slots, approx_math, registers, split), e.g. 2x2ar."""
+    return _parse_variant(text, "rs", "2x2, 2x2a, 2x2ar or 2x2as")
+
+
+def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, registers: bool = False,
+                 split: bool = False):
     """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
     no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
     def one(x, ks, bs):
         xT, _, _ = kernels_chain.mosaic_flow_chain(
             x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
             [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx,
-            registers=registers)
+            registers=registers, split=split)
         return xT
     return one
 

@@ -8,15 +8,20 @@ runs the MLP as `mosaic_mlp` does (weights streamed from L2 through a ring of sh
 wgmma with f32 accumulation, both warpgroups reading each tile), and updates x <- x - v / T. Only
 the TIDE points' (x, v) and the final x go back to HBM.
 
-The first layer reads two 64-column tiles: the state s (loaded once) and [x | e(t)] (rewritten
-each step); the policy's first-layer weights are split by rows to match (zero rows for the
-padding). The per-step time embedding e(t) comes in as a (T, temb) table. The velocity's padded
-columns are exact zeros (zero weights and biases), so x's stay zero and [x | e] is a sum of two
-arrays with disjoint columns. The same function as T calls of `mosaic_mlp` with the Euler update
-in f32 between them, up to the order of the first layer's f32 sums."""
+Where the state, action and time embedding fit one 64-column tile together (Ant: 27 + 8 + 16),
+the first layer reads one tile [x | e(t) | s], rewritten each step: s rides in x's padding
+columns of the f32 registers, which the Euler update leaves exact (v is zero there). Otherwise
+(or with `split`) it reads two: the state s (loaded once) and [x | e(t)]. The policy's
+first-layer weights are reordered and split by rows to match (zero rows for the padding). The
+per-step time embedding e(t) comes in as a (T, temb) table. The velocity's padded columns are
+exact zeros (zero weights and biases), so x's padding (zeros, or s) stays as it was and the
+operand tile is a sum of two arrays with disjoint columns. The same function as T calls of
+`mosaic_mlp` with the Euler update in f32 between them, up to the order of the first layer's
+f32 sums."""
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 
 import jax
@@ -44,21 +49,39 @@ _DT = jnp.bfloat16
 
 
 def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
-               warpgroups: int = WARPGROUPS, registers: bool = False) -> int:
-    """Shared memory of one program's buffers, barriers aside: the s and [x | e] tiles, the
-    hidden activations (none with `registers`), W_out, the ring, the biases and e(t) table, the
-    x and v staging."""
+               warpgroups: int = WARPGROUPS, registers: bool = False, packed: bool = False
+               ) -> int:
+    """Shared memory of one program's buffers, barriers aside: the s tile (none `packed`) and
+    the [x | e] tile, the hidden activations (none with `registers`), W_out, the ring, the
+    biases and e(t) table, the x and v staging."""
     rows = ROWS * warpgroups
     h = 0 if registers else rows * hidden
-    bf16 = 2 * (2 * rows * TILE_K + h + hidden * TILE_K + slots * TILE_K * hidden)
+    bf16 = 2 * ((1 if packed else 2) * rows * TILE_K + h + hidden * TILE_K
+                + slots * TILE_K * hidden)
     f32 = 4 * (n_hidden * hidden + TILE_K + T * TILE_K + 2 * rows * _pad8(d_act))
     return bf16 + f32
 
 
-def tiles_per_step(widths: Sequence[int]) -> int:
-    """Weight tiles a chain step streams (W_out stays resident): W0's two (the s rows, the
-    [x | e] rows), then hidden / 64 for each hidden-to-hidden layer."""
-    return 2 + (len(widths) - 2) * (widths[0] // TILE_K)
+def tiles_per_step(widths: Sequence[int], packed: bool = False) -> int:
+    """Weight tiles a chain step streams (W_out stays resident): W0's one `packed` (else two: the
+    s rows, the [x | e] rows), then hidden / 64 for each hidden-to-hidden layer."""
+    return (1 if packed else 2) + (len(widths) - 2) * (widths[0] // TILE_K)
+
+
+def packs(d_state: int, d_act: int, temb: int) -> bool:
+    """Whether [x | e | s] fits the first layer's one 64-column tile."""
+    return d_state + d_act + temb <= TILE_K
+
+
+def steps_per_trip(n: int, slots: int) -> int:
+    """Chain steps of one kernel loop trip: the fewest whose n tiles each the `slots` divide, so
+    every trip streams tile j through slot j % slots."""
+    return slots // math.gcd(n, slots)
+
+
+def pick_slots(n: int, slots: int, T: int) -> int:
+    """The most slots, at most `slots`, whose trip length divides the T steps."""
+    return max(d for d in range(1, slots + 1) if T % steps_per_trip(n, d) == 0)
 
 
 def check_dims(d_state: int, d_act: int, temb: int) -> None:
@@ -71,18 +94,23 @@ def check_dims(d_state: int, d_act: int, temb: int) -> None:
 
 
 def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: int,
-                 slots: int, warpgroups: int = WARPGROUPS, registers: bool = False) -> None:
+                 slots: int, warpgroups: int = WARPGROUPS, registers: bool = False,
+                 packed: bool = False) -> None:
     """ValueError naming what the chain kernel cannot run."""
     hidden = check_hidden("mosaic_flow_chain", widths)
     if widths[-1] != d_act:
         raise ValueError(f"mosaic_flow_chain needs an output of d_act={d_act}; got {widths[-1]}")
     check_dims(d_state, d_act, temb)
-    per_step = tiles_per_step(widths)
-    if warpgroups not in (1, 2) or slots < 1 or per_step % slots:
-        raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and a number of slots that "
-                         f"divides the {per_step} weight tiles of a step; got "
-                         f"warpgroups={warpgroups}, slots={slots}")
-    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups, registers)
+    if packed and not packs(d_state, d_act, temb):
+        raise ValueError(f"a packed first layer needs obs + action + time_embed_dim <= {TILE_K}; "
+                         f"got {d_state} + {d_act} + {temb}")
+    per_step = tiles_per_step(widths, packed)
+    if warpgroups not in (1, 2) or slots < 1 or T % steps_per_trip(per_step, slots):
+        raise ValueError(f"mosaic_flow_chain runs 1 or 2 warpgroups and a number of slots whose "
+                         f"loop trip (steps until the {per_step} weight tiles of a step fill "
+                         f"whole rounds of slots) divides T={T}; got warpgroups={warpgroups}, "
+                         f"slots={slots}")
+    need = smem_bytes(T, hidden[0], len(hidden), d_act, slots, warpgroups, registers, packed)
     if need > SMEM_LIMIT:
         raise ValueError(f"mosaic_flow_chain at hidden={hidden[0]}, T={T}, slots={slots}, "
                          f"warpgroups={warpgroups} needs {need} bytes of shared memory; an H100 SM "
@@ -90,12 +118,17 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
 
 
 def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
-          interpreted: bool, n_layers: int, registers: bool, *refs):
+          interpreted: bool, n_layers: int, registers: bool, packed: bool, *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of chain g, all T steps."""
+    refs = list(refs)
+    if packed:  # s rides in x0's columns: no s input, no s tile
+        refs.insert(0, None)
     s_g, x0_g, e_g = refs[:3]
     w_g = refs[3:3 + n_layers]
     w_out_g, b_g, b_out_g, out_g = refs[3 + n_layers:7 + n_layers]
-    scratch = list(refs[7 + n_layers:])
+    scratch = refs[7 + n_layers:]
+    if packed:
+        scratch.insert(0, None)
     if registers:  # no activation buffer: each layer's output stays the next one's operand
         scratch.insert(2, None)
     s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full, empty, fixed = scratch
@@ -105,7 +138,8 @@ def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
 
     @pl.when(wg == 0)
     def _start():  # one warpgroup issues every copy; both wait on the barriers
-        plgpu.copy_gmem_to_smem(s_g.at[g, rows], s_s, fixed.at[0])
+        if s_s is not None:
+            plgpu.copy_gmem_to_smem(s_g.at[g, rows], s_s, fixed.at[0])
         plgpu.copy_gmem_to_smem(w_out_g.at[g], w_out_s, fixed.at[1])
         plgpu.copy_gmem_to_smem(b_g.at[g], b_s, fixed.at[2])
         plgpu.copy_gmem_to_smem(b_out_g.at[g], b_out_s, fixed.at[3])
@@ -123,7 +157,7 @@ def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
 
     x = pl.run_scoped(first_x, plgpu.SMEM((ROWS * wgs, TILE_K), jnp.float32),
                       collective_axes="wg")
-    for b in range(5):
+    for b in range(1 if s_s is None else 0, 5):
         plgpu.barrier_wait(fixed.at[b])
     hidden = w_out_s.shape[0]
     pl.run_scoped(functools.partial(_steps, T, points, slots, approx, interpreted, w_g, out_g,
@@ -145,23 +179,26 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
     row0 = r * ROWS * wgs + wg * ROWS
     hidden, d_o = w_out_s.shape[0], ox_s.shape[1]
     act = mish_rsqrt if approx else mish
-    # one step's streamed tiles in order, (layer, K tile): W0's two are its s rows and its
-    # [x | e] rows; every step streams the same n tiles again, tile j through slot j % slots
-    # (slots divides n), so the steps can be one loop
+    # one step's streamed tiles in order, (layer, K tile): W0's one [x | e | s] tile (or its s
+    # rows and its [x | e] rows), then the hidden layers'; every step streams the same n tiles
+    # again. A loop trip runs `per` steps, the fewest whose per n tiles fill whole rounds of
+    # slots, so tile j of a trip goes through slot j % slots in every trip: one loop
     tiles = [(layer, k) for layer in range(len(w_g)) for k in range(w_g[layer].shape[1] // TILE_K)]
     n = len(tiles)
+    per = steps_per_trip(n, slots)
+    span, trips = per * n, T // per
 
     def issue(j: int) -> None:
         layer, k = tiles[j % n]
         plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[j % slots],
                                 full.at[j % slots])
 
-    def release(j: int, step) -> None:
-        """This warpgroup is done reading tile j of `step`; once both are, its slot takes the
-        tile `slots` later (in the next step's sequence where j + slots >= n)."""
+    def release(j: int, trip) -> None:
+        """This warpgroup is done reading tile j of `trip`; once both are, its slot takes the
+        tile `slots` later (in the next trip's sequence where j + slots >= span)."""
         plgpu.barrier_arrive(empty.at[j % slots])
 
-        @pl.when((wg == 0) & ((j + slots < n) | (step < T - 1)))
+        @pl.when((wg == 0) & ((j + slots < span) | (trip < trips - 1)))
         def _refill():
             plgpu.barrier_wait(empty.at[j % slots])
             issue(j + slots)
@@ -177,31 +214,34 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
         plgpu.commit_smem()
         plgpu.copy_smem_to_gmem(buf.at[mine], out_g.at[g, pl.ds(row0, ROWS), pl.ds(col, d_o)])
 
-    def layer_acc(srcs, j0: int, step):
+    def layer_acc(srcs, j0: int, trip):
         def run(acc):
             for k, a in enumerate(srcs):
                 plgpu.barrier_wait(full.at[(j0 + k) % slots])
                 plgpu.wgmma(acc, a, ring.at[(j0 + k) % slots])
                 plgpu.wgmma_wait(0)
-                release(j0 + k, step)
+                release(j0 + k, trip)
             return acc[...]
         return pl.run_scoped(run, plgpu.ACC((ROWS, hidden), jnp.float32))
 
-    def one_step(step, x):
+    def one_step(trip, q: int, x):
+        step = trip * per + q
         e = _columns(e_s.at[step], interpreted)
         xe_s[mine] = (x + jax.lax.broadcast_in_dim(e, x.shape, [1])).astype(_DT)
         plgpu.commit_smem()  # the stores, before the tensor cores read them
-        j, h = 0, None
+        j, h = q * n, None
         for layer in range(len(w_g)):
             n_k = w_g[layer].shape[1] // TILE_K
             cols = [slice(k * TILE_K, (k + 1) * TILE_K) for k in range(n_k)]
             if layer == 0:
-                srcs = [s_s.at[mine, pl.ds(0, TILE_K)], xe_s.at[mine, pl.ds(0, TILE_K)]]
+                srcs = [xe_s.at[mine, pl.ds(0, TILE_K)]]
+                if s_s is not None:
+                    srcs.insert(0, s_s.at[mine, pl.ds(0, TILE_K)])
             elif h_s is None:
                 srcs = [h[:, c] for c in cols]
             else:
                 srcs = [h_s.at[mine, pl.ds(c.start, TILE_K)] for c in cols]
-            acc = layer_acc(srcs, j, step)
+            acc = layer_acc(srcs, j, trip)
             j += n_k
             bias = _columns(b_s.at[layer], interpreted)
             h = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
@@ -217,7 +257,12 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
                 stage(ov_s, v, (2 + 2 * p) * d_o)
         return x - v / T
 
-    x = jax.lax.fori_loop(0, T, one_step, x)
+    def one_trip(trip, x):
+        for q in range(per):
+            x = one_step(trip, q, x)
+        return x
+
+    x = jax.lax.fori_loop(0, trips, one_trip, x)
     stage(ox_s, x, 0)
     plgpu.wait_smem_to_gmem(0)
 
@@ -228,10 +273,10 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
 
 
 def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int, wgs: int,
-             approx: bool, registers: bool, interpret) -> jax.Array:
+             approx: bool, registers: bool, packed: bool, interpret) -> jax.Array:
     """s (G, R, d_s), x0 (G, R, d_a), e (G, T, temb), kernels[i] (G, a, b) with W0's rows in
     the order [s, x, e], biases[i] (G, b) -> (G, R, (1 + 2 P) d_o) f32: the final x, then x and
-    v at each of the P points."""
+    v at each of the P points. `packed`: one first-layer tile [x | e | s]."""
     G, R, d_s = s.shape
     d_a, temb = x0.shape[2], e.shape[2]
     hidden = kernels[0].shape[2]
@@ -241,9 +286,15 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     rows = lambda a, dt: jnp.pad(a, ((0, 0), (0, Rp - R), (0, TILE_K - a.shape[2]))  # noqa: E731
                                  ).astype(dt)
     w0 = kernels[0]
-    w0_s = jnp.pad(w0[:, :d_s], ((0, 0), (0, TILE_K - d_s), (0, 0)))
-    w0_xe = jnp.pad(w0[:, d_s:], ((0, 0), (0, TILE_K - d_a - temb), (0, 0)))
-    ws = [jnp.concatenate([w0_s, w0_xe], axis=1).astype(_DT)]
+    if packed:  # W0's rows as [x, e, s]; s in x0's columns after e's
+        w0_t = jnp.concatenate([w0[:, d_s:], w0[:, :d_s]], axis=1)
+        ws = [jnp.pad(w0_t, ((0, 0), (0, TILE_K - d_s - d_a - temb), (0, 0))).astype(_DT)]
+        x0 = jnp.concatenate([x0.astype(jnp.float32), jnp.zeros((G, R, temb), jnp.float32),
+                              s.astype(jnp.float32)], axis=2)
+    else:
+        w0_s = jnp.pad(w0[:, :d_s], ((0, 0), (0, TILE_K - d_s), (0, 0)))
+        w0_xe = jnp.pad(w0[:, d_s:], ((0, 0), (0, TILE_K - d_a - temb), (0, 0)))
+        ws = [jnp.concatenate([w0_s, w0_xe], axis=1).astype(_DT)]
     ws += [k.astype(_DT) for k in kernels[1:-1]]
     w_out = jnp.pad(kernels[-1], ((0, 0), (0, 0), (0, TILE_K - d_a))).astype(_DT)
     b = jnp.stack([bb.astype(jnp.float32) for bb in biases[:-1]], axis=1)      # (G, L, H)
@@ -254,13 +305,14 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     # The interpreter's wgmma takes shared-memory operands only: it runs the buffer layout.
     registers = registers and not interpret
     h_s = [] if registers else [plgpu.SMEM((block, hidden), _DT, transforms=sw)]
+    s_s = [] if packed else [plgpu.SMEM((block, TILE_K), _DT, transforms=sw)]
     call = launch(
         functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), n_hidden,
-                          registers),
+                          registers, packed),
         out_type=jax.ShapeDtypeStruct((G, Rp, (1 + 2 * len(points)) * d_o), jnp.float32),
         scratch_types=[
-            plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # s
-            plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # [x | e(t)]
+            *s_s,                                                 # s (or in [x | e | s])
+            plgpu.SMEM((block, TILE_K), _DT, transforms=sw),      # [x | e(t)] (| s)
             *h_s,                                                 # activations (or registers)
             plgpu.SMEM((hidden, TILE_K), _DT, transforms=sw),
             plgpu.SMEM((n_hidden, hidden), jnp.float32),
@@ -273,21 +325,23 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
             plgpu.Barrier(num_barriers=6),
         ],
         grid=(G, Rp // block), wgs=wgs, approx=approx, interpret=interpret)
-    return call(rows(s, _DT), rows(x0, jnp.float32), e_cols, *ws, w_out, b, b_out)[:, :R]
+    states = [] if packed else [rows(s, _DT)]
+    return call(*states, rows(x0, jnp.float32), e_cols, *ws, w_out, b, b_out)[:, :R]
 
 
 @functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
-                                             "registers", "interpret"))
+                                             "registers", "split", "interpret"))
 def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
                       biases: Sequence[jax.Array], *, points: tuple[int, ...], slots: int = 2,
                       warpgroups: int = WARPGROUPS, approx_math: bool = False,
-                      registers: bool = False, interpret=None
+                      registers: bool = False, split: bool = False, interpret=None
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
     d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
     layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation (as
     `kernels_mosaic.mosaic_mlp`), the update in f32. `slots`: weight tiles in flight, at most;
-    the largest number that divides a step's tiles (`tiles_per_step`) is used. `registers`: the
+    the most whose loop trip divides T is used (`pick_slots`). The first layer reads one tile
+    [x | e | s] where the three fit it (`packs`), else, or with `split`, two. `registers`: the
     hidden activations stay in registers as the next layer's wgmma operand instead of going
     through shared memory (the same function; a layout the sweep times; the interpreter, whose
     wgmma reads shared memory only, runs the buffer layout). Returns the final
@@ -296,9 +350,10 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     launch."""
     T = e.shape[0]
     widths = [k.shape[1] for k in kernels]
-    slots = max(d for d in range(1, slots + 1) if tiles_per_step(widths) % d == 0)
-    check_shapes(s.shape[-1], x0.shape[-1], e.shape[-1], widths, T, slots, warpgroups,
-                 registers)
+    dims = (s.shape[-1], x0.shape[-1], e.shape[-1])
+    packed = not split and packs(*dims)
+    slots = pick_slots(tiles_per_step(widths, packed), slots, T)
+    check_shapes(*dims, widths, T, slots, warpgroups, registers, packed)
     if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
         raise ValueError(f"points={points}: increasing step indices in [0, {T})")
     if interpret is None and jax.default_backend() == "cpu":
@@ -306,7 +361,7 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
         interpret = InterpretGPUParams()
     lead, d_a = x0.shape[:-1], x0.shape[-1]
     s = jnp.broadcast_to(s, (*lead, s.shape[-1]))
-    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), bool(registers),
+    grouped = _folding(T, points, slots, warpgroups, bool(approx_math), bool(registers), packed,
                        interpret)
     out = grouped((s.reshape(1, -1, s.shape[-1]), x0.reshape(1, -1, d_a)),
                   (e[None], [k[None] for k in kernels], [b[None] for b in biases]))
@@ -317,6 +372,6 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
 
 
 @functools.cache
-def _folding(T, points, slots, wgs, approx, registers, interpret):
+def _folding(T, points, slots, wgs, approx, registers, packed, interpret):
     return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, registers,
-                                            interpret))
+                                            packed, interpret))

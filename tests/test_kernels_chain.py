@@ -56,14 +56,16 @@ def _inputs(key, lead, T, d_a=D_A):
     return s, x0, e
 
 
-def test_interpreted_chain_matches_float64_and_folds_vmap():
+@pytest.mark.parametrize("split", [False, True])
+def test_interpreted_chain_matches_float64_and_folds_vmap(split):
     """One warpgroup (see test_kernels_mosaic); 70 rows pad to a whole program; T = 4 steps of
-    6 streamed tiles through 2 slots; the points' x and v and the final x. A 3-wide action
-    (Hopper's) pads to 8 output columns."""
+    5 streamed tiles (the packed [x | e | s] first layer; 6 `split`) through 2 slots, loop trips
+    of 2 steps (of 1 `split`); the points' x and v and the final x. A 3-wide action (Hopper's)
+    pads to 8 output columns, at T = 3 (1 slot where a trip would be 2 steps)."""
     key = jax.random.PRNGKey(0)
     pts = (0, 2)
     run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=pts,  # noqa: E731
-                                                     warpgroups=1)
+                                                     warpgroups=1, split=split)
     ks, bs = _params(key)
     s, x0, e = _inputs(key, (70,), 4)
     for got, want in zip(run(s, x0, e, ks, bs), _reference(s, x0, e, ks, bs, pts)):
@@ -83,6 +85,16 @@ def test_interpreted_chain_matches_float64_and_folds_vmap():
             _close(got[h], w, 2e-3)
 
 
+def test_slots_and_loop_trips():
+    """A trip is the fewest steps whose tiles fill whole rounds of slots; the most slots whose
+    trip divides T are used."""
+    assert [kc.steps_per_trip(9, d) for d in (1, 2, 3, 4)] == [1, 2, 1, 4]
+    assert [kc.steps_per_trip(10, d) for d in (1, 2, 3, 4)] == [1, 1, 3, 2]
+    assert kc.pick_slots(9, 2, 20) == 2 and kc.pick_slots(9, 2, 19) == 1
+    assert kc.pick_slots(9, 3, 19) == 3 and kc.pick_slots(10, 3, 20) == 2
+    assert kc.packs(27, 8, 16) and kc.packs(11, 3, 16) and not kc.packs(41, 8, 16)
+
+
 def _papers_sizes_lowered(**kw) -> str:
     """The chain kernel lowered for CUDA at K = 5 heads x 16,384 rows, T = 20, the 256-wide
     policy and 4 TIDE points (approx_math), vmapped over the heads."""
@@ -99,12 +111,14 @@ def _papers_sizes_lowered(**kw) -> str:
 
 def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     """K = 5 heads x 16,384 rows, T = 20, the 256-wide policy, 4 TIDE points: one launch for
-    all heads (and for two seeds of them), within an H100 SM's shared memory."""
+    all heads, within an H100 SM's shared memory; the packed first layer (Ant's 27 + 8 + 16
+    columns in one tile) and the split one lower to different kernels."""
     H, T = 256, 20
-    text = _papers_sizes_lowered()
-    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
-    assert "ex2.approx" in text
+    texts = [_papers_sizes_lowered(split=sp) for sp in (False, True)]
+    assert all(len(re.findall(r"custom_call @mosaic_gpu", t)) == 1 for t in texts)
+    assert all("ex2.approx" in t for t in texts) and texts[0] != texts[1]
     assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
+    assert kc.smem_bytes(T, H, 3, D_A, 3, packed=True) < kc.SMEM_LIMIT
 
 
 def test_chain_kernel_with_activations_in_registers_lowers_at_the_papers_sizes():
@@ -124,6 +138,8 @@ def test_shared_memory_count_by_hand():
     # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
     bf16 = 2 * (2 * 8192 + 32768 + 16384 + 2 * 16384)
     assert kc.smem_bytes(20, 256, 3, 8, 2) == bf16 + 4 * (768 + 64 + 1280 + 2 * 1024)
+    # packed: no s tile
+    assert kc.smem_bytes(20, 256, 3, 8, 2, packed=True) == bf16 - 2 * 8192 + 4 * 4160
 
 
 def test_refusals_name_the_value():
@@ -137,11 +153,15 @@ def test_refusals_name_the_value():
         kc.check_shapes(27, 8, 16, (256, 128, 8), 20, 2)
     with pytest.raises(ValueError, match=r"slots=3"):
         kc.check_shapes(27, 8, 16, (256, 256, 8), 20, 3)
-    with pytest.raises(ValueError, match=r"divides the 10 weight tiles.*slots=4"):
+    with pytest.raises(ValueError, match=r"the 9 weight tiles.*divides T=19.*slots=2"):
+        kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 19, 2, packed=True)
+    kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 19, 2)   # split: 10 tiles, 1-step trips
+    with pytest.raises(ValueError, match=r"obs \+ action \+ time_embed_dim <= 64; got 41 \+ 8"):
+        kc.check_shapes(41, 8, 16, (256, 256, 256, 8), 20, 2, packed=True)
+    with pytest.raises(ValueError, match=r"slots=4.*needs \d+ bytes"):
         kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 20, 4)
-    with pytest.raises(ValueError, match=r"slots=5.*needs \d+ bytes"):
-        kc.check_shapes(27, 8, 16, (256, 256, 256, 8), 20, 5)
     assert kc.tiles_per_step((256, 256, 256, 8)) == 10 and kc.tiles_per_step((64, 64, 3)) == 3
+    assert kc.tiles_per_step((256, 256, 256, 8), packed=True) == 9
 
 
 def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
