@@ -1,0 +1,134 @@
+"""A census of the GPU kernels a training epoch runs: how many per iteration, how long the GPU is
+busy against the wall clock, and which kernels (by kind and by name) take the busy time.
+
+python -m benchmarks.trace --env ant --setting paper --methods sac,esac_flow_tide_fastest --seeds 1
+
+Why: at the paper protocol (5 envs) an iteration is hundreds of small kernels, and a lever helps
+only where the time is. A busy fraction near 1 means the kernels themselves take the time (make
+them faster or fewer FLOPs); far below 1, the GPU waits between kernels (launches, host syncs:
+make them fewer). Each method compiles, runs two untimed epochs (throughput.measure_on: its
+`iteration_ms` is the untraced rate), then one epoch under jax.profiler; the trace's GPU planes
+give the kernels. Each row: kernels_per_iter, busy_ms_per_iter, traced_ms_per_iter,
+busy_fraction, by_kind (count and ms per iteration of cuBLAS, XLA fusion, Triton, Mosaic, copy
+and other kernels) and the top kernels by busy time."""
+from __future__ import annotations
+
+import argparse
+import glob
+import sys
+import tempfile
+import time
+from typing import Any
+
+import jax
+
+from benchmarks.rows import emit_row, error_row
+from benchmarks.throughput import METHODS, SETTINGS, measure_on, prepare
+from esac_mjx import envs
+from esac_mjx.provenance import device_name
+from experiments.cli_args import add_flags
+
+# Substrings of kernel names, first match wins: cuBLAS / cuBLASLt GEMMs, Pallas' Triton and
+# Mosaic GPU kernels, XLA's own fusions, copies.
+KINDS = (("cublas", ("gemm", "xmma", "cutlass", "cublas")), ("triton", ("triton",)),
+         ("mosaic", ("mosaic",)), ("xla_fusion", ("fusion", "reduce", "loop_", "input_")),
+         ("copy", ("memcpy", "memset", "copy")))
+
+
+def kernel_kind(name: str) -> str:
+    low = name.lower()
+    return next((kind for kind, keys in KINDS if any(k in low for k in keys)), "other")
+
+
+def gpu_events(space) -> list[tuple[float, float, str]]:
+    """(start_ns, duration_ns, name) of every kernel on a GPU stream of a jax ProfileData."""
+    return [(e.start_ns, e.duration_ns, e.name) for plane in space.planes
+            if plane.name.startswith("/device:GPU") for line in plane.lines
+            if line.name.startswith("Stream") for e in line.events]
+
+
+def busy_ns(events: list[tuple[float, float, str]]) -> float:
+    """The union of the events' intervals (kernels on two streams at once count once)."""
+    total, end = 0.0, float("-inf")
+    for start, dur, _ in sorted(events):
+        lo, hi = max(start, end), start + dur
+        if hi > lo:
+            total += hi - lo
+        end = max(end, hi)
+    return total
+
+
+def census(events: list[tuple[float, float, str]], iters: int, traced_s: float,
+           top: int = 12) -> dict[str, Any]:
+    """Per-iteration kernel counts and busy time of `events`, one traced epoch of `iters`
+    iterations that took `traced_s` on the host clock."""
+    if not events:
+        raise ValueError("no GPU kernels in the trace (a run without a GPU has none)")
+    busy = busy_ns(events) / 1e6 / iters
+    traced = 1e3 * traced_s / iters
+    kinds: dict[str, list[float]] = {}
+    names: dict[str, list[float]] = {}
+    for _, dur, name in events:
+        for table, key in ((kinds, kernel_kind(name)), (names, name)):
+            acc = table.setdefault(key, [0, 0.0])
+            acc[0] += 1
+            acc[1] += dur
+    per = lambda acc: {"count_per_iter": acc[0] / iters, "ms_per_iter": acc[1] / 1e6 / iters}  # noqa: E731
+    ranked = sorted(names.items(), key=lambda kv: -kv[1][1])[:top]
+    return {"kernels_per_iter": len(events) / iters, "busy_ms_per_iter": busy,
+            "traced_ms_per_iter": traced, "busy_fraction": busy / traced,
+            "kernel_us_mean": sum(d for _, d, _ in events) / len(events) / 1e3,
+            "by_kind": {k: per(v) for k, v in sorted(kinds.items())},
+            "top": [{"name": n[:120], **per(v)} for n, v in ranked]}
+
+
+def traced_epoch(p, trace_dir: str) -> tuple[list[tuple[float, float, str]], float]:
+    """One epoch of a Prepared trainer under jax.profiler: its GPU kernels and host seconds."""
+    from jax.profiler import ProfileData
+
+    jax.profiler.start_trace(trace_dir)
+    t0 = time.perf_counter()
+    ts, m = p.trainer.epoch(p.state, p.iters)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t0
+    jax.profiler.stop_trace()
+    files = glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True)
+    return [ev for f in files for ev in gpu_events(ProfileData.from_file(f))], dt
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    add_flags(p, env="ant", out="trace.jsonl")
+    p.add_argument("--setting", default="paper", choices=sorted(SETTINGS))
+    p.add_argument("--methods", default="sac,esac_flow_tide_fastest",
+                   help=f"comma list of {list(METHODS)}")
+    p.add_argument("--seeds", type=int, default=1, help="seeds in one program")
+    p.add_argument("--iters", type=int, default=0, help="iterations an epoch (0: the setting's)")
+    a = p.parse_args(argv)
+    methods = a.methods.split(",")
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        p.error(f"unknown method(s) {unknown}; known: {list(METHODS)}")
+    if a.seeds < 1 or a.iters < 0:
+        p.error(f"--seeds {a.seeds} / --iters {a.iters}: give seeds >= 1 and iters >= 0")
+    setting = {**SETTINGS[a.setting], **({"iters": a.iters} if a.iters else {})}
+    env = envs.make_env(a.env)
+    base = {"env": a.env, "device": device_name(), "date": time.strftime("%Y-%m-%d"),
+            "setting": a.setting, "num_seeds": a.seeds, "iters": setting["iters"]}
+    for m in methods:
+        row: dict[str, Any] = {**base, "method": m}
+        try:
+            prep = prepare(env, *METHODS[m], setting, a.seeds)
+            rates, prep = measure_on(prep)
+            row["iteration_ms"] = rates["iteration_ms"]
+            with tempfile.TemporaryDirectory() as d:
+                events, dt = traced_epoch(prep, d)
+            row |= census(events, setting["iters"], dt)
+        except Exception as e:  # the other methods still run; the row says what broke
+            row |= error_row(e)
+        emit_row(a.out, row)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
