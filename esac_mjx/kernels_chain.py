@@ -74,8 +74,8 @@ def packs(d_state: int, d_act: int, temb: int) -> bool:
 
 
 def steps_per_trip(n: int, slots: int) -> int:
-    """Chain steps of one kernel loop trip: the fewest whose n tiles each the `slots` divide, so
-    every trip streams tile j through slot j % slots."""
+    """Chain steps of one kernel loop trip: the fewest whose tiles (n a step) fill whole rounds
+    of the `slots`, so every trip streams its tile j through slot j % slots."""
     return slots // math.gcd(n, slots)
 
 
