@@ -232,15 +232,14 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
         j, h = q * n, None
         for layer in range(len(w_g)):
             n_k = w_g[layer].shape[1] // TILE_K
-            cols = [slice(k * TILE_K, (k + 1) * TILE_K) for k in range(n_k)]
             if layer == 0:
                 srcs = [xe_s.at[mine, pl.ds(0, TILE_K)]]
                 if s_s is not None:
                     srcs.insert(0, s_s.at[mine, pl.ds(0, TILE_K)])
             elif h_s is None:
-                srcs = [h[:, c] for c in cols]
+                srcs = [h[:, k * TILE_K:(k + 1) * TILE_K] for k in range(n_k)]
             else:
-                srcs = [h_s.at[mine, pl.ds(c.start, TILE_K)] for c in cols]
+                srcs = [h_s.at[mine, pl.ds(k * TILE_K, TILE_K)] for k in range(n_k)]
             acc = layer_acc(srcs, j, trip)
             j += n_k
             bias = _columns(b_s.at[layer], interpreted)
