@@ -40,6 +40,8 @@ LEVERS: dict[str, dict[str, Any]] = {
                       "fused_kernel": "mosaic_approx"},
     "chain": {"fused_chain": True},  # with mosaic or mosaic_approx: chain+mosaic_approx
     "critic": {"fused_critic": True},  # with mosaic or mosaic_approx: critic+mosaic_approx
+    # the Mosaic kernels' programs at 2 warpgroups whatever a launch's size (the old layout)
+    "wg2": {"kernel_warpgroups": 2},
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
 

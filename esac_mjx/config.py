@@ -20,7 +20,8 @@ FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "hoist_first_layer", "fused_critic", "fast_path")
+                  "hoist_first_layer", "fused_critic", "kernel_warpgroups", "fast_path")
+KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_warpgroups)
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
 # Execution-only fields since removed. Run directories that name them still load and resume:
 # whatever value they held, the function computed was the one computed today.
@@ -136,6 +137,11 @@ class ESACConfig:
                             "evaluation's scores) run the same Mosaic MLP kernel; the critic "
                             "loss and SAC's actor loss stay differentiable XLA. Needs "
                             "critic_hidden of one width, a multiple of 64 up to 256")
+    kernel_warpgroups: int = _f(0, f"one of {KERNEL_WARPGROUPS}: 64-row warpgroups a program "
+                                "of the Mosaic kernels; 0 picks for each launch, one where "
+                                "128-row programs would leave SMs idle (acting, the TD target's "
+                                "a' at a few seeds), else two (kernels_mosaic.pick_warpgroups); "
+                                "the same function at every value (rows are independent)")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "
@@ -211,6 +217,7 @@ class ESACConfig:
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS,
             "activation": ACTIVATIONS, "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
             "eval_reduce": EVAL_REDUCES, "fast_path": FAST_PATHS,
+            "kernel_warpgroups": KERNEL_WARPGROUPS,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)

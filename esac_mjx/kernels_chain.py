@@ -43,9 +43,12 @@ from esac_mjx.kernels_mosaic import (
     launch,
     mish_rsqrt,
     output_layer,
+    pick_warpgroups,
+    sm_count,
 )
 
 _DT = jnp.bfloat16
+CHAIN_SLOTS = {1: 4, 2: 2}  # the weight ring by warpgroups, where not given
 
 
 def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
@@ -115,6 +118,27 @@ def check_shapes(d_state: int, d_act: int, temb: int, widths: Sequence[int], T: 
         raise ValueError(f"mosaic_flow_chain at hidden={hidden[0]}, T={T}, slots={slots}, "
                          f"warpgroups={warpgroups} needs {need} bytes of shared memory; an H100 SM "
                          f"has {SMEM_LIMIT}")
+
+
+def chain_layout(chains: int, rows: int, dims: tuple[int, int, int], widths: Sequence[int],
+                 T: int, slots: int | None, warpgroups: int | None, registers: bool,
+                 packed: bool) -> tuple[int, int]:
+    """(warpgroups, slots) of a launch of `chains` chains of `rows` rows: as given, else
+    `pick_warpgroups`' and `CHAIN_SLOTS` (a 64-row program's MMA on a tile is half as long, so
+    its ring is twice as deep), with the most slots whose trip divides T (`pick_slots`); 2
+    warpgroups where the 1-warpgroup layout does not fit. ValueError (`check_shapes`) where the
+    layout cannot run."""
+    n = tiles_per_step(widths, packed)
+    wgs = warpgroups or pick_warpgroups(chains, rows, sm_count())
+    if warpgroups is None and wgs == 1:
+        try:
+            check_shapes(*dims, widths, T, pick_slots(n, slots or CHAIN_SLOTS[1], T), 1,
+                         registers, packed)
+        except ValueError:
+            wgs = WARPGROUPS
+    slots = pick_slots(n, slots or CHAIN_SLOTS[wgs], T)
+    check_shapes(*dims, widths, T, slots, wgs, registers, packed)
+    return wgs, slots
 
 
 def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
@@ -271,13 +295,16 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
             plgpu.barrier_wait(empty.at[slot])
 
 
-def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int, wgs: int,
-             approx: bool, registers: bool, packed: bool, interpret) -> jax.Array:
+def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int | None,
+             wgs: int | None, approx: bool, registers: bool, packed: bool, interpret
+             ) -> jax.Array:
     """s (G, R, d_s), x0 (G, R, d_a), e (G, T, temb), kernels[i] (G, a, b) with W0's rows in
     the order [s, x, e], biases[i] (G, b) -> (G, R, (1 + 2 P) d_o) f32: the final x, then x and
     v at each of the P points. `packed`: one first-layer tile [x | e | s]."""
     G, R, d_s = s.shape
     d_a, temb = x0.shape[2], e.shape[2]
+    wgs, slots = chain_layout(G, R, (d_s, d_a, temb), [k.shape[2] for k in kernels], T, slots,
+                              wgs, registers, packed)
     hidden = kernels[0].shape[2]
     n_hidden = len(kernels) - 1
     block = ROWS * wgs
@@ -331,15 +358,18 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
 @functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
                                              "registers", "split", "interpret"))
 def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
-                      biases: Sequence[jax.Array], *, points: tuple[int, ...], slots: int = 2,
-                      warpgroups: int = WARPGROUPS, approx_math: bool = False,
+                      biases: Sequence[jax.Array], *, points: tuple[int, ...],
+                      slots: int | None = None, warpgroups: int | None = None,
+                      approx_math: bool = False,
                       registers: bool = False, split: bool = False, interpret=None
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
     d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
     layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation (as
     `kernels_mosaic.mosaic_mlp`), the update in f32. `slots`: weight tiles in flight, at most;
-    the most whose loop trip divides T is used (`pick_slots`). The first layer reads one tile
+    the most whose loop trip divides T is used (`pick_slots`). `warpgroups`: 64-row warpgroups a
+    program; None picks both by the launch's size (`chain_layout`; the same function whatever
+    the layout: rows are independent). The first layer reads one tile
     [x | e | s] where the three fit it (`packs`), else, or with `split`, two. `registers`: the
     hidden activations stay in registers as the next layer's wgmma operand instead of going
     through shared memory (the same function; a layout the sweep times; the interpreter, whose
@@ -351,8 +381,10 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     widths = [k.shape[1] for k in kernels]
     dims = (s.shape[-1], x0.shape[-1], e.shape[-1])
     packed = not split and packs(*dims)
-    slots = pick_slots(tiles_per_step(widths, packed), slots, T)
-    check_shapes(*dims, widths, T, slots, warpgroups, registers, packed)
+    wgs = warpgroups or WARPGROUPS
+    check_shapes(*dims, widths, T, pick_slots(tiles_per_step(widths, packed),
+                                              slots or CHAIN_SLOTS[wgs], T),
+                 wgs, registers, packed)
     if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
         raise ValueError(f"points={points}: increasing step indices in [0, {T})")
     if interpret is None and jax.default_backend() == "cpu":

@@ -2,7 +2,8 @@
 
 Why a second kernel: the Triton one (`kernels.fused_mlp`) passes its weights through registers,
 needs all 255 of them and fits one program per SM, so inside training it lost to XLA. This one is
-written for the chip: each program takes 128 rows, two warpgroups of 64 rows each, and keeps
+written for the chip: each program takes 128 rows, two warpgroups of 64 rows each (64 rows, one
+warpgroup, where a launch has too few rows to fill the SMs at 128: `pick_warpgroups`), and keeps
 their activations on chip through every layer (registers for the f32 accumulators, shared memory
 for the bf16 operand of the next layer). The weights stream from L2 into a ring of shared-memory
 slots by the bulk-copy engine (TMA) while the tensor cores work on the slot before (wgmma: bf16
@@ -36,7 +37,26 @@ WARPGROUPS = 2     # per program, by default: 128 rows share each weight tile
 TILE_K = MOSAIC_HIDDEN_STEP  # rows of a streamed weight tile: one 128-byte swizzle line of bf16
 MAX_HIDDEN = MOSAIC_MAX_HIDDEN  # a 64 x 256 f32 accumulator is 128 registers per thread
 SMEM_LIMIT = 232_448  # bytes of shared memory an H100 SM gives one program
+SMS = 132  # streaming multiprocessors of an H100 / H200 SXM, where the device does not say
+MLP_SLOTS = {1: 3, 2: 2}  # mosaic_mlp's weight ring by warpgroups, where not given
 _DT = jnp.bfloat16
+
+
+def sm_count() -> int:
+    """Streaming multiprocessors of the default device (`SMS` where it does not say, as on CPU)."""
+    return int(getattr(jax.devices()[0], "core_count", 0) or SMS)
+
+
+def pick_warpgroups(chains: int, rows: int, sms: int) -> int:
+    """Warpgroups per program for a launch of `chains` problems of `rows` rows each on `sms` SMs:
+    1 where that takes at most 85% of the 2-warpgroup time, else 2. A program's two warpgroups
+    run in phase on one SM's tensor cores and special-function units, so a 64-row program takes
+    about half the time of a 128-row one, and a launch about its waves of programs times that:
+    with fewer rows than fill every SM at 128 a program, 64 a program finishes sooner. Ties, and
+    the 15% the count leaves for what it does not see (latency; twice the weight traffic a row),
+    go to 2."""
+    waves = lambda w: -(-chains * -(-rows // (ROWS * w)) // sms)  # noqa: E731
+    return 1 if 0.5 * waves(1) <= 0.85 * waves(2) else 2
 
 
 def _pad64(n: int) -> int:
@@ -189,10 +209,13 @@ def _hidden_layers(w_g, x_s, h_s, b_s, full, empty, fixed, slots: int, approx: b
             plgpu.barrier_wait(empty.at[slot])
 
 
-def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], slots: int,
-             wgs: int, approx: bool, narrow: bool, interpret) -> jax.Array:
+def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array],
+             slots: int | None, wgs: int | None, approx: bool, narrow: bool, interpret
+             ) -> jax.Array:
     """x (G, R, d_in), kernels[i] (G, a, b), biases[i] (G, b) -> (G, R, d_out) in f32."""
     G, R, d_in = x.shape
+    wgs, slots = mlp_layout(G, R, slots, wgs)
+    check_shapes(d_in, [k.shape[2] for k in kernels], slots, wgs)
     hidden, d_out = kernels[0].shape[2], kernels[-1].shape[2]
     n_hidden = len(kernels) - 1
     block = ROWS * wgs
@@ -258,21 +281,33 @@ def check_shapes(d_in: int, widths: Sequence[int], slots: int, warpgroups: int =
                          f"memory; an H100 SM has {SMEM_LIMIT}")
 
 
+def mlp_layout(chains: int, rows: int, slots: int | None, warpgroups: int | None
+               ) -> tuple[int, int]:
+    """(warpgroups, slots) of a mosaic_mlp launch of `chains` MLPs on `rows` rows each: as
+    given, else `pick_warpgroups`' and `MLP_SLOTS` (a 64-row program's MMA on a tile is half as
+    long, so its ring is a slot deeper; it needs less shared memory than 2 warpgroups' 2 slots
+    at any input width)."""
+    wgs = warpgroups or pick_warpgroups(chains, rows, sm_count())
+    return wgs, slots or MLP_SLOTS[wgs]
+
+
 @functools.partial(jax.jit, static_argnames=("slots", "warpgroups", "approx_math", "narrow_out",
                                              "interpret"))
 def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Array], *,
-               slots: int = 2, warpgroups: int = WARPGROUPS, approx_math: bool = False,
-               narrow_out: bool = False, interpret=None) -> jax.Array:
+               slots: int | None = None, warpgroups: int | None = None,
+               approx_math: bool = False, narrow_out: bool = False, interpret=None) -> jax.Array:
     """Mish MLP forward, x (..., in) -> (..., out) in f32 with bf16 operands, layers kernels[i]
     (a, b), biases[i] (b,): what `kernels.fused_mlp` computes at compute_dtype=bf16 (forward
     only, no VJP). `slots`: weight tiles in flight; `warpgroups`: 64-row warpgroups per
-    program, sharing each weight tile. `approx_math`: the hidden layers' Mish as `mish_rsqrt`
-    on approximate exp and rsqrt instructions (the same function to ~2^-22, below the bf16
-    rounding of each activation). `narrow_out`: only d_out (rounded up to 8) output columns go
-    back to HBM, not the padded 64. `interpret`: None runs Pallas' GPU
+    program, sharing each weight tile; None picks both by the launch's size (`mlp_layout`; the
+    same function whatever the layout: rows are independent). `approx_math`: the hidden
+    layers' Mish as `mish_rsqrt` on approximate exp and rsqrt instructions (the same function to
+    ~2^-22, below the bf16 rounding of each activation). `narrow_out`: only d_out (rounded up
+    to 8) output columns go back to HBM, not the padded 64. `interpret`: None runs Pallas' GPU
     interpreter on CPU and the kernel elsewhere. Under jax.vmap the mapped weights (heads, seeds)
     become the kernel's MLP axis: one launch for all of them."""
-    check_shapes(x.shape[-1], [k.shape[1] for k in kernels], slots, warpgroups)
+    wgs = warpgroups or WARPGROUPS
+    check_shapes(x.shape[-1], [k.shape[1] for k in kernels], slots or MLP_SLOTS[wgs], wgs)
     if interpret is None and jax.default_backend() == "cpu":
         from jax._src.pallas.mosaic_gpu.interpret.params import InterpretGPUParams
         interpret = InterpretGPUParams()
@@ -284,7 +319,7 @@ def mosaic_mlp(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.
 
 
 @functools.cache
-def _folding(slots: int, wgs: int, approx: bool, narrow: bool, interpret):
+def _folding(slots: int | None, wgs: int | None, approx: bool, narrow: bool, interpret):
     return folding(lambda rows, w: _grouped(rows[0], *w, slots, wgs, approx, narrow, interpret))
 
 

@@ -83,6 +83,7 @@ class PolicyNet(nn.Module):
     kernel: str = "triton"  # which fused kernel: "mosaic*" = kernels_mosaic.mosaic_mlp
     hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
     chain: bool = False  # with a mosaic kernel: flow chains run whole (`policy_flow_chain`)
+    warpgroups: int = 0  # the mosaic kernels' warpgroups a program; 0: picked for each launch
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
@@ -124,7 +125,8 @@ def policy_forward(net: PolicyNet, params: Params, x: jax.Array, time: jax.Array
     rows = jnp.concatenate([s, x, e], axis=-1)
     if net.kernel.startswith("mosaic"):
         from esac_mjx import kernels_mosaic
-        return kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx")
+        return kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx",
+                                         warpgroups=net.warpgroups or None)
     cd = jnp.bfloat16 if net.precision == "bf16" else jnp.float32
     return kernels.fused_mlp(rows, ks, bs, compute_dtype=cd)
 
@@ -141,7 +143,7 @@ def policy_flow_chain(net: PolicyNet, params: Params, s: jax.Array, x0: jax.Arra
     ks, bs = kernels.mlp_layers(p["MLP_0"])
     return kernels_chain.mosaic_flow_chain(
         s, x0, _time_embedding(net, p, times, x0.dtype), ks, bs, points=points,
-        approx_math=net.kernel == "mosaic_approx")
+        approx_math=net.kernel == "mosaic_approx", warpgroups=net.warpgroups or None)
 
 
 def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Array:
@@ -225,6 +227,7 @@ class CriticNet(nn.Module):
     precision: str = "tf32"
     fused: bool = False  # critic_forward runs the MLP through kernels_mosaic (no gradient)
     kernel: str = "mosaic"  # "mosaic" or "mosaic_approx"
+    warpgroups: int = 0  # warpgroups a program; 0: picked for each launch
 
     @nn.compact
     def __call__(self, s: jax.Array, a: jax.Array) -> jax.Array:
@@ -241,7 +244,8 @@ def critic_forward(net: CriticNet, params: Params, s: jax.Array, a: jax.Array) -
 
     ks, bs = kernels.mlp_layers(params["params"]["MLP_0"])
     rows = jnp.concatenate([s, a], axis=-1)
-    q = kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx")
+    q = kernels_mosaic.mosaic_mlp(rows, ks, bs, approx_math=net.kernel == "mosaic_approx",
+                                  warpgroups=net.warpgroups or None)
     return q[..., 0]
 
 
@@ -268,13 +272,13 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
     net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale,
                     cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer,
-                    cfg.fused_chain)
+                    cfg.fused_chain, cfg.kernel_warpgroups)
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 
 def make_critic_net(cfg: ESACConfig) -> CriticNet:
     return CriticNet(cfg.critic_hidden, cfg.activation, cfg.precision, cfg.fused_critic,
-                     cfg.fused_kernel)
+                     cfg.fused_kernel, cfg.kernel_warpgroups)
 
 
 def init_stacked(module: nn.Module, key: jax.Array, num: int, *example: jax.Array) -> Params:

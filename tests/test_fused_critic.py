@@ -4,7 +4,6 @@ the plain path's, the training epoch's launches lowered for CUDA, and its refusa
 from __future__ import annotations
 
 import dataclasses
-import functools
 import re
 
 import jax
@@ -27,7 +26,7 @@ SIZES = dict(hidden=(64, 64), critic_hidden=(64, 64), denoise_steps=4, num_parti
 def one_warpgroup(monkeypatch):
     """The interpreter runs a program's warpgroups as threads that can stall each other on a
     2-core machine: one warpgroup a program, as the kernel's own tests run it."""
-    monkeypatch.setattr(km, "mosaic_mlp", functools.partial(km.mosaic_mlp, warpgroups=1))
+    monkeypatch.setattr(km, "pick_warpgroups", lambda *a: 1)
 
 
 def _bf16(a) -> np.ndarray:

@@ -167,19 +167,15 @@ def test_refusals_name_the_value():
 def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
     """fused_chain=True: sample_heads runs each head's flow chain as one kernels_chain launch,
     and its actions and TIDE trajectory (x, time, v at each point, in TIDE order) are the
-    per-step mosaic path's; both interpreted, one warpgroup."""
-    import functools
-
-    from esac_mjx import kernels_mosaic, presets
+    per-step mosaic path's; both interpreted, one warpgroup (picked: few rows)."""
+    from esac_mjx import presets
     from esac_mjx.backbones import make_generative, sample_heads
     from esac_mjx.networks import init_stacked, make_policy_net
 
     calls = []
     whole = kc.mosaic_flow_chain
-    monkeypatch.setattr(kernels_mosaic, "mosaic_mlp",
-                        functools.partial(kernels_mosaic.mosaic_mlp, warpgroups=1))
     monkeypatch.setattr(kc, "mosaic_flow_chain",
-                        lambda *a, **k: calls.append(k["points"]) or whole(*a, warpgroups=1, **k))
+                        lambda *a, **k: calls.append(k["points"]) or whole(*a, **k))
     out = []
     for chain in (False, True):
         cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
@@ -215,3 +211,45 @@ def test_fused_chain_refusals_name_the_values():
     with pytest.raises(ValueError, match=r"prior_scale=0.5"):
         presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
                     fused_chain=True, prior_scale=0.5)
+
+
+def test_chain_layout_by_launch_size():
+    """Left to pick, a launch too small to fill the SMs with 128-row programs takes 64-row ones
+    and a 4-slot ring (Ant's 9 tiles a step: 4-step trips); the policy loss's candidates keep
+    2 warpgroups and 2 slots; where 4 slots at one warpgroup do not fit (T = 100: its time
+    table), 2 warpgroups; given values are kept."""
+    dims, widths = (D_S, D_A, TEMB), (256, 256, 256, D_A)
+    lay = lambda G, R, T=20, slots=None, wgs=None, packed=True: kc.chain_layout(  # noqa: E731
+        G, R, dims, widths, T, slots, wgs, False, packed)
+    assert lay(1, 8192) == (1, 4) and lay(5, 160) == (1, 4)
+    assert lay(5, 16384) == (2, 2)
+    assert kc.smem_bytes(100, 256, 3, D_A, 4, 1, packed=True) > kc.SMEM_LIMIT
+    assert lay(1, 8192, T=100) == (2, 2)
+    assert lay(1, 8192, T=19) == (1, 3)      # T prime: 3 slots, which 9 tiles fill in a step
+    assert lay(1, 8192, wgs=2) == (2, 2) and lay(1, 8192, slots=2) == (1, 2)
+    assert lay(1, 8192, packed=False) == (1, 4)   # 10 tiles a step: 2-step trips
+
+
+def test_interpreted_chain_picks_one_warpgroup_for_few_rows():
+    """Left to pick, 70 rows run 64-row programs with a 4-slot ring (5 tiles a step: 4-step
+    trips at T = 4), the explicit layout's result to the bit; and the lowering at the TD
+    target's size (one chain of 8,192 rows) is the explicit 1-warpgroup, 4-slot kernel's."""
+    key = jax.random.PRNGKey(5)
+    ks, bs = _params(key)
+    s, x0, e = _inputs(key, (70,), 4)
+    auto = kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(1,))
+    given = kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(1,), warpgroups=1, slots=4)
+    for a, g in zip(auto, given):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(g))
+    _close(auto[0], _reference(s, x0, e, ks, bs, (1,))[0], 2e-3)
+    H, T = 256, 20
+    dims = (D_S + D_A + TEMB, H, H, H, D_A)
+    kz = [jnp.zeros((a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bz = [jnp.zeros((b,)) for b in dims[1:]]
+    args = (jnp.zeros((8192, D_S)), jnp.zeros((8192, D_A)), jnp.zeros((T, TEMB)), kz, bz)
+    text = lambda **kw: kernels.lower_for_cuda(jax.jit(  # noqa: E731
+        lambda *a: kc.mosaic_flow_chain(*a, points=(19,), interpret=False, **kw)), *args
+        ).as_text()
+    picked = text()
+    assert len(re.findall(r"custom_call @mosaic_gpu", picked)) == 1
+    assert picked == text(warpgroups=1, slots=4) != text(warpgroups=2, slots=2)

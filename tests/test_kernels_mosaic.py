@@ -167,3 +167,34 @@ def test_refusals_name_the_value():
     with pytest.raises(ValueError, match=r"fused_kernel='cuda'; allowed: \('triton', 'mosaic', "
                                          r"'mosaic_approx'\)"):
         presets.get("quick", fused_kernel="cuda")
+
+
+def test_warpgroups_by_launch_size():
+    """One 64-row warpgroup a program where 128-row programs leave SMs idle (acting's rows, the
+    TD target's a' at one to five seeds), two where a launch fills the SMs several times over
+    (the policy loss's candidates); given values are kept."""
+    pick = km.pick_warpgroups
+    assert pick(5, 160, 132) == 1      # acting, one seed: 10 programs of 128 rows, 15 of 64
+    assert pick(1, 8192, 132) == 1     # a', one seed: 64 programs, one wave either way
+    assert pick(5, 8192, 132) == 1     # a', five seeds: 3 waves of 128 rows, 5 of 64 (2.5 < 3)
+    assert pick(2, 8192, 132) == 2     # 1 wave of 128 rows or 2 of 64: a tie
+    assert pick(1, 8192, 64) == 2      # the same launch on 64 SMs
+    assert pick(5, 16384, 132) == 2    # the policy loss's candidates: 5 waves or 10
+    assert pick(25, 16384, 132) == 2   # 25 waves or 49
+    assert km.mlp_layout(5, 160, None, None) == (1, 3)
+    assert km.mlp_layout(5, 16384, None, None) == (2, 2)
+    assert km.mlp_layout(5, 160, 2, None) == (1, 2) and km.mlp_layout(5, 160, None, 2) == (2, 2)
+    assert km.sm_count() == km.SMS     # a CPU device does not say
+
+
+def test_interpreted_kernel_picks_one_warpgroup_for_few_rows():
+    """Left to pick (warpgroups=None), a launch of 2 MLPs on 70 rows takes 64-row programs and
+    a 3-slot ring, and computes what the explicit layout does, to the bit."""
+    ks, bs = _params(jax.random.PRNGKey(3), (51, 128, 128, 8))
+    x = jax.random.normal(jax.random.PRNGKey(4), (2, 70, 51))
+    kst, bst = [jnp.stack([k, 2 * k]) for k in ks], [jnp.stack([b, b]) for b in bs]
+    auto = jax.vmap(lambda x_, k_, b_: km.mosaic_mlp(x_, k_, b_))(x, kst, bst)
+    given = jax.vmap(lambda x_, k_, b_: km.mosaic_mlp(x_, k_, b_, slots=3, warpgroups=1))(
+        x, kst, bst)
+    np.testing.assert_array_equal(np.asarray(auto), np.asarray(given))
+    _close(auto[1], _reference(x[1], [2 * k for k in ks], bs))
