@@ -61,8 +61,8 @@ def main(argv=None) -> int:
     p.add_argument("--whole-chain", default="",
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
                         "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a), an "
-                        "'r' for the activations in registers (2x2ar), an 's' for the split "
-                        "first layer, s and [x | e] in two tiles (2x2as); '' none")
+                        "'r' for the activations in registers (2x2ar), a 'p' for the packed "
+                        "first layer, [x | e | s] in one tile (2x2ap); '' none")
     p.add_argument("--critic-fan-in", type=int, default=0,
                    help="also time one no-gradient critic read, 2K critics (esac_flow's "
                         "critic_hidden, one output) on --rows rows each with this fan-in (Ant: "
@@ -110,12 +110,12 @@ def main(argv=None) -> int:
                      plain, params, (x, ks, bs), gpu)
         if prec == "bf16" and a.critic_fan_in > 0:
             _critic_reads(emit, cfg, a.rows, a.critic_fan_in, mosaic, gpu)
-        for wgs, slots, approx, registers, split in (whole if prec == "bf16" else []):
-            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers, split)
+        for wgs, slots, approx, registers, packed in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers, packed)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx,
                             **({"registers": True} if registers else {}),
-                            "first_layer": "split" if split else "packed"},
+                            "first_layer": "packed" if packed else "split"},
                      jax.jit(jax.vmap(one)),
                      plain, params, (x, ks, bs), gpu)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
@@ -148,19 +148,19 @@ def _mosaic_variant(text: str) -> tuple[int, int, bool, bool]:
 
 
 def _chain_variant(text: str) -> tuple[int, int, bool, bool, bool]:
-    """mosaic_flow_chain's: (warpgroups, slots, approx_math, registers, split), e.g. 2x2ar."""
-    return _parse_variant(text, "rs", "2x2, 2x2a, 2x2ar or 2x2as")
+    """mosaic_flow_chain's: (warpgroups, slots, approx_math, registers, packed), e.g. 2x2ar."""
+    return _parse_variant(text, "rp", "2x2, 2x2a, 2x2ar or 2x2ap")
 
 
 def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, registers: bool = False,
-                 split: bool = False):
+                 packed: bool = False):
     """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
     no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
     def one(x, ks, bs):
         xT, _, _ = kernels_chain.mosaic_flow_chain(
             x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
             [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx,
-            registers=registers, split=split)
+            registers=registers, packed=packed)
         return xT
     return one
 

@@ -139,8 +139,8 @@ class ESACConfig:
                             "critic_hidden of one width, a multiple of 64 up to 256")
     kernel_warpgroups: int = _f(0, f"one of {KERNEL_WARPGROUPS}: 64-row warpgroups a program "
                                 "of the Mosaic kernels; 0 picks for each launch, one where "
-                                "128-row programs would leave SMs idle (acting, the TD target's "
-                                "a' at a few seeds), else two (kernels_mosaic.pick_warpgroups); "
+                                "128-row programs would fill at most a quarter of the SMs (acting "
+                                "at a few envs), else two (kernels_mosaic.pick_warpgroups); "
                                 "the same function at every value (rows are independent)")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "

@@ -8,12 +8,13 @@ runs the MLP as `mosaic_mlp` does (weights streamed from L2 through a ring of sh
 wgmma with f32 accumulation, both warpgroups reading each tile), and updates x <- x - v / T. Only
 the TIDE points' (x, v) and the final x go back to HBM.
 
-Where the state, action and time embedding fit one 64-column tile together (Ant: 27 + 8 + 16),
-the first layer reads one tile [x | e(t) | s], rewritten each step: s rides in x's padding
-columns of the f32 registers, which the Euler update leaves exact (v is zero there). Otherwise
-(or with `split`) it reads two: the state s (loaded once) and [x | e(t)]. The policy's
-first-layer weights are reordered and split by rows to match (zero rows for the padding). The
-per-step time embedding e(t) comes in as a (T, temb) table. The velocity's padded columns are
+The first layer reads two tiles: the state s (loaded once) and [x | e(t)]. With `packed` (where
+the state, action and time embedding fit one 64-column tile together, Ant: 27 + 8 + 16) it reads
+one, [x | e(t) | s], rewritten each step: s rides in x's padding columns of the f32 registers,
+which the Euler update leaves exact (v is zero there). That streams one weight tile a step
+fewer, and measured 1.73x slower on an H200 (benchmarks/RESULTS.md), so it is not the default.
+The policy's first-layer weights are reordered and split by rows to match (zero rows for the
+padding). The per-step time embedding e(t) comes in as a (T, temb) table. The velocity's padded columns are
 exact zeros (zero weights and biases), so x's padding (zeros, or s) stays as it was and the
 operand tile is a sum of two arrays with disjoint columns. The same function as T calls of
 `mosaic_mlp` with the Euler update in f32 between them, up to the order of the first layer's
@@ -356,12 +357,12 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
 
 
 @functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
-                                             "registers", "split", "interpret"))
+                                             "registers", "packed", "interpret"))
 def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
                       biases: Sequence[jax.Array], *, points: tuple[int, ...],
                       slots: int | None = None, warpgroups: int | None = None,
                       approx_math: bool = False,
-                      registers: bool = False, split: bool = False, interpret=None
+                      registers: bool = False, packed: bool = False, interpret=None
                       ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
     d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
@@ -369,9 +370,9 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     `kernels_mosaic.mosaic_mlp`), the update in f32. `slots`: weight tiles in flight, at most;
     the most whose loop trip divides T is used (`pick_slots`). `warpgroups`: 64-row warpgroups a
     program; None picks both by the launch's size (`chain_layout`; the same function whatever
-    the layout: rows are independent). The first layer reads one tile
-    [x | e | s] where the three fit it (`packs`), else, or with `split`, two. `registers`: the
-    hidden activations stay in registers as the next layer's wgmma operand instead of going
+    the layout: rows are independent). The first layer reads two tiles, s and [x | e]; with
+    `packed` one, [x | e | s] (ValueError where the three do not fit it: `packs`). `registers`:
+    the hidden activations stay in registers as the next layer's wgmma operand instead of going
     through shared memory (the same function; a layout the sweep times; the interpreter, whose
     wgmma reads shared memory only, runs the buffer layout). Returns the final
     x (..., d_a), unclipped, and x and v at the steps `points` (call order), each (P, ..., d_a).
@@ -380,7 +381,6 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     T = e.shape[0]
     widths = [k.shape[1] for k in kernels]
     dims = (s.shape[-1], x0.shape[-1], e.shape[-1])
-    packed = not split and packs(*dims)
     wgs = warpgroups or WARPGROUPS
     check_shapes(*dims, widths, T, pick_slots(tiles_per_step(widths, packed),
                                               slots or CHAIN_SLOTS[wgs], T),

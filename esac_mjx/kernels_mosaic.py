@@ -3,7 +3,7 @@
 Why a second kernel: the Triton one (`kernels.fused_mlp`) passes its weights through registers,
 needs all 255 of them and fits one program per SM, so inside training it lost to XLA. This one is
 written for the chip: each program takes 128 rows, two warpgroups of 64 rows each (64 rows, one
-warpgroup, where a launch has too few rows to fill the SMs at 128: `pick_warpgroups`), and keeps
+warpgroup, where a launch has too few rows to keep the SMs busy: `pick_warpgroups`), and keeps
 their activations on chip through every layer (registers for the f32 accumulators, shared memory
 for the bf16 operand of the next layer). The weights stream from L2 into a ring of shared-memory
 slots by the bulk-copy engine (TMA) while the tensor cores work on the slot before (wgmma: bf16
@@ -49,14 +49,12 @@ def sm_count() -> int:
 
 def pick_warpgroups(chains: int, rows: int, sms: int) -> int:
     """Warpgroups per program for a launch of `chains` problems of `rows` rows each on `sms` SMs:
-    1 where that takes at most 85% of the 2-warpgroup time, else 2. A program's two warpgroups
-    run in phase on one SM's tensor cores and special-function units, so a 64-row program takes
-    about half the time of a 128-row one, and a launch about its waves of programs times that:
-    with fewer rows than fill every SM at 128 a program, 64 a program finishes sooner. Ties, and
-    the 15% the count leaves for what it does not see (latency; twice the weight traffic a row),
-    go to 2."""
-    waves = lambda w: -(-chains * -(-rows // (ROWS * w)) // sms)  # noqa: E731
-    return 1 if 0.5 * waves(1) <= 0.85 * waves(2) else 2
+    1 where 128-row programs (2 warpgroups) would number at most a quarter of the SMs, else 2.
+    A 64-row program does half a 128-row one's MMA and Mish, which pays only where the launch
+    is latency-bound and SMs sit idle: on an H200 a 20-step chain of 5 x 160 rows (10 programs)
+    ran 1.08x faster with one warpgroup (the per-step kernel 1.15x), one of 5 x 1,640 rows (65
+    programs) 0.85x (1.03x) (benchmarks/RESULTS.md)."""
+    return 1 if chains * -(-rows // (2 * ROWS)) <= sms // 4 else 2
 
 
 def _pad64(n: int) -> int:

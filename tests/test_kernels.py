@@ -123,10 +123,9 @@ def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypat
     ts = tr.init(seed_keys(0, 1))
     text = kernels.lower_for_cuda(tr._epoch, ts, 2).as_text()
     assert len(re.findall(call, text)) == 4
-    if kernel == "mosaic":  # a step kernel reads x and 5 weight arrays, a chain x0 (s in its
-        # columns: point_mass's packed first layer), e and 5
+    if kernel == "mosaic":  # a step kernel reads x and 5 weight arrays, a chain s, x0, e and 5
         operands = [len(a.split(",")) for a in re.findall(call + r"\w*\(([^)]*)\)", text)]
-        assert sorted(operands) == ([6, 7, 7, 7] if chain else [6] * 4), operands
+        assert sorted(operands) == ([6, 8, 8, 8] if chain else [6] * 4), operands
 
 
 def test_policy_forward_fused_equals_apply_under_vmap():

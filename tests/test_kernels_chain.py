@@ -56,16 +56,17 @@ def _inputs(key, lead, T, d_a=D_A):
     return s, x0, e
 
 
-@pytest.mark.parametrize("split", [False, True])
-def test_interpreted_chain_matches_float64_and_folds_vmap(split):
+@pytest.mark.parametrize("packed", [False, True])
+def test_interpreted_chain_matches_float64_and_folds_vmap(packed):
     """One warpgroup (see test_kernels_mosaic); 70 rows pad to a whole program; T = 4 steps of
-    5 streamed tiles (the packed [x | e | s] first layer; 6 `split`) through 2 slots, loop trips
-    of 2 steps (of 1 `split`); the points' x and v and the final x. A 3-wide action (Hopper's)
-    pads to 8 output columns, at T = 3 (1 slot where a trip would be 2 steps)."""
+    6 streamed tiles (the s and [x | e] first-layer tiles; 5 `packed`, [x | e | s]) through 2
+    slots, loop trips of 1 step (of 2 `packed`); the points' x and v and the final x. A 3-wide
+    action (Hopper's) pads to 8 output columns, at T = 3 (`packed`: 1 slot, where a trip would
+    be 2 steps)."""
     key = jax.random.PRNGKey(0)
     pts = (0, 2)
     run = lambda s, x, e, k, b: kc.mosaic_flow_chain(s, x, e, k, b, points=pts,  # noqa: E731
-                                                     warpgroups=1, split=split)
+                                                     warpgroups=1, packed=packed)
     ks, bs = _params(key)
     s, x0, e = _inputs(key, (70,), 4)
     for got, want in zip(run(s, x0, e, ks, bs), _reference(s, x0, e, ks, bs, pts)):
@@ -114,7 +115,7 @@ def test_chain_kernel_lowers_for_hopper_at_the_papers_sizes_in_one_launch():
     all heads, within an H100 SM's shared memory; the packed first layer (Ant's 27 + 8 + 16
     columns in one tile) and the split one lower to different kernels."""
     H, T = 256, 20
-    texts = [_papers_sizes_lowered(split=sp) for sp in (False, True)]
+    texts = [_papers_sizes_lowered(packed=pk) for pk in (False, True)]
     assert all(len(re.findall(r"custom_call @mosaic_gpu", t)) == 1 for t in texts)
     assert all("ex2.approx" in t for t in texts) and texts[0] != texts[1]
     assert kc.smem_bytes(T, H, 3, D_A, 2) < kc.SMEM_LIMIT
@@ -214,26 +215,28 @@ def test_fused_chain_refusals_name_the_values():
 
 
 def test_chain_layout_by_launch_size():
-    """Left to pick, a launch too small to fill the SMs with 128-row programs takes 64-row ones
-    and a 4-slot ring (Ant's 9 tiles a step: 4-step trips); the policy loss's candidates keep
-    2 warpgroups and 2 slots; where 4 slots at one warpgroup do not fit (T = 100: its time
-    table), 2 warpgroups; given values are kept."""
+    """Left to pick, a launch whose 128-row programs would fill at most a quarter of the SMs
+    (acting's 5 heads x 160 rows) takes 64-row ones and a 4-slot ring (10 tiles a step: 2-step
+    trips; packed, 9: 4-step trips); the TD target's a' and the policy loss's candidates keep 2
+    warpgroups and 2 slots; where 4 slots at one warpgroup do not fit (T = 60: its time table),
+    2 warpgroups; given values are kept."""
     dims, widths = (D_S, D_A, TEMB), (256, 256, 256, D_A)
-    lay = lambda G, R, T=20, slots=None, wgs=None, packed=True: kc.chain_layout(  # noqa: E731
+    lay = lambda G, R, T=20, slots=None, wgs=None, packed=False: kc.chain_layout(  # noqa: E731
         G, R, dims, widths, T, slots, wgs, False, packed)
-    assert lay(1, 8192) == (1, 4) and lay(5, 160) == (1, 4)
-    assert lay(5, 16384) == (2, 2)
-    assert kc.smem_bytes(100, 256, 3, D_A, 4, 1, packed=True) > kc.SMEM_LIMIT
-    assert lay(1, 8192, T=100) == (2, 2)
-    assert lay(1, 8192, T=19) == (1, 3)      # T prime: 3 slots, which 9 tiles fill in a step
-    assert lay(1, 8192, wgs=2) == (2, 2) and lay(1, 8192, slots=2) == (1, 2)
-    assert lay(1, 8192, packed=False) == (1, 4)   # 10 tiles a step: 2-step trips
+    assert lay(5, 160) == (1, 4) and lay(5, 160, packed=True) == (1, 4)
+    assert lay(1, 8192) == (2, 2) and lay(5, 16384) == (2, 2)
+    assert kc.smem_bytes(60, 256, 3, D_A, 4, 1) > kc.SMEM_LIMIT
+    assert lay(5, 160, T=60) == (2, 2)
+    assert lay(5, 160, T=19) == (1, 2)      # T prime: 1-step trips, which 10 tiles fill at 2 slots
+    assert lay(5, 160, T=19, packed=True) == (1, 3)   # 9 tiles fill 3 slots in a step
+    assert lay(5, 160, wgs=2) == (2, 2) and lay(5, 160, slots=2) == (1, 2)
 
 
 def test_interpreted_chain_picks_one_warpgroup_for_few_rows():
     """Left to pick, 70 rows run 64-row programs with a 4-slot ring (5 tiles a step: 4-step
-    trips at T = 4), the explicit layout's result to the bit; and the lowering at the TD
-    target's size (one chain of 8,192 rows) is the explicit 1-warpgroup, 4-slot kernel's."""
+    trips at T = 4), the explicit layout's result to the bit; and the lowering at about
+    acting's size (one chain of 1,000 rows: 8 programs of 128) is the explicit 1-warpgroup,
+    4-slot kernel's."""
     key = jax.random.PRNGKey(5)
     ks, bs = _params(key)
     s, x0, e = _inputs(key, (70,), 4)
@@ -246,7 +249,7 @@ def test_interpreted_chain_picks_one_warpgroup_for_few_rows():
     dims = (D_S + D_A + TEMB, H, H, H, D_A)
     kz = [jnp.zeros((a, b)) for a, b in zip(dims[:-1], dims[1:])]
     bz = [jnp.zeros((b,)) for b in dims[1:]]
-    args = (jnp.zeros((8192, D_S)), jnp.zeros((8192, D_A)), jnp.zeros((T, TEMB)), kz, bz)
+    args = (jnp.zeros((1000, D_S)), jnp.zeros((1000, D_A)), jnp.zeros((T, TEMB)), kz, bz)
     text = lambda **kw: kernels.lower_for_cuda(jax.jit(  # noqa: E731
         lambda *a: kc.mosaic_flow_chain(*a, points=(19,), interpret=False, **kw)), *args
         ).as_text()

@@ -170,17 +170,16 @@ def test_refusals_name_the_value():
 
 
 def test_warpgroups_by_launch_size():
-    """One 64-row warpgroup a program where 128-row programs leave SMs idle (acting's rows, the
-    TD target's a' at one to five seeds), two where a launch fills the SMs several times over
-    (the policy loss's candidates); given values are kept."""
+    """One 64-row warpgroup a program where 128-row programs would fill at most a quarter of the
+    SMs (acting's chains at one seed), two elsewhere (the TD target's a', the policy loss's
+    candidates); given values are kept."""
     pick = km.pick_warpgroups
-    assert pick(5, 160, 132) == 1      # acting, one seed: 10 programs of 128 rows, 15 of 64
-    assert pick(1, 8192, 132) == 1     # a', one seed: 64 programs, one wave either way
-    assert pick(5, 8192, 132) == 1     # a', five seeds: 3 waves of 128 rows, 5 of 64 (2.5 < 3)
-    assert pick(2, 8192, 132) == 2     # 1 wave of 128 rows or 2 of 64: a tie
-    assert pick(1, 8192, 64) == 2      # the same launch on 64 SMs
-    assert pick(5, 16384, 132) == 2    # the policy loss's candidates: 5 waves or 10
-    assert pick(25, 16384, 132) == 2   # 25 waves or 49
+    assert pick(5, 160, 132) == 1      # acting, one seed: 10 programs of 128 rows
+    assert pick(16, 160, 132) == 1 and pick(17, 160, 132) == 2   # 32 and 34 programs; 33 a quarter
+    assert pick(25, 160, 132) == 2     # acting, five seeds: 50 programs
+    assert pick(1, 8192, 132) == 2     # a', one seed: 64 programs
+    assert pick(1, 8192, 512) == 1     # the same on 512 SMs
+    assert pick(5, 16384, 132) == 2    # the policy loss's candidates
     assert km.mlp_layout(5, 160, None, None) == (1, 3)
     assert km.mlp_layout(5, 16384, None, None) == (2, 2)
     assert km.mlp_layout(5, 160, 2, None) == (1, 2) and km.mlp_layout(5, 160, None, 2) == (2, 2)
