@@ -14,9 +14,10 @@ one, [x | e(t) | s], rewritten each step: s rides in x's padding columns of the 
 which the Euler update leaves exact (v is zero there). That streams one weight tile a step
 fewer, and measured 1.73x slower on an H200 (benchmarks/RESULTS.md), so it is not the default.
 The policy's first-layer weights are reordered and split by rows to match (zero rows for the
-padding). The per-step time embedding e(t) comes in as a (T, temb) table. The velocity's padded columns are
-exact zeros (zero weights and biases), so x's padding (zeros, or s) stays as it was and the
-operand tile is a sum of two arrays with disjoint columns. The same function as T calls of
+padding). The per-step time embedding e(t) comes in as a (T, temb) table. The velocity's
+padded columns are exact zeros (zero weights and biases), so x's padding (zeros, or s) stays as
+it was and the operand tile is a sum of two arrays with disjoint columns. The same function as
+T calls of
 `mosaic_mlp` with the Euler update in f32 between them, up to the order of the first layer's
 f32 sums."""
 from __future__ import annotations
