@@ -17,9 +17,8 @@ The policy's first-layer weights are reordered and split by rows to match (zero 
 padding). The per-step time embedding e(t) comes in as a (T, temb) table. The velocity's
 padded columns are exact zeros (zero weights and biases), so x's padding (zeros, or s) stays as
 it was and the operand tile is a sum of two arrays with disjoint columns. The same function as
-T calls of
-`mosaic_mlp` with the Euler update in f32 between them, up to the order of the first layer's
-f32 sums."""
+T calls of `mosaic_mlp` with the Euler update in f32 between them, up to the order of the first
+layer's f32 sums."""
 from __future__ import annotations
 
 import functools
