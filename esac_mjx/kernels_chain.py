@@ -49,7 +49,10 @@ from esac_mjx.kernels_mosaic import (
 )
 
 _DT = jnp.bfloat16
-CHAIN_SLOTS = {1: 4, 2: 2}  # the weight ring by warpgroups, where not given
+# The weight ring where not given: 2 slots, whose loop trips are one step of the split layout's
+# 10 tiles (Ant). Rings with trips of several steps (the packed layout's 9 tiles through 2 or
+# 4 slots) ran 1.73x and more slower on an H200, perhaps from the unrolled trip's code size.
+CHAIN_SLOTS = 2
 
 
 def smem_bytes(T: int, hidden: int, n_hidden: int, d_act: int, slots: int,
@@ -125,19 +128,10 @@ def chain_layout(chains: int, rows: int, dims: tuple[int, int, int], widths: Seq
                  T: int, slots: int | None, warpgroups: int | None, registers: bool,
                  packed: bool) -> tuple[int, int]:
     """(warpgroups, slots) of a launch of `chains` chains of `rows` rows: as given, else
-    `pick_warpgroups`' and `CHAIN_SLOTS` (a 64-row program's MMA on a tile is half as long, so
-    its ring is twice as deep), with the most slots whose trip divides T (`pick_slots`); 2
-    warpgroups where the 1-warpgroup layout does not fit. ValueError (`check_shapes`) where the
-    layout cannot run."""
-    n = tiles_per_step(widths, packed)
+    `pick_warpgroups`' and `CHAIN_SLOTS`, with the most slots whose trip divides T
+    (`pick_slots`). ValueError (`check_shapes`) where the layout cannot run."""
     wgs = warpgroups or pick_warpgroups(chains, rows, sm_count())
-    if warpgroups is None and wgs == 1:
-        try:
-            check_shapes(*dims, widths, T, pick_slots(n, slots or CHAIN_SLOTS[1], T), 1,
-                         registers, packed)
-        except ValueError:
-            wgs = WARPGROUPS
-    slots = pick_slots(n, slots or CHAIN_SLOTS[wgs], T)
+    slots = pick_slots(tiles_per_step(widths, packed), slots or CHAIN_SLOTS, T)
     check_shapes(*dims, widths, T, slots, wgs, registers, packed)
     return wgs, slots
 
@@ -381,10 +375,9 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     T = e.shape[0]
     widths = [k.shape[1] for k in kernels]
     dims = (s.shape[-1], x0.shape[-1], e.shape[-1])
-    wgs = warpgroups or WARPGROUPS
     check_shapes(*dims, widths, T, pick_slots(tiles_per_step(widths, packed),
-                                              slots or CHAIN_SLOTS[wgs], T),
-                 wgs, registers, packed)
+                                              slots or CHAIN_SLOTS, T),
+                 warpgroups or WARPGROUPS, registers, packed)
     if sorted(set(points)) != list(points) or not all(0 <= p < T for p in points):
         raise ValueError(f"points={points}: increasing step indices in [0, {T})")
     if interpret is None and jax.default_backend() == "cpu":

@@ -216,32 +216,31 @@ def test_fused_chain_refusals_name_the_values():
 
 def test_chain_layout_by_launch_size():
     """Left to pick, a launch whose 128-row programs would fill at most a quarter of the SMs
-    (acting's 5 heads x 160 rows) takes 64-row ones and a 4-slot ring (10 tiles a step: 2-step
-    trips; packed, 9: 4-step trips); the TD target's a' and the policy loss's candidates keep 2
-    warpgroups and 2 slots; where 4 slots at one warpgroup do not fit (T = 60: its time table),
-    2 warpgroups; given values are kept."""
+    (acting's 5 heads x 160 rows) takes 64-row ones; the TD target's a' and the policy loss's
+    candidates keep 2 warpgroups; the ring is 2 slots (one-step trips of the split layout's 10
+    tiles; the packed layout's 9 make them two steps), fewer where T needs it; given values are
+    kept."""
     dims, widths = (D_S, D_A, TEMB), (256, 256, 256, D_A)
     lay = lambda G, R, T=20, slots=None, wgs=None, packed=False: kc.chain_layout(  # noqa: E731
         G, R, dims, widths, T, slots, wgs, False, packed)
-    assert lay(5, 160) == (1, 4) and lay(5, 160, packed=True) == (1, 4)
-    assert lay(1, 8192) == (2, 2) and lay(5, 16384) == (2, 2)
-    assert kc.smem_bytes(60, 256, 3, D_A, 4, 1) > kc.SMEM_LIMIT
-    assert lay(5, 160, T=60) == (2, 2)
-    assert lay(5, 160, T=19) == (1, 2)      # T prime: 1-step trips, which 10 tiles fill at 2 slots
-    assert lay(5, 160, T=19, packed=True) == (1, 3)   # 9 tiles fill 3 slots in a step
-    assert lay(5, 160, wgs=2) == (2, 2) and lay(5, 160, slots=2) == (1, 2)
+    assert lay(5, 160) == (1, 2) and lay(1, 8192) == (2, 2) and lay(5, 16384) == (2, 2)
+    assert kc.steps_per_trip(kc.tiles_per_step(widths), 2) == 1
+    assert kc.steps_per_trip(kc.tiles_per_step(widths, packed=True), 2) == 2
+    assert lay(5, 160, T=19, packed=True) == (1, 1)   # 2-step trips do not divide 19
+    assert lay(5, 160, wgs=2) == (2, 2) and lay(5, 160, slots=3, packed=True) == (1, 3)
+    with pytest.raises(ValueError, match=r"slots=4.*needs \d+ bytes"):
+        lay(5, 16384, slots=4)
 
 
 def test_interpreted_chain_picks_one_warpgroup_for_few_rows():
-    """Left to pick, 70 rows run 64-row programs with a 4-slot ring (5 tiles a step: 4-step
-    trips at T = 4), the explicit layout's result to the bit; and the lowering at about
-    acting's size (one chain of 1,000 rows: 8 programs of 128) is the explicit 1-warpgroup,
-    4-slot kernel's."""
+    """Left to pick, 70 rows run 64-row programs, the explicit layout's result to the bit; and
+    the lowering at about acting's size (one chain of 1,000 rows: 8 programs of 128) is the
+    explicit 1-warpgroup kernel's."""
     key = jax.random.PRNGKey(5)
     ks, bs = _params(key)
     s, x0, e = _inputs(key, (70,), 4)
     auto = kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(1,))
-    given = kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(1,), warpgroups=1, slots=4)
+    given = kc.mosaic_flow_chain(s, x0, e, ks, bs, points=(1,), warpgroups=1, slots=2)
     for a, g in zip(auto, given):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(g))
     _close(auto[0], _reference(s, x0, e, ks, bs, (1,))[0], 2e-3)
@@ -255,4 +254,4 @@ def test_interpreted_chain_picks_one_warpgroup_for_few_rows():
         ).as_text()
     picked = text()
     assert len(re.findall(r"custom_call @mosaic_gpu", picked)) == 1
-    assert picked == text(warpgroups=1, slots=4) != text(warpgroups=2, slots=2)
+    assert picked == text(warpgroups=1, slots=2) != text(warpgroups=2, slots=2)
