@@ -197,3 +197,36 @@ def test_interpreted_kernel_picks_one_warpgroup_for_few_rows():
         x, kst, bst)
     np.testing.assert_array_equal(np.asarray(auto), np.asarray(given))
     _close(auto[1], _reference(x[1], [2 * k for k in ks], bs))
+
+
+def test_kernel_warpgroups_reaches_both_kernels(monkeypatch):
+    """The config's kernel_warpgroups is what the policy's and the critic's kernel calls get (0:
+    None, picked per launch); other values are refused, naming the value."""
+    from esac_mjx import kernels_chain
+    from esac_mjx.networks import (
+        critic_forward,
+        make_critic_net,
+        make_policy_net,
+        policy_flow_chain,
+        policy_forward,
+    )
+    seen = []
+    fake = lambda x, *a, **k: seen.append(k["warpgroups"]) or jnp.zeros((*x.shape[:-1], 8))  # noqa
+    monkeypatch.setattr(km, "mosaic_mlp", fake)
+    monkeypatch.setattr(kernels_chain, "mosaic_flow_chain",
+                        lambda s, x0, *a, **k: seen.append(k["warpgroups"]) or (x0, x0, x0))
+    for value, want in ((0, None), (1, 1), (2, 2)):
+        cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
+                          fused_critic=True, fused_chain=True, hidden=(64, 64),
+                          critic_hidden=(64, 64), kernel_warpgroups=value)
+        net, critic = make_policy_net(cfg, 3), make_critic_net(cfg)
+        x, t, s = jnp.zeros((5, 3)), jnp.zeros((5,)), jnp.zeros((5, 4))
+        p = net.init(jax.random.PRNGKey(0), x, t, s)
+        q = critic.init(jax.random.PRNGKey(1), s, x)
+        seen.clear()
+        policy_forward(net, p, x, t, s)
+        policy_flow_chain(net, p, s, x, jnp.linspace(1.0, 0.1, 4), (0,))
+        critic_forward(critic, q, s, x)
+        assert seen == [want] * 3, (value, seen)
+    with pytest.raises(ValueError, match=r"kernel_warpgroups=3 is not allowed.*\[0, 1, 2\]"):
+        presets.get("quick", kernel_warpgroups=3)
