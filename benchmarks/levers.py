@@ -42,6 +42,10 @@ LEVERS: dict[str, dict[str, Any]] = {
     "critic": {"fused_critic": True},  # with mosaic or mosaic_approx: critic+mosaic_approx
     # the Mosaic kernels' programs at 2 warpgroups whatever a launch's size (the old layout)
     "wg2": {"kernel_warpgroups": 2},
+    # updates from the replay before the iteration's env step, on a second GPU stream beside it
+    # (XLA_FLAGS must hold validation.STREAM_FLAG); 'lagged' alone is the one-stream control
+    "lagged": {"lagged_updates": True},
+    "streams": {"lagged_updates": True, "update_stream": 1},
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
 

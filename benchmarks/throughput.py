@@ -49,6 +49,15 @@ METHODS = {
     "sac_fresh_reset": ("sac", {"reset_pool_size": 0}),
     "esac_flow_tide_fresh_reset": ("esac_flow", {"reset_pool_size": 0}),
     "esac_flow_best_of_n_unrolled": ("esac_flow", {"exploration": "best_of_n", "chain_unroll": 20}),
+    # Updates from the replay before the iteration's env step (lagged_updates), and those updates
+    # on a second GPU stream beside the env step (the process needs XLA_FLAGS to hold
+    # validation.STREAM_FLAG).
+    "sac_lagged": ("sac", {"lagged_updates": True}),
+    "sac_streams": ("sac", {"lagged_updates": True, "update_stream": 1}),
+    "esac_flow_tide_fastest_streams": ("esac_flow", {"precision": "bf16", "fused_sampling": True,
+                                                     "fused_kernel": "mosaic_approx",
+                                                     "fused_chain": True, "fused_critic": True,
+                                                     "lagged_updates": True, "update_stream": 1}),
 }
 DEFAULT_METHODS = "sac,sdac,esac_flow_tide,esac_flow_best_of_n"
 

@@ -20,7 +20,8 @@ FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "hoist_first_layer", "fused_critic", "kernel_warpgroups", "fast_path")
+                  "hoist_first_layer", "fused_critic", "kernel_warpgroups", "fast_path",
+                  "update_stream")
 KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_warpgroups)
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
 # Execution-only fields since removed. Run directories that name them still load and resume:
@@ -93,6 +94,18 @@ class ESACConfig:
                               "env); 0: a fresh env.reset on every step, kept where an episode "
                               "ended (SAC 1.45x slower on an H100 at 5 envs). Envs with their own "
                               "auto_reset (Playground) use that instead")
+    lagged_updates: bool = _f(False, "True: each iteration's updates sample the replay (and "
+                              "use the observation statistics) as they were before that "
+                              "iteration's env step, so the env step and the updates share no "
+                              "data and update_stream can run them side by side; a departure "
+                              "(the newest num_envs transitions wait one iteration to be "
+                              "sampled). False: insert, then update, as Brax")
+    update_stream: int = _f(0, "n > 0 (needs lagged_updates): the updates run on GPU stream n, "
+                            "beside the env step on the default one (jax compute_on "
+                            "'gpu_stream:n'; on a GPU XLA_FLAGS must hold "
+                            "--xla_gpu_experimental_stream_annotation=true before jax starts; "
+                            "nothing changes on a CPU); 0: one stream. The same function, up to "
+                            "the float rounding of XLA fusing the call apart")
     policy_delay: int = _f(2, "critic steps per policy + target update")
     alpha_delay: int = _f(250, "critic steps per temperature update")
     # --- optimisation
@@ -233,6 +246,15 @@ class ESACConfig:
         if not isinstance(self.reset_pool_size, int) or self.reset_pool_size < 0:
             raise ValueError(f"reset_pool_size={self.reset_pool_size!r} must be an integer >= 0 "
                              "(0: a fresh reset per restart)")
+        if not isinstance(self.lagged_updates, bool):
+            raise ValueError(f"lagged_updates={self.lagged_updates!r} must be True or False")
+        if (not isinstance(self.update_stream, int) or isinstance(self.update_stream, bool)
+                or self.update_stream < 0):
+            raise ValueError(f"update_stream={self.update_stream!r} must be an integer >= 0 "
+                             "(0: one stream)")
+        if self.update_stream and not self.lagged_updates:
+            raise ValueError(f"update_stream={self.update_stream} needs lagged_updates=True (the "
+                             "default updates read the env step's transitions)")
         if not isinstance(self.normalize_observations, bool):
             raise ValueError(f"normalize_observations={self.normalize_observations!r} must be "
                              "True or False")

@@ -70,6 +70,11 @@ class Trainer:
         self.num_iterations = math.ceil(num_timesteps / num_envs)
         warm_iters = math.ceil(cfg.warmup_steps / num_envs)
         self.total_updates = max(self.num_iterations - warm_iters, 1) * cfg.updates_per_step
+        # Iterations learn from env_steps (before their own step) >= learn_start: the default's
+        # first is the one that reaches warm-up; lagged updates start there too, on a replay
+        # that holds one step fewer (and never on an empty one).
+        self.learn_start = (max(cfg.warmup_steps - num_envs, 1) if cfg.lagged_updates
+                            else cfg.warmup_steps - num_envs)
         self.capacity = int(min(cfg.buffer_size,
                                 max(self.num_iterations * num_envs, cfg.batch_size)))
         self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
@@ -82,8 +87,9 @@ class Trainer:
     # ---------------------------------------------------------------- init
     def init_seed(self, key: jax.Array) -> SeedState:
         k_agent, k_ex, k_env, k_run, k_reset, k_probe = jax.random.split(key, 6)
-        filled = min(self.capacity, max(math.ceil(self.cfg.warmup_steps / self.num_envs), 1)
-                     * self.num_envs)  # slots holding data at the first learning iteration
+        n, start = self.num_envs, self.learn_start  # slots holding data at the first update:
+        filled = min(self.capacity, math.ceil(max(start, 0) / n) * n
+                     + (0 if self.cfg.lagged_updates else n))
         probe = ProbeBatch(jax.random.randint(k_probe, (PROBE_SIZE,), 0, filled),
                            jnp.zeros((PROBE_SIZE, self.obs_dim)),
                            jnp.zeros((PROBE_SIZE, self.action_dim)))
@@ -171,26 +177,39 @@ class Trainer:
 
     # ---------------------------------------------------------------- one iteration
     def _iteration(self, ts: TrainState, pool: Any) -> tuple[TrainState, dict[str, Mean]]:
-        """Every seed acts and steps its envs once, then (after warm-up) learns."""
-        warm = ts.env_steps < self.cfg.warmup_steps
-        collect = lambda ss, p: self._collect(ss, warm, p)
-        seeds, collected, k_learn = jax.vmap(collect)(ts.seeds, pool)
-        env_steps = ts.env_steps + self.num_envs
-        first = ts.env_steps < max(self.cfg.warmup_steps, 1)  # this is the first learning one
+        """Every seed acts and steps its envs once and (after warm-up) learns: from the replay
+        with this step's transitions in it, or (lagged_updates) from the one before, so the two
+        halves share no data and update_stream can run them side by side."""
+        cfg, n, start = self.cfg, self.num_envs, self.learn_start
+        warm = ts.env_steps < cfg.warmup_steps
+        keys = jax.vmap(lambda k: jax.random.split(k, 5))(ts.seeds.key)
+        collect = jax.vmap(lambda ss, k, p: self._collect(ss, warm, k, p))
+        on, first = ts.env_steps >= start, ts.env_steps < max(start + n, 1)
+        if cfg.lagged_updates:  # learn from the replay before the insert (one iteration behind)
+            learn = on_stream(self._learn_from, cfg.update_stream)
+            (learnt, g), learned = learn(ts.seeds, ts.grad_steps, keys[:, 4], on, first)
+            seeds, collected = collect(ts.seeds, keys, pool)
+            seeds = seeds.replace(agent=learnt.agent, probe=learnt.probe)
+        else:
+            seeds, collected = collect(ts.seeds, keys, pool)
+            (seeds, g), learned = self._learn_from(seeds, ts.grad_steps, keys[:, 4], on, first)
+        return TrainState(seeds, ts.env_steps + n, g), merge(collected, learned)
 
+    def _learn_from(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
+                    first: jax.Array):
+        """The updates where `on` (past warm-up); the probe batch is drawn at the `first` one."""
         def learn(carry):
             seeds, g = carry
             probe = jax.vmap(_take_probe, in_axes=(0, 0, None))(seeds.probe, seeds.replay, first)
-            return self._learn(seeds.replace(probe=probe), g, k_learn)
+            return self._learn(seeds.replace(probe=probe), g, keys)
 
-        (seeds, g), learned = cond_or_zeros(env_steps >= self.cfg.warmup_steps, learn,
-                                            (seeds, ts.grad_steps))
-        return TrainState(seeds, env_steps, g), merge(collected, learned)
+        return cond_or_zeros(on, learn, (seeds, g))
 
-    def _collect(self, ss: SeedState, warm: jax.Array, pool: Any):
-        """One seed: act, step the envs, insert the transitions. Returns the seed's state, its
-        metrics and the key of this iteration's updates."""
-        key, k_act, k_env, k_head, k_learn = jax.random.split(ss.key, 5)
+    def _collect(self, ss: SeedState, warm: jax.Array, keys: jax.Array, pool: Any):
+        """One seed: act, step the envs, insert the transitions. `keys` is the seed key's 5-way
+        split (the next key, acting's, the env's, head redraws', the updates'). Returns the
+        seed's state and its metrics."""
+        key, k_act, k_env, k_head = keys[0], keys[1], keys[2], keys[3]
         action, explore, info = self._act(ss, warm, k_act)
         env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env,
                                               self.episode_length, pool=pool)
@@ -210,7 +229,7 @@ class Trainer:
                  "train_episode_length": Mean(lengths.sum(), n_done)}
         metrics = merge(weighted(info, 1.0 - warm.astype(jnp.float32)), ended)
         return (ss.replace(env=env_c, explore=explore, replay=rb, key=key, normalizer=stats),
-                metrics, k_learn)
+                metrics)
 
     def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
         """Uniform random actions during warm-up, the agent's acting rule after it. Both draw
@@ -304,6 +323,16 @@ class Trainer:
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, ts.seeds.normalizer,
                               np.asarray(keys))
+
+
+def on_stream(fn: Callable, stream: int) -> Callable:
+    """`fn` as one call on GPU stream `stream` (0: `fn` itself, inlined on the default stream).
+    XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is."""
+    if stream == 0:
+        return fn
+    from jax.experimental.compute_on import compute_on2
+    return compute_on2(fn, compute_type=f"gpu_stream:{stream}",
+                       out_memory_spaces=jax.memory.Space.Device)
 
 
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:

@@ -2,6 +2,7 @@
 allowed."""
 from __future__ import annotations
 
+import os
 from typing import Any, Protocol
 
 from esac_mjx import envs
@@ -51,7 +52,10 @@ def check_env_dims(config: ESACConfig, obs_dim: int, action_dim: int) -> None:
         kernels_chain.check_dims(obs_dim, action_dim, config.time_embed_dim)
 
 
-def check_backend(config: ESACConfig, backend: str) -> None:
+STREAM_FLAG = "--xla_gpu_experimental_stream_annotation=true"
+
+
+def check_backend(config: ESACConfig, backend: str, xla_flags: str | None = None) -> None:
     """ValueError where the config cannot train on `backend` (jax.default_backend()). Pallas'
     GPU interpreter runs the Mosaic kernels on a CPU for their tests, but not inside a training
     epoch, whose acting step is a conditional under the seed vmap."""
@@ -59,6 +63,11 @@ def check_backend(config: ESACConfig, backend: str) -> None:
         raise ValueError(f"fused_kernel={config.fused_kernel!r} runs Hopper GPU kernels; this "
                          f"backend is {backend!r}: use fused_kernel='triton' (any backend) or "
                          "fused_sampling=False")
+    flags = os.environ.get("XLA_FLAGS", "") if xla_flags is None else xla_flags
+    if config.update_stream and backend == "gpu" and STREAM_FLAG not in flags.split():
+        raise ValueError(f"update_stream={config.update_stream} needs XLA_FLAGS to hold "
+                         f"{STREAM_FLAG} before jax starts (XLA_FLAGS is {flags!r}); without it "
+                         "the updates would run on the one stream")
 
 
 def estimate_bytes(trainer: Sized) -> dict[str, int]:
