@@ -330,9 +330,15 @@ def on_stream(fn: Callable, stream: int) -> Callable:
     XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is."""
     if stream == 0:
         return fn
-    from jax.experimental.compute_on import compute_on2
-    return compute_on2(fn, compute_type=f"gpu_stream:{stream}",
-                       out_memory_spaces=jax.memory.Space.Device)
+    from jax.experimental import compute_on as co
+    kind = f"gpu_stream:{stream}"
+    if hasattr(co, "compute_on2"):
+        return co.compute_on2(fn, compute_type=kind, out_memory_spaces=jax.memory.Space.Device)
+
+    def call(*args):  # jax without compute_on2: the annotation goes on a jitted call's op
+        with co.compute_on(kind):
+            return jax.jit(fn)(*args)
+    return call
 
 
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:
