@@ -331,14 +331,11 @@ def on_stream(fn: Callable, stream: int) -> Callable:
     if stream == 0:
         return fn
     from jax.experimental import compute_on as co
-    kind = f"gpu_stream:{stream}"
-    if hasattr(co, "compute_on2"):
-        return co.compute_on2(fn, compute_type=kind, out_memory_spaces=jax.memory.Space.Device)
-
-    def call(*args):  # jax without compute_on2: the annotation goes on a jitted call's op
-        with co.compute_on(kind):
-            return jax.jit(fn)(*args)
-    return call
+    kind, space = f"gpu_stream:{stream}", jax.memory.Space.Device
+    # jax 0.10 names the function form compute_on2 (compute_on is a context manager); 0.11
+    # calls it compute_on
+    wrap = getattr(co, "compute_on2", co.compute_on)
+    return wrap(fn, compute_type=kind, out_memory_spaces=space)
 
 
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:
