@@ -186,10 +186,11 @@ class Trainer:
         collect = jax.vmap(lambda ss, k, p: self._collect(ss, warm, k, p))
         on, first = ts.env_steps >= start, ts.env_steps < max(start + n, 1)
         if cfg.lagged_updates:  # learn from the replay before the insert (one iteration behind)
-            learn = on_stream(self._learn_from, cfg.update_stream)
-            (learnt, g), learned = learn(ts.seeds, ts.grad_steps, keys[:, 4], on, first)
+            learn = on_stream(self._lagged_learn, cfg.update_stream)
+            agent, probe, g, learned = learn(ts.seeds, ts.grad_steps, keys[:, 4], on, first)
             seeds, collected = collect(ts.seeds, keys, pool)
-            seeds = seeds.replace(agent=learnt.agent, probe=learnt.probe)
+            seeds = seeds.replace(agent=agent, probe=seeds.probe.replace(obs=probe[0],
+                                                                         action=probe[1]))
         else:
             seeds, collected = collect(ts.seeds, keys, pool)
             (seeds, g), learned = self._learn_from(seeds, ts.grad_steps, keys[:, 4], on, first)
@@ -204,6 +205,15 @@ class Trainer:
             return self._learn(seeds.replace(probe=probe), g, keys)
 
         return cond_or_zeros(on, learn, (seeds, g))
+
+    def _lagged_learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
+                      first: jax.Array):
+        """_learn_from's agent, probe rows, step count and metrics: only what the updates change,
+        behind a barrier, so no output of a stream call is one of its inputs passed through (XLA
+        fails to compile such a call)."""
+        (seeds, g), m = self._learn_from(seeds, g, keys, on, first)
+        return jax.lax.optimization_barrier(
+            (seeds.agent, (seeds.probe.obs, seeds.probe.action), g, m))
 
     def _collect(self, ss: SeedState, warm: jax.Array, keys: jax.Array, pool: Any):
         """One seed: act, step the envs, insert the transitions. `keys` is the seed key's 5-way
