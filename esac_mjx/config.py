@@ -161,13 +161,14 @@ class ESACConfig:
                                  "for the whole batch, W_x x per row and step; the same function "
                                  "up to the order of that layer's f32 sum (plain XLA path; not "
                                  "with fused_sampling)")
-    fast_path: str = _f("off", f"one of {FAST_PATHS}: 'on' trains on the fastest measured path, "
+    fast_path: str = _f("auto", f"one of {FAST_PATHS}: 'on' trains on the fastest measured path, "
                         "for Hopper GPUs: precision bf16 with the Mosaic kernels (fused_sampling, "
                         "fused_kernel 'mosaic_approx', fused_critic, and fused_chain for the flow "
                         "backbone), each where the nets' sizes allow it, whatever those fields "
-                        "say; 'auto' does so on a Hopper GPU and trains as set elsewhere; 'off' "
-                        "trains as set. bf16 operands instead of tf32: a numerical departure "
-                        "(campaign cells 20, 23 and 24 compare its learning with the plain path's)")
+                        "say; 'auto' (the default) does so on a Hopper GPU and trains as set "
+                        "elsewhere; 'off' trains as set. bf16 operands instead of tf32: a "
+                        "numerical departure (campaign cells 23 and 24 compare its learning with "
+                        "the plain path's at 200k env steps)")
     # --- diffusion schedule
     beta_scale: float = _f(0.8, "DDPM betas = beta_scale * linspace(beta_min, beta_max, T)")
     beta_min: float = _f(1e-4, "first DDPM beta before scaling")
