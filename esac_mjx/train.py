@@ -18,6 +18,7 @@ from esac_mjx.config import ESACConfig
 from esac_mjx.evaluation import episode_stats
 from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
 from esac_mjx.policy import observe, policy_factory, seed_slice
+from esac_mjx.streams import on_stream
 from esac_mjx.validation import check_backend
 
 __all__ = ["Trainer", "make_train", "params_of", "policy_factory", "seed_keys", "seed_slice"]
@@ -333,19 +334,6 @@ class Trainer:
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, ts.seeds.normalizer,
                               np.asarray(keys))
-
-
-def on_stream(fn: Callable, stream: int) -> Callable:
-    """`fn` as one call on GPU stream `stream` (0: `fn` itself, inlined on the default stream).
-    XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is."""
-    if stream == 0:
-        return fn
-    from jax.experimental import compute_on as co
-    kind, space = f"gpu_stream:{stream}", jax.memory.Space.Device
-    # jax 0.10 names the function form compute_on2 (compute_on is a context manager); 0.11
-    # calls it compute_on
-    wrap = getattr(co, "compute_on2", co.compute_on)
-    return wrap(fn, compute_type=kind, out_memory_spaces=space)
 
 
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:

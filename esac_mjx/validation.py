@@ -7,6 +7,7 @@ from typing import Any, Protocol
 
 from esac_mjx import envs
 from esac_mjx.config import ESACConfig
+from esac_mjx.streams import STREAM_FLAG
 
 
 class Sized(Protocol):
@@ -50,9 +51,6 @@ def check_env_dims(config: ESACConfig, obs_dim: int, action_dim: int) -> None:
     if config.fused_chain:
         from esac_mjx import kernels_chain
         kernels_chain.check_dims(obs_dim, action_dim, config.time_embed_dim)
-
-
-STREAM_FLAG = "--xla_gpu_experimental_stream_annotation=true"
 
 
 def check_backend(config: ESACConfig, backend: str, xla_flags: str | None = None) -> None:

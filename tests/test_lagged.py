@@ -10,8 +10,9 @@ import pytest
 from conftest import TINY, TINY_SIZES
 
 from esac_mjx import envs, presets
+from esac_mjx.streams import STREAM_FLAG
 from esac_mjx.train import make_train, seed_keys
-from esac_mjx.validation import STREAM_FLAG, check_backend
+from esac_mjx.validation import check_backend
 
 LAGGED = dict(TINY, lagged_updates=True)
 
@@ -78,6 +79,9 @@ def test_update_stream_is_the_same_function(lagged):
     streamed = trainer_of(**LAGGED, update_stream=1)
     text = streamed._epoch.lower(streamed.init(seed_keys(0, 1)), 1).as_text()
     assert '_xla_stream_annotation = "1"' in text
+    # XLA (0.11, GPU) fails to compile a stream call with an input among its outputs: the
+    # call's outputs come from a barrier
+    assert "optimization_barrier" in text
     assert "_xla_stream_annotation" not in lagged._epoch.lower(lagged.init(seed_keys(0, 1)),
                                                                1).as_text()
     # The call is compiled apart from the rest (not inlined), so XLA fuses its ops in other

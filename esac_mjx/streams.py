@@ -1,0 +1,23 @@
+"""Work on a second GPU stream: `update_stream` runs the lagged updates as one call there, beside
+the env step on the default stream (XLA's explicit stream annotation)."""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+
+# XLA honours the annotation only with this flag, read once when jax starts its GPU backend.
+STREAM_FLAG = "--xla_gpu_experimental_stream_annotation=true"
+
+
+def on_stream(fn: Callable, stream: int) -> Callable:
+    """`fn` as one call on GPU stream `stream` (0: `fn` itself, inlined on the default stream).
+    XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is."""
+    if stream == 0:
+        return fn
+    from jax.experimental import compute_on as co
+    kind, space = f"gpu_stream:{stream}", jax.memory.Space.Device
+    # jax 0.10 names the function form compute_on2 (compute_on is a context manager); 0.11
+    # calls it compute_on
+    wrap = getattr(co, "compute_on2", co.compute_on)
+    return wrap(fn, compute_type=kind, out_memory_spaces=space)
