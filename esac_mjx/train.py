@@ -279,16 +279,19 @@ class Trainer:
                                next_obs=self._observe(ss, batch.next_obs))
         st, m_critic = ag.critic_step(ss.agent, batch, k_critic)
 
-        def every(n: int, step: Callable, st: AgentState, k: jax.Array):
+        def every(n: int, step: Callable, st: AgentState, k: jax.Array, cheap: bool = False):
             if n == 1:  # no lax.cond: on a GPU each one reads its predicate back to the host
                 st, m = step(st, batch, k)
                 return st, weighted(m, 1.0)
             on = (g % n) == 0
+            if cheap:  # computed every update, kept where due: no conditional either
+                new, m = step(st, batch, k)
+                return jax.tree.map(lambda a, b: jnp.where(on, a, b), new, st), weighted(m, on)
             st, m = cond_or_zeros(on, lambda s: step(s, batch, k), st)
             return st, weighted(m, on)
 
         st, m_policy = every(cfg.policy_delay, ag.policy_step, st, k_policy)
-        st, m_alpha = every(cfg.alpha_delay, ag.alpha_step, st, k_alpha)
+        st, m_alpha = every(cfg.alpha_delay, ag.alpha_step, st, k_alpha, ag.actor.cheap_entropy)
         return ss.replace(agent=st), merge(weighted(m_critic, 1.0), m_policy, m_alpha)
 
     @staticmethod

@@ -78,14 +78,15 @@ def test_epoch_program_has_no_host_round_trip(trainer):
 
 def test_update_delays_of_one_need_no_conditional(trainer):
     """A lax.cond is a device-to-host read of its predicate on a GPU (XLA's conditional thunk), so
-    the epoch program holds only the ones it needs: warm-up acting, learning on/off, and one per
-    update delay above 1 (quick: policy_delay 2, alpha_delay 25; SAC: both 1)."""
+    the epoch program holds only the ones it needs: warm-up acting, learning on/off, and the
+    policy delay's where above 1 (quick: policy_delay 2; SAC: 1). A generative actor's delayed
+    temperature step (alpha_delay 3 here) is a select: its entropy is a function of alpha."""
     import re
 
     count = lambda tr: len(re.findall(r"stablehlo\.(?:case|if)\b", tr._epoch.trace(
         tr.init(seed_keys(0, 1)), 2).lower().as_text()))
     assert trainer.cfg.policy_delay > 1 and trainer.cfg.alpha_delay > 1
-    assert count(trainer) == 4
+    assert count(trainer) == 3
     sac = make_train(presets.get("quick_sac"), envs.make_env("point_mass_jax"), num_envs=2,
                      episode_length=10, num_timesteps=400, num_eval_envs=2)
     assert sac.cfg.policy_delay == sac.cfg.alpha_delay == 1

@@ -22,6 +22,9 @@ class Actor(Protocol):
     head axis K."""
 
     policy_net: nn.Module
+    # Whether `entropy` costs next to nothing (no policy samples): the trainer then computes the
+    # delayed temperature step every update and keeps it where due, with no conditional.
+    cheap_entropy: bool
 
     def init(self, key: jax.Array, obs_dim: int) -> Params:
         """K independently initialised heads, stacked."""

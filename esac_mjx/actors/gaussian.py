@@ -16,6 +16,8 @@ from esac_mjx.types import AgentState, Params, PolicyParams
 class GaussianActor:
     """Acts with the online head (SAC keeps no target policy); its TD target is soft."""
 
+    cheap_entropy = False  # -E log pi over sampled actions
+
     def __init__(self, cfg: ESACConfig, policy_net: GaussianNet, critic_net: CriticNet,
                  action_dim: int):
         self.cfg, self.policy_net, self.critic_net = cfg, policy_net, critic_net

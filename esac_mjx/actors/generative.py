@@ -19,6 +19,8 @@ class GenerativeActor:
     """The target heads act and are evaluated; the online heads learn and draw the TD target's
     a'. Entropy is that of the exploration noise N(0, (noise_scale alpha)^2 I)."""
 
+    cheap_entropy = True  # a function of log_alpha alone
+
     def __init__(self, cfg: ESACConfig, gen: Generative, policy_net: PolicyNet,
                  critic_net: CriticNet, pairs: jax.Array, action_dim: int):
         self.cfg, self.gen, self.policy_net, self.critic_net = cfg, gen, policy_net, critic_net
