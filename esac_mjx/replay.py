@@ -31,11 +31,13 @@ def create(capacity: int, obs_dim: int, action_dim: int) -> Replay:
 
 
 def insert(r: Replay, obs: jax.Array, action: jax.Array, reward: jax.Array, next_obs: jax.Array,
-           terminal: jax.Array, truncation: jax.Array) -> Replay:
-    """Append E transitions (leading axis E) at the ring's write pointer."""
-    n = reward.shape[0]
+           terminal: jax.Array, truncation: jax.Array, valid: jax.Array | bool = True) -> Replay:
+    """Append E transitions (leading axis E) at the ring's write pointer. Where `valid` is
+    False the rows are written but not counted (pointer and size stay): slots past `size`,
+    never sampled, overwritten by the next insert."""
     cap = r.capacity
-    idx = (r.ptr + jnp.arange(n)) % cap
+    n = reward.shape[0] * valid
+    idx = (r.ptr + jnp.arange(reward.shape[0])) % cap
     return r.replace(
         obs=r.obs.at[idx].set(obs), action=r.action.at[idx].set(action),
         reward=r.reward.at[idx].set(reward), next_obs=r.next_obs.at[idx].set(next_obs),

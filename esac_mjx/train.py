@@ -50,6 +50,9 @@ class SeedState:
     # Running statistics of the observations the envs produced; None (no leaves, no ops) unless
     # cfg.normalize_observations. The replay keeps raw observations; see Trainer._observe.
     normalizer: normalization.RunningStats | None = None
+    # lagged_updates: the last env step's transitions, inserted at the next iteration's start
+    # (before its updates read the replay); None otherwise.
+    pending: envs.Transition | None = None
 
 
 @flax.struct.dataclass
@@ -101,7 +104,12 @@ class Trainer:
             explore=self.agent.init_explore(k_ex, self.num_envs),
             replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
             env=envs.reset(self.env, k_env, self.num_envs),
-            key=k_run, reset_key=k_reset, probe=probe, normalizer=stats)
+            key=k_run, reset_key=k_reset, probe=probe, normalizer=stats,
+            pending=self._no_transitions() if self.cfg.lagged_updates else None)
+
+    def _no_transitions(self) -> envs.Transition:
+        z = lambda *shape: jnp.zeros((self.num_envs, *shape), jnp.float32)
+        return envs.Transition(z(self.obs_dim), z(self.action_dim), z(), z(self.obs_dim), z(), z())
 
     def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
@@ -186,12 +194,17 @@ class Trainer:
         keys = jax.vmap(lambda k: jax.random.split(k, 5))(ts.seeds.key)
         collect = jax.vmap(lambda ss, k, p: self._collect(ss, warm, k, p))
         on, first = ts.env_steps >= start, ts.env_steps < max(start + n, 1)
-        if cfg.lagged_updates:  # learn from the replay before the insert (one iteration behind)
+        if cfg.lagged_updates:  # learn from the replay as it was before this env step
+            # The last step's transitions go in first, so the insert writes the replay in place
+            # and the updates only read it; acting and the env step never touch it, so nothing
+            # orders them after the updates (update_stream runs the two side by side).
+            seeds = ts.seeds.replace(replay=jax.vmap(_insert_pending, in_axes=(0, 0, None))(
+                ts.seeds.replay, ts.seeds.pending, ts.env_steps > 0))
             learn = on_stream(self._lagged_learn, cfg.update_stream)
-            agent, probe, g, learned = learn(ts.seeds, ts.grad_steps, keys[:, 4], on, first)
-            seeds, collected = collect(ts.seeds, keys, pool)
-            seeds = seeds.replace(agent=agent, probe=seeds.probe.replace(obs=probe[0],
-                                                                         action=probe[1]))
+            agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4], on, first)
+            stepped, collected = collect(seeds, keys, pool)
+            seeds = stepped.replace(agent=agent, probe=seeds.probe.replace(obs=probe[0],
+                                                                           action=probe[1]))
         else:
             seeds, collected = collect(ts.seeds, keys, pool)
             (seeds, g), learned = self._learn_from(seeds, ts.grad_steps, keys[:, 4], on, first)
@@ -209,12 +222,19 @@ class Trainer:
 
     def _lagged_learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
                       first: jax.Array):
-        """_learn_from's agent, probe rows, step count and metrics: only what the updates change,
-        behind a barrier, so no output of a stream call is one of its inputs passed through (XLA
-        fails to compile such a call)."""
-        (seeds, g), m = self._learn_from(seeds, g, keys, on, first)
-        return jax.lax.optimization_barrier(
-            (seeds.agent, (seeds.probe.obs, seeds.probe.action), g, m))
+        """_learn_from for lagged updates: the replay (and the rest of `seeds`) only read, never
+        carried through the conditional, so the env step's insert can write it in place (a
+        carried buffer costs a copy of the whole replay each iteration); out come only what the
+        updates change, behind a barrier, so no output of a stream call is one of its inputs
+        passed through (XLA fails to compile such a call)."""
+        def learn(carry):
+            agent, probe, g = carry
+            probe = jax.vmap(_take_probe, in_axes=(0, 0, None))(probe, seeds.replay, first)
+            (ss, g), m = self._learn(seeds.replace(agent=agent, probe=probe), g, keys)
+            return (ss.agent, ss.probe, g), m
+
+        (agent, probe, g), m = cond_or_zeros(on, learn, (seeds.agent, seeds.probe, g))
+        return jax.lax.optimization_barrier((agent, (probe.obs, probe.action), g, m))
 
     def _collect(self, ss: SeedState, warm: jax.Array, keys: jax.Array, pool: Any):
         """One seed: act, step the envs, insert the transitions. `keys` is the seed key's 5-way
@@ -225,8 +245,10 @@ class Trainer:
         env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env,
                                               self.episode_length, pool=pool)
         explore = explore.redraw_heads(done, k_head, self.cfg.num_heads)
-        rb = replay.insert(ss.replay, tr.obs, tr.action, tr.reward, tr.next_obs, tr.terminal,
-                           tr.truncation)
+        if self.cfg.lagged_updates:  # inserted at the next iteration's start
+            rb, pending = ss.replay, tr
+        else:
+            rb, pending = replay.insert(ss.replay, *tr), None
         # As Brax: the statistics take in the observations just acted on (acting used the old
         # ones), so this iteration's updates already use them.
         stats = ss.normalizer
@@ -239,8 +261,8 @@ class Trainer:
                                               n_done),
                  "train_episode_length": Mean(lengths.sum(), n_done)}
         metrics = merge(weighted(info, 1.0 - warm.astype(jnp.float32)), ended)
-        return (ss.replace(env=env_c, explore=explore, replay=rb, key=key, normalizer=stats),
-                metrics)
+        return (ss.replace(env=env_c, explore=explore, replay=rb, key=key, normalizer=stats,
+                           pending=pending), metrics)
 
     def _act(self, ss: SeedState, warm: jax.Array, key: jax.Array):
         """Uniform random actions during warm-up, the agent's acting rule after it. Both draw
@@ -337,6 +359,10 @@ class Trainer:
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, ts.seeds.normalizer,
                               np.asarray(keys))
+
+
+def _insert_pending(rb: replay.Replay, tr: envs.Transition, valid: jax.Array) -> replay.Replay:
+    return replay.insert(rb, *tr, valid=valid)
 
 
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:

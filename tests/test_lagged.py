@@ -58,8 +58,9 @@ def test_lagged_updates_ignore_the_iterations_own_env_step(lagged, tiny_trainer)
     a, b = agent_after(lagged, False), agent_after(lagged, True)
     for x, y in zip(leaves(a.seeds.agent), leaves(b.seeds.agent)):
         np.testing.assert_array_equal(x, y)
+    # (its transitions wait in `pending` for the next iteration's insert)
     assert not all(np.array_equal(x, y) for x, y in
-                   zip(leaves(a.seeds.replay), leaves(b.seeds.replay))), "the env step must differ"
+                   zip(leaves(a.seeds.pending), leaves(b.seeds.pending))), "the step must differ"
     c, d = agent_after(tiny_trainer, False), agent_after(tiny_trainer, True)
     assert not all(np.array_equal(x, y) for x, y in
                    zip(leaves(c.seeds.agent), leaves(d.seeds.agent))), \
@@ -73,6 +74,25 @@ def test_lagged_updates_keep_the_update_count_and_draw_the_probe(lagged, tiny_tr
     assert lagged.probe_ready(a)
     obs = np.asarray(a.seeds.probe.obs)
     assert np.abs(obs).sum(axis=-1).min() > 0, "every probe row is drawn from the replay"
+
+
+def test_lagged_replay_holds_every_transition_once(lagged, tiny_trainer):
+    # The same transitions as the default's replay, one iteration later: after n lagged
+    # iterations the replay plus the pending step equal the default's replay after n (the
+    # first iteration's empty pending counted nowhere), and the lagged epoch copies no buffer
+    # of the replay's size (the insert writes in place).
+    import re
+
+    a = steps(lagged, lagged.init(seed_keys(2, 2)), 3)
+    b = steps(tiny_trainer, tiny_trainer.init(seed_keys(2, 2)), 3)  # warm-up: same actions
+    ra, rb = a.seeds.replay, b.seeds.replay
+    assert int(ra.size[0]) == 4 and int(rb.size[0]) == 6
+    np.testing.assert_array_equal(np.asarray(ra.obs)[:, :4], np.asarray(rb.obs)[:, :4])
+    np.testing.assert_array_equal(np.asarray(a.seeds.pending.obs), np.asarray(rb.obs)[:, 4:6])
+    cap = lagged.capacity
+    text = lagged._epoch.lower(lagged.init(seed_keys(0, 1)), 1).compile().as_text()
+    assert not [ln for ln in text.splitlines()
+                if re.search(rf"= f32\[1,{cap},\d+\]", ln) and " copy(" in ln]
 
 
 def test_update_stream_is_the_same_function(lagged):
@@ -102,3 +122,33 @@ def test_update_stream_refusals():
         check_backend(cfg, "gpu", xla_flags="--xla_gpu_autotune_level=0")
     check_backend(cfg, "gpu", xla_flags=f"--xla_gpu_autotune_level=0 {STREAM_FLAG}")
     check_backend(cfg, "cpu", xla_flags="")  # a CPU has one stream: nothing to refuse
+
+
+def test_lagged_resume_is_bit_identical(tmp_path):
+    # The pending step is part of the checkpoint: a run cut after its first evaluation and
+    # resumed ends where the uncut run does.
+    import os
+
+    import esac_mjx
+
+    class Stop(Exception):
+        pass
+
+    def stop(step, metrics):
+        raise Stop()
+
+    def run(logdir, **kw):
+        return esac_mjx.train("point_mass_jax", TINY_SIZES["num_timesteps"],
+                              config=presets.get("quick", **LAGGED), native_metrics=True,
+                              num_envs=TINY_SIZES["num_envs"],
+                              episode_length=TINY_SIZES["episode_length"], num_evals=2,
+                              num_eval_envs=TINY_SIZES["num_eval_envs"], num_seeds=1,
+                              checkpoint_logdir=str(logdir), **kw)
+
+    _, params, _ = run(tmp_path / "full")
+    with pytest.raises(Stop):
+        run(tmp_path / "cut", progress_fn=stop)
+    assert sorted(os.listdir(tmp_path / "cut")) == ["1"]
+    _, resumed, _ = run(tmp_path / "cut", restore_checkpoint_path=str(tmp_path / "cut"))
+    for x, y in zip(leaves(params), leaves(resumed)):
+        np.testing.assert_array_equal(x, y)
