@@ -67,20 +67,12 @@ def test_lagged_updates_ignore_the_iterations_own_env_step(lagged, tiny_trainer)
         "the default's updates sample this step's transitions: the check above could not fail"
 
 
-def test_lagged_updates_keep_the_update_count_and_draw_the_probe(lagged, tiny_trainer):
-    a = steps(lagged, lagged.init(seed_keys(0, 2)), 6)
-    b = steps(tiny_trainer, tiny_trainer.init(seed_keys(0, 2)), 6)
-    assert int(a.grad_steps) == int(b.grad_steps) == 3
-    assert lagged.probe_ready(a)
-    obs = np.asarray(a.seeds.probe.obs)
-    assert np.abs(obs).sum(axis=-1).min() > 0, "every probe row is drawn from the replay"
-
-
 def test_lagged_replay_holds_every_transition_once(lagged, tiny_trainer):
     # The same transitions as the default's replay, one iteration later: after n lagged
     # iterations the replay plus the pending step equal the default's replay after n (the
-    # first iteration's empty pending counted nowhere), and the lagged epoch copies no buffer
-    # of the replay's size (the insert writes in place).
+    # first iteration's empty pending counted nowhere); as many updates as the default's, and
+    # every probe row drawn from a filled slot; the lagged epoch copies no buffer of the
+    # replay's size (the insert writes in place).
     import re
 
     a = steps(lagged, lagged.init(seed_keys(2, 2)), 3)
@@ -89,10 +81,15 @@ def test_lagged_replay_holds_every_transition_once(lagged, tiny_trainer):
     assert int(ra.size[0]) == 4 and int(rb.size[0]) == 6
     np.testing.assert_array_equal(np.asarray(ra.obs)[:, :4], np.asarray(rb.obs)[:, :4])
     np.testing.assert_array_equal(np.asarray(a.seeds.pending.obs), np.asarray(rb.obs)[:, 4:6])
-    cap = lagged.capacity
-    text = lagged._epoch.lower(lagged.init(seed_keys(0, 1)), 1).compile().as_text()
+    a, b = steps(lagged, a, 3), steps(tiny_trainer, b, 3)
+    assert int(a.grad_steps) == int(b.grad_steps) == 3
+    assert lagged.probe_ready(a)
+    obs = np.asarray(a.seeds.probe.obs)
+    assert np.abs(obs).sum(axis=-1).min() > 0, "every probe row is drawn from the replay"
+    cap = lagged.capacity  # (2 seeds: the program the steps above ran, from the cache)
+    text = lagged._epoch.lower(lagged.init(seed_keys(0, 2)), 1).compile().as_text()
     assert not [ln for ln in text.splitlines()
-                if re.search(rf"= f32\[1,{cap},\d+\]", ln) and " copy(" in ln]
+                if re.search(rf"= f32\[2,{cap},\d+\]", ln) and " copy(" in ln]
 
 
 def test_update_stream_is_the_same_function(lagged):
