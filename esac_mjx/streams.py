@@ -16,8 +16,17 @@ def on_stream(fn: Callable, stream: int) -> Callable:
     if stream == 0:
         return fn
     from jax.experimental import compute_on as co
-    kind, space = f"gpu_stream:{stream}", jax.memory.Space.Device
+    kind, space = f"gpu_stream:{stream}", _device_space()
     # jax 0.10 names the function form compute_on2 (compute_on is a context manager); 0.11
     # calls it compute_on
     wrap = getattr(co, "compute_on2", co.compute_on)
     return wrap(fn, compute_type=kind, out_memory_spaces=space)
+
+
+def _device_space():
+    """The device memory space compute_on's outputs live in (jax.memory.Space where jax has it)."""
+    space = getattr(getattr(jax, "memory", None), "Space", None)
+    if space is None:  # older layouts: the core enum jax.memory re-exports
+        from jax._src import core
+        space = core.MemorySpace
+    return space.Device
