@@ -222,11 +222,10 @@ class Trainer:
 
     def _lagged_learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
                       first: jax.Array):
-        """_learn_from for lagged updates: the replay (and the rest of `seeds`) only read, never
-        carried through the conditional, so the env step's insert can write it in place (a
-        carried buffer costs a copy of the whole replay each iteration); out come only what the
-        updates change, behind a barrier, so no output of a stream call is one of its inputs
-        passed through (XLA fails to compile such a call)."""
+        """_learn_from for lagged updates: the replay (and the rest of `seeds`) is only read,
+        not carried through the conditional; out come only what the updates change, behind a
+        barrier, so no output of a stream call is one of its inputs passed through (XLA fails to
+        compile such a call)."""
         def learn(carry):
             agent, probe, g = carry
             probe = jax.vmap(_take_probe, in_axes=(0, 0, None))(probe, seeds.replay, first)
@@ -237,9 +236,10 @@ class Trainer:
         return jax.lax.optimization_barrier((agent, (probe.obs, probe.action), g, m))
 
     def _collect(self, ss: SeedState, warm: jax.Array, keys: jax.Array, pool: Any):
-        """One seed: act, step the envs, insert the transitions. `keys` is the seed key's 5-way
-        split (the next key, acting's, the env's, head redraws', the updates'). Returns the
-        seed's state and its metrics."""
+        """One seed: act, step the envs, insert the transitions (lagged_updates: keep them
+        pending for the next iteration). `keys` is the seed key's 5-way split (the next key,
+        acting's, the env's, head redraws', the updates'). Returns the seed's state and its
+        metrics."""
         key, k_act, k_env, k_head = keys[0], keys[1], keys[2], keys[3]
         action, explore, info = self._act(ss, warm, k_act)
         env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env,
