@@ -222,6 +222,12 @@ class Transition(NamedTuple):
     truncation: jax.Array
 
 
+def no_transitions(num_envs: int, obs_dim: int, action_dim: int) -> Transition:
+    """num_envs all-zero transitions (a placeholder of the right shapes)."""
+    z = lambda *shape: jnp.zeros((num_envs, *shape), jnp.float32)
+    return Transition(z(obs_dim), z(action_dim), z(), z(obs_dim), z(), z())
+
+
 def reset(env: Env, key: jax.Array, num_envs: int) -> EnvCarry:
     st = jax.vmap(env.reset)(jax.random.split(key, num_envs))
     z = jnp.zeros((num_envs,))

@@ -48,3 +48,17 @@ def to_host(tree: Any) -> Any:
             return np.asarray(jax.device_get(x) if isinstance(x, jax.Array) else x)
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return jax.tree_util.tree_map(one, tree)
+
+
+def seed_sharding(num_seeds: int, devices: list | None = None) -> jax.sharding.NamedSharding:
+    """Shard the leading seed axis over a 1-D mesh. Seeds never communicate, so each device runs
+    its own seeds and results do not depend on the device count. Uses the largest device count
+    that divides num_seeds (saying so when that leaves devices idle)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(devices if devices is not None else jax.devices())
+    n = max(d for d in range(1, len(devices) + 1) if num_seeds % d == 0)
+    if n < len(devices):
+        print(f"[esac-mjx] note: num_seeds={num_seeds} is not a multiple of the {len(devices)} "
+              f"devices; sharding the seeds over {n} of them")
+    return NamedSharding(Mesh(np.asarray(devices[:n]), ("seed",)), PartitionSpec("seed"))

@@ -16,6 +16,7 @@ from esac_mjx import diagnostics, envs, fastpath, hosts, normalization, replay
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 from esac_mjx.evaluation import episode_stats
+from esac_mjx.hosts import seed_sharding
 from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
 from esac_mjx.policy import observe, policy_factory, seed_slice
 from esac_mjx.streams import on_stream
@@ -105,11 +106,8 @@ class Trainer:
             replay=replay.create(self.capacity, self.obs_dim, self.action_dim),
             env=envs.reset(self.env, k_env, self.num_envs),
             key=k_run, reset_key=k_reset, probe=probe, normalizer=stats,
-            pending=self._no_transitions() if self.cfg.lagged_updates else None)
-
-    def _no_transitions(self) -> envs.Transition:
-        z = lambda *shape: jnp.zeros((self.num_envs, *shape), jnp.float32)
-        return envs.Transition(z(self.obs_dim), z(self.action_dim), z(), z(self.obs_dim), z(), z())
+            pending=(envs.no_transitions(self.num_envs, self.obs_dim, self.action_dim)
+                     if self.cfg.lagged_updates else None))
 
     def init(self, seed_keys: jax.Array, devices: list | None = None) -> TrainState:
         """Train state of len(seed_keys) seeds, the seed axis sharded over `devices` (default:
@@ -198,8 +196,8 @@ class Trainer:
             # The last step's transitions go in first, so the insert writes the replay in place
             # and the updates only read it; acting and the env step never touch it, so nothing
             # orders them after the updates (update_stream runs the two side by side).
-            seeds = ts.seeds.replace(replay=jax.vmap(_insert_pending, in_axes=(0, 0, None))(
-                ts.seeds.replay, ts.seeds.pending, ts.env_steps > 0))
+            insert = lambda rb, tr: replay.insert(rb, *tr, valid=ts.env_steps > 0)
+            seeds = ts.seeds.replace(replay=jax.vmap(insert)(ts.seeds.replay, ts.seeds.pending))
             learn = on_stream(self._lagged_learn, cfg.update_stream)
             agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4], on, first)
             stepped, collected = collect(seeds, keys, pool)
@@ -361,10 +359,6 @@ class Trainer:
                               np.asarray(keys))
 
 
-def _insert_pending(rb: replay.Replay, tr: envs.Transition, valid: jax.Array) -> replay.Replay:
-    return replay.insert(rb, *tr, valid=valid)
-
-
 def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:
     """The probe's transitions from the buffer where `now` (a select, not a cond: no extra
     branch per iteration), else the probe unchanged."""
@@ -383,20 +377,6 @@ def _placed(ts: TrainState, sharding) -> TrainState:
     rep = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
     return TrainState(jax.device_put(ts.seeds, sharding), jax.device_put(ts.env_steps, rep),
                       jax.device_put(ts.grad_steps, rep))
-
-
-def seed_sharding(num_seeds: int, devices: list | None = None) -> jax.sharding.NamedSharding:
-    """Shard the leading seed axis over a 1-D mesh. Seeds never communicate, so each device runs
-    its own seeds and results do not depend on the device count. Uses the largest device count
-    that divides num_seeds (saying so when that leaves devices idle)."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    devices = list(devices if devices is not None else jax.devices())
-    n = max(d for d in range(1, len(devices) + 1) if num_seeds % d == 0)
-    if n < len(devices):
-        print(f"[esac-mjx] note: num_seeds={num_seeds} is not a multiple of the {len(devices)} "
-              f"devices; sharding the seeds over {n} of them")
-    return NamedSharding(Mesh(np.asarray(devices[:n]), ("seed",)), PartitionSpec("seed"))
 
 
 def make_train(config: ESACConfig, env: envs.Env, **kwargs: Any) -> Trainer:

@@ -90,7 +90,7 @@ def check_memory(trainer: Sized, num_seeds: int, free_bytes: int | None = None) 
         if "bytes_limit" not in stats:
             return  # the CPU backend reports nothing
         free_bytes = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
-    # Seeds are sharded over the devices (train.seed_sharding): each holds its share.
+    # Seeds are sharded over the devices (hosts.seed_sharding): each holds its share.
     ndev = max(d for d in range(1, len(jax.devices()) + 1) if num_seeds % d == 0)
     num_seeds = num_seeds // ndev
     per_seed = estimate_bytes(trainer)
