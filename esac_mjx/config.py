@@ -165,8 +165,9 @@ class ESACConfig:
                         "for Hopper GPUs: precision bf16 with the Mosaic kernels (fused_sampling, "
                         "fused_kernel 'mosaic_approx', fused_critic, and fused_chain for the flow "
                         "backbone), each where the nets' sizes allow it, whatever those fields "
-                        "say; 'auto' (the default) does so on a Hopper GPU and trains as set "
-                        "elsewhere; 'off' trains as set. bf16 operands instead of tf32: a "
+                        "say; 'auto' (the default) does so on a Hopper GPU for the flow "
+                        "backbone (the one its learning-curve parity run covered) and trains as "
+                        "set elsewhere; 'off' trains as set. bf16 operands instead of tf32: a "
                         "numerical departure (campaign cells 23 and 24 compare its learning with "
                         "the plain path's at 200k env steps)")
     # --- diffusion schedule

@@ -3,8 +3,10 @@
 On a Hopper GPU (compute capability 9.x) the no-gradient sampling chains and critic reads run the
 Mosaic kernels: bf16 operands (f32 accumulation), Mish on approximate exp2 / rsqrt, each flow chain
 in one launch, the critic reads fused (benchmarks/RESULTS.md: 3.12x the tf32 default at 5 seeds on
-an H100). Each kernel is taken only where the config's sizes allow it. Elsewhere ('auto') the
-config trains as set. The resolved config is what the trainer builds; the one asked for (with
+an H100). Each kernel is taken only where the config's sizes allow it. 'auto' takes it for the
+flow backbone, whose learning-curve parity run passed (campaign cells 23 and 24); the diffusion
+backbone and every config off a Hopper GPU train as set ('on' takes the kernels for diffusion
+too). The resolved config is what the trainer builds; the one asked for (with
 its fast_path) is what a run directory records, so a run resumed on other hardware resolves again
 for that hardware.
 """
@@ -35,11 +37,13 @@ def check(cfg: ESACConfig, hopper: bool) -> None:
 
 def resolve(cfg: ESACConfig, hopper: bool, obs_dim: int, action_dim: int) -> ESACConfig:
     """`cfg` as it trains on a device that is (`hopper`) or is not a Hopper GPU: with fast_path
-    'on' or 'auto' on a Hopper GPU, the fastest measured path's fields where the sizes allow
-    them; otherwise `cfg`. ValueError for 'on' anywhere else."""
+    'on' (or 'auto', for the flow backbone) on a Hopper GPU, the fastest measured path's fields
+    where the sizes allow them; otherwise `cfg`. ValueError for 'on' anywhere else."""
     check(cfg, hopper)
     if cfg.fast_path == "off" or not hopper:
         return cfg
+    if cfg.fast_path == "auto" and cfg.backbone != "flow":
+        return cfg  # the learning-curve parity run covered the flow backbone only ('on' opts in)
     if cfg.backbone == "gaussian" or cfg.activation != "mish" or not mosaic_hidden_ok(cfg.hidden):
         return cfg  # nothing the kernels compute (no chains, or nets they do not take)
     out = cfg.replace(precision="bf16", fused_sampling=True, fused_kernel="mosaic_approx",

@@ -48,6 +48,10 @@ def test_it_leaves_alone_what_the_kernels_do_not_take():
     assert not on(dims=(244, 17)).fused_chain and on(dims=(244, 17)).fused_sampling  # humanoid
     diffusion = on("esac_diffusion")
     assert diffusion.fused_sampling and diffusion.fused_critic and not diffusion.fused_chain
+    # 'auto' only where the learning-curve parity ran: the flow backbone
+    for preset in ("esac_diffusion", "sdac"):
+        cfg = presets.get(preset, fast_path="auto")
+        assert fastpath.resolve(cfg, True, *ANT) is cfg
     assert not on(prior_scale=0.5).fused_chain
 
 
