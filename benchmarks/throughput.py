@@ -152,7 +152,12 @@ def main(argv=None) -> int:
     p.add_argument("--settings", default="paper,parallel")
     p.add_argument("--methods", default=DEFAULT_METHODS, help=f"comma list of {list(METHODS)}")
     p.add_argument("--brax", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--iters", type=int, default=None,
+                   help="iterations per timed epoch (default: each setting's own); longer epochs "
+                   "spread the per-epoch costs (the restart pool's rebuild) as training does")
     a = p.parse_args(argv)
+    if a.iters is not None and a.iters < 1:
+        p.error(f"--iters={a.iters} must be >= 1")
     env = envs.make_env(a.env)
     device = device_name()
 
@@ -177,13 +182,13 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"unknown method(s) {unknown}; known: {list(METHODS)}")
     for name in a.settings.split(","):
-        s = SETTINGS[name]
+        s = {**SETTINGS[name], **({"iters": a.iters} if a.iters else {})}
         done = prepare_all({m: (env, *METHODS[m], s) for m in methods}, a.compile_workers)
         emit({"setting": name, "method": "raw_mjx", "num_envs": s["num_envs"],
               "env_steps_per_s": raw_env_rate(env, s["num_envs"], 200)})
         for m in methods:
-            emit({"setting": name, "method": m, "compile_workers": a.compile_workers,
-                  **{k: v for k, v in s.items() if k != "iters"}, **measure_or_error(done.pop(m))})
+            emit({"setting": name, "method": m, "compile_workers": a.compile_workers, **s,
+                  **measure_or_error(done.pop(m))})
         if a.brax:
             emit_brax(name, s)
     return 0
