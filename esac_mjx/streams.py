@@ -12,15 +12,18 @@ STREAM_FLAG = "--xla_gpu_experimental_stream_annotation=true"
 
 def on_stream(fn: Callable, stream: int) -> Callable:
     """`fn` as one call on GPU stream `stream` (0: `fn` itself, inlined on the default stream).
-    XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is."""
+    XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is. Its
+    outputs leave through an optimization barrier: XLA fails to compile a stream call with one
+    of its inputs passed through to an output."""
     if stream == 0:
         return fn
+    barred = lambda *args: jax.lax.optimization_barrier(fn(*args))
     from jax.experimental import compute_on as co
     kind, space = f"gpu_stream:{stream}", _device_space()
     # jax 0.10 names the function form compute_on2 (compute_on is a context manager); 0.11
     # calls it compute_on
     wrap = getattr(co, "compute_on2", co.compute_on)
-    return wrap(fn, compute_type=kind, out_memory_spaces=space)
+    return wrap(barred, compute_type=kind, out_memory_spaces=space)
 
 
 def _device_space():

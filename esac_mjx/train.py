@@ -198,32 +198,21 @@ class Trainer:
             # orders them after the updates (update_stream runs the two side by side).
             insert = lambda rb, tr: replay.insert(rb, *tr, valid=ts.env_steps > 0)
             seeds = ts.seeds.replace(replay=jax.vmap(insert)(ts.seeds.replay, ts.seeds.pending))
-            learn = on_stream(self._lagged_learn, cfg.update_stream)
+            learn = on_stream(self._learn_from, cfg.update_stream)
             agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4], on, first)
-            stepped, collected = collect(seeds, keys, pool)
-            seeds = stepped.replace(agent=agent, probe=seeds.probe.replace(obs=probe[0],
-                                                                           action=probe[1]))
+            seeds, collected = collect(seeds, keys, pool)
         else:
             seeds, collected = collect(ts.seeds, keys, pool)
-            (seeds, g), learned = self._learn_from(seeds, ts.grad_steps, keys[:, 4], on, first)
+            agent, probe, g, learned = self._learn_from(seeds, ts.grad_steps, keys[:, 4], on,
+                                                        first)
+        seeds = seeds.replace(agent=agent, probe=probe)
         return TrainState(seeds, ts.env_steps + n, g), merge(collected, learned)
 
     def _learn_from(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
                     first: jax.Array):
-        """The updates where `on` (past warm-up); the probe batch is drawn at the `first` one."""
-        def learn(carry):
-            seeds, g = carry
-            probe = jax.vmap(_take_probe, in_axes=(0, 0, None))(seeds.probe, seeds.replay, first)
-            return self._learn(seeds.replace(probe=probe), g, keys)
-
-        return cond_or_zeros(on, learn, (seeds, g))
-
-    def _lagged_learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
-                      first: jax.Array):
-        """_learn_from for lagged updates: the replay (and the rest of `seeds`) is only read,
-        not carried through the conditional; out come only what the updates change, behind a
-        barrier, so no output of a stream call is one of its inputs passed through (XLA fails to
-        compile such a call)."""
+        """The updates where `on` (past warm-up), the probe batch drawn at the `first` one: the
+        agent, probe, step count and metrics they leave. The replay (and the rest of `seeds`) is
+        only read, not carried through the conditional."""
         def learn(carry):
             agent, probe, g = carry
             probe = jax.vmap(_take_probe, in_axes=(0, 0, None))(probe, seeds.replay, first)
@@ -231,7 +220,7 @@ class Trainer:
             return (ss.agent, ss.probe, g), m
 
         (agent, probe, g), m = cond_or_zeros(on, learn, (seeds.agent, seeds.probe, g))
-        return jax.lax.optimization_barrier((agent, (probe.obs, probe.action), g, m))
+        return agent, probe, g, m
 
     def _collect(self, ss: SeedState, warm: jax.Array, keys: jax.Array, pool: Any):
         """One seed: act, step the envs, insert the transitions (lagged_updates: keep them
