@@ -95,6 +95,9 @@ def test_lagged_replay_holds_every_transition_once(lagged, tiny_trainer):
 def test_update_stream_is_the_same_function(lagged):
     streamed = trainer_of(**LAGGED, update_stream=1)
     text = streamed._epoch.lower(streamed.init(seed_keys(0, 1)), 1).as_text()
+    # One annotated op, the call: XLA's stream pass makes every annotated call inside it (jnp's
+    # jitted helpers) a stream call of its own, and aborts on one that returns its parameter
+    assert text.count("_xla_stream_annotation") == 1
     assert '_xla_stream_annotation = "1"' in text
     # XLA (0.11, GPU) fails to compile a stream call with an input among its outputs: the
     # call's outputs come from a barrier
