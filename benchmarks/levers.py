@@ -46,6 +46,8 @@ LEVERS: dict[str, dict[str, Any]] = {
     # (XLA_FLAGS must hold validation.STREAM_FLAG); 'lagged' alone is the one-stream control
     "lagged": {"lagged_updates": True},
     "streams": {"lagged_updates": True, "update_stream": 1},
+    # epochs past warm-up with their update schedule fixed at compile time (no conditionals)
+    "static": {"static_schedule": True},
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
 

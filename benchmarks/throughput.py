@@ -58,6 +58,18 @@ METHODS = {
                                                      "fused_kernel": "mosaic_approx",
                                                      "fused_chain": True, "fused_critic": True,
                                                      "lagged_updates": True, "update_stream": 1}),
+    # Epochs past warm-up with the update schedule fixed at compile time: no conditionals.
+    "sac_static": ("sac", {"static_schedule": True}),
+    "sac_streams_static": ("sac", {"lagged_updates": True, "update_stream": 1,
+                                   "static_schedule": True}),
+    "esac_flow_tide_fastest_static": ("esac_flow", {"precision": "bf16", "fused_sampling": True,
+                                                    "fused_kernel": "mosaic_approx",
+                                                    "fused_chain": True, "fused_critic": True,
+                                                    "static_schedule": True}),
+    "esac_flow_tide_fastest_streams_static": (
+        "esac_flow", {"precision": "bf16", "fused_sampling": True, "fused_kernel": "mosaic_approx",
+                      "fused_chain": True, "fused_critic": True, "lagged_updates": True,
+                      "update_stream": 1, "static_schedule": True}),
 }
 DEFAULT_METHODS = "sac,sdac,esac_flow_tide,esac_flow_best_of_n"
 

@@ -21,7 +21,7 @@ FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
                   "hoist_first_layer", "fused_critic", "kernel_warpgroups", "fast_path",
-                  "update_stream")
+                  "update_stream", "static_schedule")
 KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_warpgroups)
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
 # Execution-only fields since removed. Run directories that name them still load and resume:
@@ -106,6 +106,13 @@ class ESACConfig:
                             "--xla_gpu_experimental_stream_annotation=true before jax starts; "
                             "nothing changes on a CPU); 0: one stream. The same function, up to "
                             "the float rounding of XLA fusing the call apart")
+    static_schedule: bool = _f(False, "True: epochs wholly past warm-up run a program with the "
+                               "update schedule fixed when it compiles (which updates take the "
+                               "delayed policy step, from the epoch's first gradient step), so "
+                               "it holds no conditional for the policy delay, learning or "
+                               "acting's warm-up (on a GPU each reads its predicate back to the "
+                               "host); the host reads the step counters before each epoch. The "
+                               "same function; one more program to compile. False: one program")
     policy_delay: int = _f(2, "critic steps per policy + target update")
     alpha_delay: int = _f(250, "critic steps per temperature update")
     # --- optimisation
@@ -248,8 +255,9 @@ class ESACConfig:
         if not isinstance(self.reset_pool_size, int) or self.reset_pool_size < 0:
             raise ValueError(f"reset_pool_size={self.reset_pool_size!r} must be an integer >= 0 "
                              "(0: a fresh reset per restart)")
-        if not isinstance(self.lagged_updates, bool):
-            raise ValueError(f"lagged_updates={self.lagged_updates!r} must be True or False")
+        for name in ("lagged_updates", "static_schedule"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if (not isinstance(self.update_stream, int) or isinstance(self.update_stream, bool)
                 or self.update_stream < 0):
             raise ValueError(f"update_stream={self.update_stream!r} must be an integer >= 0 "

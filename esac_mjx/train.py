@@ -12,33 +12,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from esac_mjx import diagnostics, envs, fastpath, hosts, normalization, replay
+from esac_mjx import diagnostics, envs, fastpath, hosts, normalization, replay, schedule
 from esac_mjx.agent import Agent, AgentState, ExploreState
 from esac_mjx.config import ESACConfig
 from esac_mjx.evaluation import episode_stats
 from esac_mjx.hosts import seed_sharding
-from esac_mjx.metrics import Mean, cond_or_zeros, merge, weighted
+from esac_mjx.metrics import Mean, cond_or_zeros, epoch_means, finite_per_seed, merge, weighted
 from esac_mjx.policy import observe, policy_factory, seed_slice
+from esac_mjx.probe import PROBE_SIZE, ProbeBatch, take_probe
 from esac_mjx.streams import on_stream
 from esac_mjx.validation import check_backend
 
 __all__ = ["Trainer", "make_train", "params_of", "policy_factory", "seed_keys", "seed_slice"]
 
 Metrics = dict[str, Any]
-PROBE_SIZE = 64  # transitions in each seed's diagnostics probe batch
-
-
-@flax.struct.dataclass
-class ProbeBatch:
-    """A seed's fixed diagnostics probe: PROBE_SIZE replay transitions drawn uniformly (with
-    replacement) over the slots that warm-up fills, taken from the buffer at the first learning
-    iteration and kept for the rest of the run. It lives in the state, so checkpoints keep it
-    (also those without the replay) and a resumed run probes the same transitions."""
-    index: jax.Array    # (P,) replay slots, drawn at init
-    obs: jax.Array      # (P, obs); zeros until drawn
-    action: jax.Array   # (P, d)
-
-
 @flax.struct.dataclass
 class SeedState:
     agent: AgentState
@@ -83,7 +70,7 @@ class Trainer:
         self.capacity = int(min(cfg.buffer_size,
                                 max(self.num_iterations * num_envs, cfg.batch_size)))
         self.agent = Agent(cfg, self.obs_dim, self.action_dim, self.total_updates)
-        self._epoch = jax.jit(self._epoch_impl, static_argnums=1, donate_argnums=0)
+        self._epoch = jax.jit(self._epoch_impl, static_argnums=(1, 2), donate_argnums=0)
         self._sharded: dict[jax.sharding.Mesh, Callable] = {}
         self._evaluate = jax.jit(jax.vmap(self._evaluate_one))
         self._diagnose = jax.jit(jax.vmap(self._diagnose_one))
@@ -124,7 +111,8 @@ class Trainer:
     def compile_epoch(self, ts: TrainState, length: int) -> None:
         """Compile epoch(ts, length)'s program now (it is then cached, so the call itself does not
         compile): lets benchmarks compile several programs at once, in threads, before timing."""
-        self.program(ts).lower(ts, length).compile()
+        for plan in set(self.plans(ts, length)):
+            self.program(ts).lower(ts, length, plan).compile()
 
     def program(self, ts: TrainState) -> Callable:
         """The jitted epoch(ts, length) for ts's placement. On one device, the vmapped epoch. On
@@ -139,37 +127,45 @@ class Trainer:
         if mesh not in self._sharded:
             P = jax.sharding.PartitionSpec
             spec = TrainState(P(*mesh.axis_names), P(), P())
-            local = lambda t, length: jax.shard_map(
-                lambda t: self._epoch_impl(t, length), mesh=mesh, in_specs=(spec,),
+            local = lambda t, length, plan=None: jax.shard_map(
+                lambda t: self._epoch_impl(t, length, plan), mesh=mesh, in_specs=(spec,),
                 out_specs=(spec, P(*mesh.axis_names)), check_vma=False)(t)
-            self._sharded[mesh] = jax.jit(local, static_argnums=1, donate_argnums=0)
+            self._sharded[mesh] = jax.jit(local, static_argnums=(1, 2), donate_argnums=0)
         return self._sharded[mesh]
 
     def epoch(self, ts: TrainState, length: int) -> tuple[TrainState, Metrics]:
-        return self.program(ts)(ts, length)
+        return self.program(ts)(ts, length, self.plan(ts, length))
 
-    def _epoch_impl(self, ts: TrainState, length: int):
-        """Every metric has a leading seed axis: nothing in an epoch reduces across seeds."""
+    def plan(self, ts: TrainState, length: int) -> schedule.Plan | None:
+        """The static schedule's program for this epoch (static_schedule; reads the counters
+        back to the host), or None: the general one."""
+        return self.plans(ts, length, 1)[0]
+
+    def plans(self, ts: TrainState, length: int, epochs: int = 3) -> list[schedule.Plan | None]:
+        """The plans of the next `epochs` epochs of `length` from ts (what compile_epoch
+        compiles ahead)."""
+        if not self.cfg.static_schedule:
+            return [None]
+        counters = (int(hosts.to_host(ts.env_steps)), int(hosts.to_host(ts.grad_steps)))
+        return schedule.plans(*counters, length, epochs, cfg=self.cfg, num_envs=self.num_envs,
+                              learn_start=self.learn_start)
+
+    def _epoch_impl(self, ts: TrainState, length: int, plan: schedule.Plan | None = None):
+        """Every metric has a leading seed axis: nothing in an epoch reduces across seeds. With
+        a plan, each scan step runs one period of iterations with their due flags fixed."""
         pool = self._reset_pool(ts)
-        ts, per_iter = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None,
-                                    length=length)
-        # NaN guard: each seed's first iteration whose logged losses / Q values went non-finite.
-        num_seeds = ts.seeds.key.shape[0]
-        bad = sum(~jnp.isfinite(m.total).reshape(length, num_seeds, -1).all(2)
-                  for m in per_iter.values())
-        first_bad = jnp.where(bad > 0, jnp.arange(length)[:, None], length).min(0)
-        acc = jax.tree_util.tree_map(lambda x: x.sum(0), per_iter)
-        # Means over the epoch; a quantity with no sample this epoch (losses in warm-up) reads 0.
-        metrics = {k: m.total / jnp.maximum(m.count, 1.0) for k, m in acc.items()}
+        if plan is None:
+            ts, per_iter = jax.lax.scan(lambda t, _: self._iteration(t, pool), ts, None,
+                                        length=length)
+        else:
+            flags = schedule.dues(plan, self.cfg.policy_delay, self.cfg.updates_per_step)
+            ts, per_iter = schedule.scan_periods(
+                lambda t, dues: self._iteration(t, pool, dues), ts, length, flags)
         agent = ts.seeds.agent
+        metrics = epoch_means(per_iter, length, ts.seeds.key.shape[0])
         metrics["alpha"] = jnp.exp(agent.log_alpha)
         metrics["buffer_size"] = ts.seeds.replay.size
-        metrics["train_episodes"] = acc["train_episode_return"].count
-        metrics["first_nonfinite_iter"] = first_bad
-        params = (agent.policy, agent.critic, agent.log_alpha)
-        metrics["params_finite"] = jnp.stack(
-            [jnp.isfinite(x).reshape(num_seeds, -1).all(1)
-             for x in jax.tree_util.tree_leaves(params)]).all(0)
+        metrics["params_finite"] = finite_per_seed((agent.policy, agent.critic, agent.log_alpha))
         return ts, metrics
 
     def _reset_pool(self, ts: TrainState) -> Any:
@@ -183,40 +179,49 @@ class Trainer:
         return jax.vmap(lambda k: envs.reset_pool(self.env, k, P))(ts.seeds.reset_key)
 
     # ---------------------------------------------------------------- one iteration
-    def _iteration(self, ts: TrainState, pool: Any) -> tuple[TrainState, dict[str, Mean]]:
+    def _iteration(self, ts: TrainState, pool: Any, dues: tuple[bool, ...] | None = None
+                   ) -> tuple[TrainState, dict[str, Mean]]:
         """Every seed acts and steps its envs once and (after warm-up) learns: from the replay
         with this step's transitions in it, or (lagged_updates) from the one before, so the two
-        halves share no data and update_stream can run them side by side."""
+        halves share no data and update_stream can run them side by side. `dues` (a static
+        epoch's iteration, past warm-up): each update's policy step known, no conditionals."""
         cfg, n, start = self.cfg, self.num_envs, self.learn_start
-        warm = ts.env_steps < cfg.warmup_steps
+        if dues is None:
+            warm = ts.env_steps < cfg.warmup_steps
+            on, first = ts.env_steps >= start, ts.env_steps < max(start + n, 1)
+        else:
+            warm, on, first = False, True, False
         keys = jax.vmap(lambda k: jax.random.split(k, 5))(ts.seeds.key)
         collect = jax.vmap(lambda ss, k, p: self._collect(ss, warm, k, p))
-        on, first = ts.env_steps >= start, ts.env_steps < max(start + n, 1)
         if cfg.lagged_updates:  # learn from the replay as it was before this env step
             # The last step's transitions go in first, so the insert writes the replay in place
             # and the updates only read it; acting and the env step never touch it, so nothing
             # orders them after the updates (update_stream runs the two side by side).
             insert = lambda rb, tr: replay.insert(rb, *tr, valid=ts.env_steps > 0)
             seeds = ts.seeds.replace(replay=jax.vmap(insert)(ts.seeds.replay, ts.seeds.pending))
-            learn = on_stream(self._learn_from, cfg.update_stream)
-            agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4], on, first)
+            # a static epoch's flags are Python values: bound, not passed (the call would trace
+            # them as arrays)
+            learn = on_stream(lambda s, g, k, *flags: self._learn_from(
+                s, g, k, *(flags or (on, first)), dues), cfg.update_stream)
+            agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4],
+                                             *(() if dues is not None else (on, first)))
             seeds, collected = collect(seeds, keys, pool)
         else:
             seeds, collected = collect(ts.seeds, keys, pool)
             agent, probe, g, learned = self._learn_from(seeds, ts.grad_steps, keys[:, 4], on,
-                                                        first)
+                                                        first, dues)
         seeds = seeds.replace(agent=agent, probe=probe)
         return TrainState(seeds, ts.env_steps + n, g), merge(collected, learned)
 
-    def _learn_from(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: jax.Array,
-                    first: jax.Array):
+    def _learn_from(self, seeds: SeedState, g: jax.Array, keys: jax.Array, on: Any, first: Any,
+                    dues: tuple[bool, ...] | None = None):
         """The updates where `on` (past warm-up), the probe batch drawn at the `first` one: the
         agent, probe, step count and metrics they leave. The replay (and the rest of `seeds`) is
         only read, not carried through the conditional."""
         def learn(carry):
             agent, probe, g = carry
-            probe = jax.vmap(_take_probe, in_axes=(0, 0, None))(probe, seeds.replay, first)
-            (ss, g), m = self._learn(seeds.replace(agent=agent, probe=probe), g, keys)
+            probe = jax.vmap(take_probe, in_axes=(0, 0, None))(probe, seeds.replay, first)
+            (ss, g), m = self._learn(seeds.replace(agent=agent, probe=probe), g, keys, dues)
             return (ss.agent, ss.probe, g), m
 
         (agent, probe, g), m = cond_or_zeros(on, learn, (seeds.agent, seeds.probe, g))
@@ -247,7 +252,7 @@ class Trainer:
         ended = {"train_episode_return": Mean(finished.sum() / jnp.maximum(n_done, 1.0) * n_done,
                                               n_done),
                  "train_episode_length": Mean(lengths.sum(), n_done)}
-        metrics = merge(weighted(info, 1.0 - warm.astype(jnp.float32)), ended)
+        metrics = merge(weighted(info, 1.0 - jnp.asarray(warm, jnp.float32)), ended)
         return (ss.replace(env=env_c, explore=explore, replay=rb, key=key, normalizer=stats,
                            pending=pending), metrics)
 
@@ -262,24 +267,32 @@ class Trainer:
             a, ex, info = self.agent.act(ss.agent, ex, self._observe(ss, ss.env.state.obs), key)
             return (a, ex), info
 
-        (action, explore), info = cond_or_zeros(~warm, policy_act, (uniform, ss.explore))
+        acting = (not warm) if isinstance(warm, bool) else ~warm
+        (action, explore), info = cond_or_zeros(acting, policy_act, (uniform, ss.explore))
         return action, explore, info
 
-    def _learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array):
-        """cfg.updates_per_step gradient steps of every seed; metrics summed over them."""
-        def update_all(carry, _):
+    def _learn(self, seeds: SeedState, g: jax.Array, keys: jax.Array,
+               dues: tuple[bool, ...] | None = None):
+        """cfg.updates_per_step gradient steps of every seed; metrics summed over them. With
+        `dues`, in blocks whose policy steps are unrolled where due (`schedule.block`)."""
+        def update_all(carry, flags):
             seeds, g = carry
-            one = lambda ss, key: self._update(ss, jax.random.fold_in(key, g), g)
-            seeds, m = jax.vmap(one)(seeds, keys)
-            return (seeds, g + 1), m
+            ms = []
+            for due in flags:
+                one = lambda ss, key: self._update(ss, jax.random.fold_in(key, g), g, due)  # noqa: B023
+                seeds, m = jax.vmap(one)(seeds, keys)
+                g = g + 1
+                ms.append(m)
+            return (seeds, g), jax.tree_util.tree_map(lambda *x: sum(x), *ms)
 
-        (seeds, g), m = jax.lax.scan(update_all, (seeds, g), None,
-                                     length=self.cfg.updates_per_step)
+        flags = (None,) if dues is None else dues[:schedule.block(dues)]
+        (seeds, g), m = jax.lax.scan(lambda c, _: update_all(c, flags), (seeds, g), None,
+                                     length=self.cfg.updates_per_step // len(flags))
         return (seeds, g), jax.tree_util.tree_map(lambda x: x.sum(0), m)
 
-    def _update(self, ss: SeedState, key: jax.Array, g: jax.Array):
-        """One gradient step (critic; policy + targets every policy_delay; alpha every
-        alpha_delay) of one seed."""
+    def _update(self, ss: SeedState, key: jax.Array, g: jax.Array, due: bool | None = None):
+        """One gradient step (critic; policy + targets every policy_delay, or where `due`;
+        alpha every alpha_delay) of one seed."""
         ag, cfg = self.agent, self.cfg
         k_batch, k_critic, k_policy, k_alpha = jax.random.split(key, 4)
         batch = replay.sample(ss.replay, k_batch, cfg.batch_size)
@@ -288,18 +301,19 @@ class Trainer:
                                next_obs=self._observe(ss, batch.next_obs))
         st, m_critic = ag.critic_step(ss.agent, batch, k_critic)
 
-        def every(n: int, step: Callable, st: AgentState, k: jax.Array, cheap: bool = False):
+        def every(n: int, step: Callable, st: AgentState, k: jax.Array, cheap: bool = False,
+                  due: bool | None = None):
             if n == 1:  # no lax.cond: on a GPU each one reads its predicate back to the host
                 st, m = step(st, batch, k)
                 return st, weighted(m, 1.0)
-            on = (g % n) == 0
+            on = (g % n) == 0 if due is None else due  # a Python bool: no conditional
             if cheap:  # computed every update, kept where due: no conditional either
                 new, m = step(st, batch, k)
                 return jax.tree.map(lambda a, b: jnp.where(on, a, b), new, st), weighted(m, on)
             st, m = cond_or_zeros(on, lambda s: step(s, batch, k), st)
             return st, weighted(m, on)
 
-        st, m_policy = every(cfg.policy_delay, ag.policy_step, st, k_policy)
+        st, m_policy = every(cfg.policy_delay, ag.policy_step, st, k_policy, due=due)
         st, m_alpha = every(cfg.alpha_delay, ag.alpha_step, st, k_alpha, ag.actor.cheap_entropy)
         return ss.replace(agent=st), merge(weighted(m_critic, 1.0), m_policy, m_alpha)
 
@@ -346,14 +360,6 @@ class Trainer:
         ag = ts.seeds.agent
         return self._evaluate(self.agent.acting_policy(ag), ag.critic, ts.seeds.normalizer,
                               np.asarray(keys))
-
-
-def _take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array) -> ProbeBatch:
-    """The probe's transitions from the buffer where `now` (a select, not a cond: no extra
-    branch per iteration), else the probe unchanged."""
-    pick = lambda new, old: jnp.where(now, new, old)
-    return probe.replace(obs=pick(rb.obs[probe.index], probe.obs),
-                         action=pick(rb.action[probe.index], probe.action))
 
 
 def _placed(ts: TrainState, sharding) -> TrainState:
