@@ -38,6 +38,10 @@ def target_pessimism(q_next: jax.Array, subset: jax.Array, terminal: jax.Array,
 
 
 def redq_subset(key: jax.Array, num_critics: int, size: int) -> jax.Array:
+    """`size` of the critics, at random; all of them, in order, where size >= num_critics (a
+    min over all needs no draw: on a GPU the permutation is a sort every update)."""
+    if size >= num_critics:
+        return jnp.arange(num_critics)
     return jax.random.permutation(key, num_critics)[:size]
 
 

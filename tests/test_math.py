@@ -73,6 +73,24 @@ def test_redq_target_matches_numpy():
     np.testing.assert_allclose(float(gap), want_gap, rtol=RTOL, atol=ATOL)
 
 
+def test_redq_subset_of_every_critic_draws_nothing():
+    # a proper subset is a random draw of distinct critics; one of every critic is all of them,
+    # in order (no sort on the GPU), and its min is the min of any permutation of them
+    picks = {tuple(sorted(np.asarray(losses.redq_subset(jax.random.PRNGKey(i), 5, 2))))
+             for i in range(20)}
+    assert len(picks) > 3 and all(len(set(p)) == 2 for p in picks)
+    for n in (1, 2, 4):
+        for size in (n, n + 1):
+            np.testing.assert_array_equal(np.asarray(losses.redq_subset(
+                jax.random.PRNGKey(0), n, size)), np.arange(n))
+    q = f32(rng(3).normal(size=(2, 7)))
+    shuffled = jax.random.permutation(jax.random.PRNGKey(1), 2)
+    np.testing.assert_array_equal(np.asarray(jnp.min(q[losses.redq_subset(None, 2, 2)], 0)),
+                                  np.asarray(jnp.min(q[shuffled], 0)))
+    text = jax.jit(lambda k: losses.redq_subset(k, 2, 2)).lower(jax.random.PRNGKey(0)).as_text()
+    assert "sort" not in text
+
+
 # ----------------------------------------------------------------------------- 3. weights
 def test_importance_weights_matches_numpy():
     r = rng(3)
