@@ -24,6 +24,6 @@ class ProbeBatch:
 def take_probe(probe: ProbeBatch, rb: replay.Replay, now: jax.Array | bool) -> ProbeBatch:
     """The probe's transitions from the buffer where `now` (a select, not a cond: no extra
     branch per iteration), else the probe unchanged."""
-    pick = lambda new, old: jnp.where(now, new, old)  # noqa: E731
+    pick = lambda new, old: jnp.where(now, new, old)
     return probe.replace(obs=pick(rb.obs[probe.index], probe.obs),
                          action=pick(rb.action[probe.index], probe.action))

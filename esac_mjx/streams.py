@@ -14,9 +14,10 @@ STREAM_FLAG = "--xla_gpu_experimental_stream_annotation=true"
 def on_stream(fn: Callable, stream: int) -> Callable:
     """`fn` as one call on GPU stream `stream` (0: `fn` itself, inlined on the default stream).
     XLA then runs it beside whatever it does not depend on; on a CPU the call runs as is. Its
-    outputs leave through an optimization barrier: XLA fails to compile a stream call with one
-    of its inputs passed through to an output. Its body is traced with no compute type, so the
-    annotation sits on the one call alone (`_unannotated`)."""
+    body is traced with no compute type, so the annotation sits on the one call alone
+    (`_unannotated`: that was the cause of XLA's compile abort on the GPU). Its outputs leave
+    through an optimization barrier, added for that abort when an input passed through to an
+    output was the suspect; kept until a GPU run shows whether the call compiles without it."""
     if stream == 0:
         return fn
 

@@ -199,12 +199,13 @@ class Trainer:
             # orders them after the updates (update_stream runs the two side by side).
             insert = lambda rb, tr: replay.insert(rb, *tr, valid=ts.env_steps > 0)
             seeds = ts.seeds.replace(replay=jax.vmap(insert)(ts.seeds.replay, ts.seeds.pending))
-            # a static epoch's flags are Python values: bound, not passed (the call would trace
-            # them as arrays)
-            learn = on_stream(lambda s, g, k, *flags: self._learn_from(
-                s, g, k, *(flags or (on, first)), dues), cfg.update_stream)
-            agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4],
-                                             *(() if dues is not None else (on, first)))
+            if dues is None:
+                learn = on_stream(self._learn_from, cfg.update_stream)
+                agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4], on, first)
+            else:  # Python flags: bound, not passed (the call would trace them as arrays)
+                learn = on_stream(lambda s, g, k: self._learn_from(s, g, k, True, False, dues),
+                                  cfg.update_stream)
+                agent, probe, g, learned = learn(seeds, ts.grad_steps, keys[:, 4])
             seeds, collected = collect(seeds, keys, pool)
         else:
             seeds, collected = collect(ts.seeds, keys, pool)
@@ -279,7 +280,7 @@ class Trainer:
             seeds, g = carry
             ms = []
             for due in flags:
-                one = lambda ss, key: self._update(ss, jax.random.fold_in(key, g), g, due)  # noqa: B023
+                one = lambda ss, key: self._update(ss, jax.random.fold_in(key, g), g, due)
                 seeds, m = jax.vmap(one)(seeds, keys)
                 g = g + 1
                 ms.append(m)

@@ -99,8 +99,7 @@ def test_update_stream_is_the_same_function(lagged):
     # jitted helpers) a stream call of its own, and aborts on one that returns its parameter
     assert text.count("_xla_stream_annotation") == 1
     assert '_xla_stream_annotation = "1"' in text
-    # XLA (0.11, GPU) fails to compile a stream call with an input among its outputs: the
-    # call's outputs come from a barrier
+    # the call's outputs come from a barrier (streams.on_stream says why it stays)
     assert "optimization_barrier" in text
     assert "_xla_stream_annotation" not in lagged._epoch.lower(lagged.init(seed_keys(0, 1)),
                                                                1).as_text()
