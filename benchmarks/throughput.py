@@ -27,6 +27,10 @@ SETTINGS = {
     # Performance target 5 (benchmarks/RESULTS.md): 4096 envs, one gradient step per 64 env steps.
     "massive": {"num_envs": 4096, "updates_per_step": 64, "batch_size": 256, "iters": 5},
 }
+FASTEST = {"precision": "bf16", "fused_sampling": True, "fused_kernel": "mosaic_approx",
+           "fused_chain": True, "fused_critic": True}
+STREAMS = {"lagged_updates": True, "update_stream": 1}
+STATIC = {"static_schedule": True}
 METHODS = {
     "sac": ("sac", {}),
     "sdac": ("sdac", {}),
@@ -41,9 +45,7 @@ METHODS = {
     "esac_flow_tide_fused_tf32": ("esac_flow", {"fused_sampling": True}),
     "esac_flow_tide_unrolled": ("esac_flow", {"chain_unroll": 20}),
     # The fastest measured path (Hopper GPUs): bf16 Mosaic kernels, whole chains, fused reads.
-    "esac_flow_tide_fastest": ("esac_flow", {"precision": "bf16", "fused_sampling": True,
-                                             "fused_kernel": "mosaic_approx", "fused_chain": True,
-                                             "fused_critic": True}),
+    "esac_flow_tide_fastest": ("esac_flow", FASTEST),
     # The default restarts from each seed's fixed pool of reset states; these draw a fresh reset
     # every step.
     "sac_fresh_reset": ("sac", {"reset_pool_size": 0}),
@@ -53,23 +55,13 @@ METHODS = {
     # on a second GPU stream beside the env step (the process needs XLA_FLAGS to hold
     # validation.STREAM_FLAG).
     "sac_lagged": ("sac", {"lagged_updates": True}),
-    "sac_streams": ("sac", {"lagged_updates": True, "update_stream": 1}),
-    "esac_flow_tide_fastest_streams": ("esac_flow", {"precision": "bf16", "fused_sampling": True,
-                                                     "fused_kernel": "mosaic_approx",
-                                                     "fused_chain": True, "fused_critic": True,
-                                                     "lagged_updates": True, "update_stream": 1}),
+    "sac_streams": ("sac", STREAMS),
+    "esac_flow_tide_fastest_streams": ("esac_flow", {**FASTEST, **STREAMS}),
     # Epochs past warm-up with the update schedule fixed at compile time: no conditionals.
-    "sac_static": ("sac", {"static_schedule": True}),
-    "sac_streams_static": ("sac", {"lagged_updates": True, "update_stream": 1,
-                                   "static_schedule": True}),
-    "esac_flow_tide_fastest_static": ("esac_flow", {"precision": "bf16", "fused_sampling": True,
-                                                    "fused_kernel": "mosaic_approx",
-                                                    "fused_chain": True, "fused_critic": True,
-                                                    "static_schedule": True}),
-    "esac_flow_tide_fastest_streams_static": (
-        "esac_flow", {"precision": "bf16", "fused_sampling": True, "fused_kernel": "mosaic_approx",
-                      "fused_chain": True, "fused_critic": True, "lagged_updates": True,
-                      "update_stream": 1, "static_schedule": True}),
+    "sac_static": ("sac", STATIC),
+    "sac_streams_static": ("sac", {**STREAMS, **STATIC}),
+    "esac_flow_tide_fastest_static": ("esac_flow", {**FASTEST, **STATIC}),
+    "esac_flow_tide_fastest_streams_static": ("esac_flow", {**FASTEST, **STREAMS, **STATIC}),
 }
 DEFAULT_METHODS = "sac,sdac,esac_flow_tide,esac_flow_best_of_n"
 
