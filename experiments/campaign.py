@@ -287,7 +287,9 @@ def report(args: argparse.Namespace) -> int:
     from experiments import claims
     text = rep.tables(rows, paper=main_table.PAPER_TABLE1, paper_names=main_table.PAPER_NAMES,
                       per_seed=True)
-    verdicts = claims.table(rows)
+    # the final evaluation's verdicts, then those of each seed's last 10 (its last 90k env steps)
+    verdicts = (claims.table(rows) + "\nEach seed's mean over its last 10 evaluations:\n\n"
+                + claims.table(rows, last=10))
     if args.out_dir:
         os.makedirs(args.out_dir, exist_ok=True)
         with open(os.path.join(args.out_dir, "tables.md"), "w") as fh:

@@ -4,7 +4,9 @@
 
 A row belongs to a cell when its env, preset and overrides are that cell's under the campaign's
 protocol (whatever its file is called). A cell's reading is, per seed, its field at that seed's
-last evaluation, the cell's mean and population std over seeds beside it. The rule, for "A > B":
+last evaluation (with `--last N`, the mean of its last N evaluations: a curve still climbing or
+falling at the end reads less from its final point), the cell's mean and population std over
+seeds beside it. The rule, for "A > B":
 **holds** where mean_A - mean_B exceeds std_A + std_B, **does not hold** where mean_B - mean_A
 does (the order is reversed), and **not separable** otherwise; for "A ~ B", holds where the gap
 is within std_A + std_B. A claim whose cells have no rows, or fewer than two seeds, is **not
@@ -38,6 +40,7 @@ class Claim:
 CLAIMS = (
     Claim("ESAC (FM) > SAC on Ant", (1, 12), (3,)),
     Claim("ESAC (FM) > SAC on Ant, at cell 20's values", (20,), (3,)),
+    Claim("ESAC (FM) > SAC on Ant, weights at sharpness 50 through c alone", (29,), (3,)),
     Claim("ESAC (FM) > SDAC on Ant", (1, 12), (2,)),
     Claim("ESAC (FM) > SDAC on Ant, at cell 20's values", (20,), (2,)),
     Claim("ESAC (FM) > SDAC on Ant, both weights at sharpness 50 (c x reward_scale / alpha)",
@@ -75,25 +78,25 @@ def row_key(row: dict) -> tuple[str, str, str]:
 
 
 def reading(rows: list[dict], number: int, field: str,
-            num_timesteps: int = PROTOCOL["num_timesteps"]) -> dict | None:
-    """Cell `number`'s per-seed `field` at each seed's last evaluation holding it, from its runs
-    of `num_timesteps` env steps a seed, or None."""
+            num_timesteps: int = PROTOCOL["num_timesteps"], last: int = 1) -> dict | None:
+    """Cell `number`'s per-seed `field`, the mean of each seed's last `last` evaluations holding
+    it, from its runs of `num_timesteps` env steps a seed, or None."""
     key = cell_key(number)
-    last: dict[int, dict] = {}
+    by_seed: dict[int, dict[int, float]] = {}
     for r in rows:
         if (row_key(r) != key or r.get("seed") is None or field not in r
                 or r.get("num_timesteps") != num_timesteps):
             continue
-        s = r["seed"]
-        if s not in last or r["env_steps"] >= last[s]["env_steps"]:
-            last[s] = r
-    if not last:
+        by_seed.setdefault(r["seed"], {})[r["env_steps"]] = r[field]  # a resumed epoch: the later
+    if not by_seed:
         return None
-    values = [last[s][field] for s in sorted(last)]
+    tails = {s: sorted(by_seed[s])[-last:] for s in sorted(by_seed)}
+    values = [sum(by_seed[s][t] for t in ts) / len(ts) for s, ts in tails.items()]
     mean = sum(values) / len(values)
     std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
-    return {"cell": number, "values": values, "mean": mean, "std": std,
-            "env_steps": min(r["env_steps"] for r in last.values())}
+    return {"cell": number, "values": values, "mean": mean, "std": std, "last": last,
+            "env_steps": min(ts[-1] for ts in tails.values()),
+            "from_steps": min(ts[0] for ts in tails.values())}
 
 
 def verdict(claim: Claim, a: dict | None, b: dict | None) -> str:
@@ -107,8 +110,10 @@ def verdict(claim: Claim, a: dict | None, b: dict | None) -> str:
     return "does not hold" if -gap > spread else "not separable"
 
 
-def _first(rows: list[dict], cells: tuple[int, ...], field: str, steps: int) -> dict | None:
-    return next((x for n in cells if (x := reading(rows, n, field, steps)) is not None), None)
+def _first(rows: list[dict], cells: tuple[int, ...], field: str, steps: int,
+           last: int) -> dict | None:
+    return next((x for n in cells if (x := reading(rows, n, field, steps, last)) is not None),
+                None)
 
 
 def _fmt(x: dict | None) -> str:
@@ -116,15 +121,19 @@ def _fmt(x: dict | None) -> str:
         return "no rows"
     m = abs(x["mean"])
     d = 0 if m >= 100 else 1 if m >= 10 else 2 if m >= 1 else 3
+    at = (f"at {x['env_steps'] // 1000}k" if x.get("last", 1) == 1 else
+          f"mean of {x['from_steps'] // 1000}k-{x['env_steps'] // 1000}k")
     return (f"cell {x['cell']}: {x['mean']:.{d}f} ± {x['std']:.{d}f} "
-            f"(n={len(x['values'])}, at {x['env_steps'] // 1000}k)")
+            f"(n={len(x['values'])}, {at})")
 
 
-def table(rows: list[dict], num_timesteps: int = PROTOCOL["num_timesteps"]) -> str:
-    """The claims' markdown table: each side's reading and the verdict."""
+def table(rows: list[dict], num_timesteps: int = PROTOCOL["num_timesteps"],
+          last: int = 1) -> str:
+    """The claims' markdown table: each side's reading (of its last `last` evaluations) and the
+    verdict."""
     lines = ["| claim | field | A | B | verdict |", "| --- | --- | --- | --- | --- |"]
     for c in CLAIMS:
-        a, b = (_first(rows, cells, c.field, num_timesteps) for cells in (c.a, c.b))
+        a, b = (_first(rows, cells, c.field, num_timesteps, last) for cells in (c.a, c.b))
         lines.append(f"| {c.text} | `{c.field}` | {_fmt(a)} | {_fmt(b)} | "
                      f"**{verdict(c, a, b)}** |")
     return "\n".join(lines) + "\n"
@@ -136,7 +145,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("rows", nargs="+", help="campaign rows files (any names)")
     p.add_argument("--num-timesteps", type=int, default=PROTOCOL["num_timesteps"],
                    help="read the cells' runs of this many env steps a seed (300000)")
+    p.add_argument("--last", type=int, default=1,
+                   help="a seed's reading: the mean of its last this many evaluations (1)")
     args = p.parse_args(argv)
+    if args.last < 1:
+        print(f"claims: --last must be at least 1, got {args.last}", file=sys.stderr)
+        return 2
     if missing := [path for path in args.rows if not os.path.isfile(path)]:
         print(f"claims: no such rows file: {missing[0]}", file=sys.stderr)
         return 2
@@ -144,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not rows:
         print("claims: no rows in the given files", file=sys.stderr)
         return 2
-    print(table(rows, args.num_timesteps), end="")
+    print(table(rows, args.num_timesteps, args.last), end="")
     return 0
 
 

@@ -24,7 +24,7 @@ def test_a_cell_owns_the_rows_its_campaign_run_wrote():
     for path, cell in (("*cell20_ant_esac_flow*", 20), ("*cell03_ant_sac*", 3),
                        ("*cell12_ant_esac_flow*", 12), ("*cell02_ant_sdac*", 2),
                        ("*cell24_ant_esac_flow*", 24), ("*cell30_ant_sdac*", 30),
-                       ("*cell23_ant_esac_flow*", 23)):
+                       ("*cell23_ant_esac_flow*", 23), ("*cell29_ant_esac_flow*", 29)):
         files = glob.glob(os.path.join(DATA, path + ".jsonl"))
         assert files, path
         for f in files:
@@ -103,3 +103,25 @@ def test_fast_path_off_is_the_key_of_rows_that_do_not_name_it():
     assert claims.reading(unnamed, 20, claims.RETURN)["values"] == [1.0, 2.0]
     assert claims.reading(explicit, 20, claims.RETURN)["values"] == [1.0, 2.0]
     assert claims.reading(auto, 20, claims.RETURN) is None     # another path: not cell 20's
+
+
+def test_a_reading_of_the_last_evaluations_averages_each_seeds_tail():
+    rows = [r for steps, vals in ((280_000, [1.0, 5.0]), (290_000, [3.0, 7.0]),
+                                  (300_000, [11.0, 9.0])) for r in _rows(20, vals, steps=steps)]
+    x = claims.reading(rows, 20, claims.RETURN, last=2)
+    assert x["values"] == [7.0, 8.0] and (x["from_steps"], x["env_steps"]) == (290_000, 300_000)
+    assert claims.reading(rows, 20, claims.RETURN, last=10)["values"] == [5.0, 7.0]   # all three
+    assert claims.reading(rows, 20, claims.RETURN)["values"] == [11.0, 9.0]
+    # a resumed epoch's second row replaces the first, not counted twice
+    again = _rows(20, [100.0, 100.0], steps=300_000)
+    assert claims.reading(rows + again, 20, claims.RETURN, last=2)["values"] == [51.5, 53.5]
+    line = next(s for s in claims.table(rows, last=2).splitlines() if "at cell 20's values |"
+                in s and "SAC" in s)
+    assert "cell 20: 7.50 ± 0.50 (n=2, mean of 290k-300k)" in line
+
+
+def test_the_claims_cli_refuses_a_bad_window(tmp_path, capsys):
+    path = tmp_path / "rows.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in _rows(20, [1.0, 2.0])))
+    assert claims.main([str(path), "--last", "0"]) == 2
+    assert "--last must be at least 1, got 0" in capsys.readouterr().err
