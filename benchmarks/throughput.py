@@ -150,7 +150,7 @@ def measure_or_error(p: Any) -> dict[str, Any]:
         return error_row(e)
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser()
     add_flags(p, env="ant", out="throughput.jsonl", compile_workers=4)
     p.add_argument("--settings", default="paper,parallel")
@@ -159,6 +159,11 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=None,
                    help="iterations per timed epoch (default: each setting's own); longer epochs "
                    "spread the per-epoch costs (the restart pool's rebuild) as training does")
+    return p
+
+
+def main(argv=None) -> int:
+    p = parser()
     a = p.parse_args(argv)
     if a.iters is not None and a.iters < 1:
         p.error(f"--iters={a.iters} must be >= 1")

@@ -65,6 +65,12 @@ def add_ratios(rows: list[dict[str, Any]], base: dict[tuple, float]) -> list[dic
     return rows
 
 
+def throughput_argv(env: str, setting: str, methods: str, iters: int = 0) -> list[str]:
+    """benchmarks.throughput's arguments for one flag set's run (no Brax: its rows are ours)."""
+    argv = ["--env", env, "--settings", setting, "--methods", methods, "--no-brax"]
+    return argv + (["--iters", str(iters)] if iters else [])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     add_flags(p, env="ant", out="xla_flags.jsonl")
@@ -72,11 +78,13 @@ def main(argv=None) -> int:
     p.add_argument("--methods", default="esac_flow_tide")
     p.add_argument("--sets", default=",".join(FLAG_SETS), help=f"comma list of {list(FLAG_SETS)}")
     p.add_argument("--timeout", type=float, default=240.0, help="seconds per flag set")
+    p.add_argument("--iters", type=int, default=0,
+                   help="iterations per timed epoch (0: the setting's own)")
     a = p.parse_args(argv)
     names = a.sets.split(",")
     check_sets(names)
     names = ["default"] + [n for n in names if n != "default"]  # the baseline first
-    tp_argv = ["--env", a.env, "--settings", a.setting, "--methods", a.methods, "--no-brax"]
+    tp_argv = throughput_argv(a.env, a.setting, a.methods, a.iters)
     base: dict[tuple, float] = {}
     for n in names:  # rows are written as each set finishes, so a cut-short call keeps them
         rows = run_set(n, tp_argv, a.timeout)

@@ -44,6 +44,16 @@ def test_ratios_pair_rows_with_their_own_baseline():
     assert "vs_default" not in out[2] and "vs_default" not in out[3]
 
 
+def test_flag_sets_run_throughput_with_the_epoch_length_asked():
+    """Each flag set's run parses as benchmarks.throughput's own command line would."""
+    from benchmarks import throughput
+    argv = xla_flags.throughput_argv("ant", "parallel", "sac,sac_static", 100)
+    assert argv[-2:] == ["--iters", "100"]
+    assert "--iters" not in xla_flags.throughput_argv("ant", "parallel", "sac")
+    a = throughput.parser().parse_args(argv + ["--out", "x.jsonl"])
+    assert (a.iters, a.methods, a.settings, a.brax) == (100, "sac,sac_static", "parallel", False)
+
+
 def test_flag_set_names_are_checked():
     with pytest.raises(SystemExit, match="no_such_set"):
         xla_flags.check_sets(["default", "no_such_set"])
