@@ -40,8 +40,9 @@ def make_losses(cfg: ESACConfig, actor: Actor, critic_net: Any, target_entropy: 
         """Sum over critics of the MSE to the REDQ target: y = reward_scale r + gamma (1 - term)
         min over a random subset of target critics of (Q'(s', a') - alpha log pi(a' | s'))."""
         k_next, k_subset = jax.random.split(key)
-        a2, logp2 = actor.next_action(st, b.next_obs, k_next)
-        q2 = read_all(critic_net, st.critic_target, b.next_obs, a2)
+        with jax.named_scope("target"):  # the scope names a part in profiles (benchmarks.trace)
+            a2, logp2 = actor.next_action(st, b.next_obs, k_next)
+            q2 = read_all(critic_net, st.critic_target, b.next_obs, a2)
         q2 = q2 - jnp.exp(st.log_alpha) * logp2[None]
         subset = losses.redq_subset(k_subset, cfg.num_critics, cfg.redq_subset)
         y = jax.lax.stop_gradient(losses.redq_target(q2, subset, b.reward, b.terminal,
@@ -125,6 +126,7 @@ class Agent:
         """What acting reads (and `train` returns): acting heads, critics, log_alpha."""
         return {"policy": self.acting_policy(st), "critic": st.critic, "log_alpha": st.log_alpha}
 
+    @jax.named_scope("act")
     def act(self, st: AgentState, ex: ExploreState, obs: jax.Array, key: jax.Array):
         """Exploration action for every env: (E, obs) -> (E, d), new ExploreState, info."""
         return self.actor.act(self.policy_params(st), ex, obs, key)
@@ -143,10 +145,12 @@ class Agent:
         return self.actor.deterministic_action(policy, critic, obs, key)
 
     # ------------------------------------------------------------------ updates
+    @jax.named_scope("critic_step")
     def critic_step(self, st: AgentState, b: Batch, key: jax.Array):
         critic, opt, m = self._critic_update(st.critic, st.critic_opt, st, b, key)
         return st.replace(critic=critic, critic_opt=opt), m
 
+    @jax.named_scope("policy_step")
     def policy_step(self, st: AgentState, b: Batch, key: jax.Array):
         """Policy update followed by the Polyak step of target policies and critics."""
         policy, opt, m = self._policy_update(st.policy, st.policy_opt, st, b, key)
@@ -155,6 +159,7 @@ class Agent:
                           critic_target=polyak(st.critic_target, st.critic, tau),
                           policy_target=self.actor.update_target(st.policy_target, policy, tau)), m
 
+    @jax.named_scope("alpha_step")
     def alpha_step(self, st: AgentState, b: Batch, key: jax.Array):
         log_alpha, opt, m = self._alpha_update(st.log_alpha, st.alpha_opt, st, b, key)
         return st.replace(log_alpha=log_alpha, alpha_opt=opt), m

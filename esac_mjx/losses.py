@@ -86,18 +86,21 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     time = gen.draw_time(k_time, (K, B))
     eps = jax.random.normal(k_eps, (K, B, M, policy_net.action_dim))
 
+    # The scopes name the loss's parts in profiles (benchmarks.trace); they change no op.
     if cfg.policy_candidates == "policy":
         # s[:, None] broadcasts over the M draws (sample_heads): one state row per sample
-        cands, _ = sample_heads(gen, policy_net, frozen, s[:, None], k_cand,
-                                (B, M, policy_net.action_dim))
+        with jax.named_scope("candidates"):
+            cands, _ = sample_heads(gen, policy_net, frozen, s[:, None], k_cand,
+                                    (B, M, policy_net.action_dim))
         x = gen.noise(cands, time[..., None], eps)                       # (K, B, M, d)
         target = gen.target(cands, eps)
         x_time = jnp.broadcast_to(time[..., None], (K, B, M))
         s_in = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
     else:  # "reverse": one noised point per state from head k's best-of-N action
         N = cfg.num_particles
-        pool, _ = sample_heads(gen, policy_net, frozen, s[:, None], k_cand,
-                               (B, N, policy_net.action_dim))
+        with jax.named_scope("candidates"):
+            pool, _ = sample_heads(gen, policy_net, frozen, s[:, None], k_cand,
+                                   (B, N, policy_net.action_dim))
         s_pool = jnp.broadcast_to(s[None, :, None], (K, B, N, s.shape[-1]))
         q_pool = pair_min_q(critic_net, critic_params, pairs, s_pool, pool)
         best = jnp.take_along_axis(pool, jnp.argmax(q_pool, -1)[..., None, None], axis=2)[:, :, 0]
@@ -107,12 +110,14 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
         x, x_time, s_in = x_t, time, s_k
 
     s_c = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
-    q = pair_min_q(critic_net, critic_params, pairs, s_c, jax.lax.stop_gradient(cands))
-    w = jax.lax.stop_gradient(importance_weights(q, alpha, cfg.weight_temperature))  # (K, B, M)
-    pred = jax.vmap(policy_net.apply)(policy_params, x, x_time, s_in)
-    if cfg.policy_candidates == "reverse":
-        pred = pred[:, :, None]
-    err = jnp.sum((pred - target) ** 2, axis=-1)                         # (K, B, M)
+    with jax.named_scope("weights"):
+        q = pair_min_q(critic_net, critic_params, pairs, s_c, jax.lax.stop_gradient(cands))
+        w = jax.lax.stop_gradient(importance_weights(q, alpha, cfg.weight_temperature))
+    with jax.named_scope("fit"):
+        pred = jax.vmap(policy_net.apply)(policy_params, x, x_time, s_in)
+        if cfg.policy_candidates == "reverse":
+            pred = pred[:, :, None]
+        err = jnp.sum((pred - target) ** 2, axis=-1)                     # (K, B, M)
     per_sample = jnp.sum(w * err, axis=-1)                               # (K, B)
     mask = bootstrap_mask(k_mask, cfg.bootstrap, cfg.bootstrap_p, K, B)
     per_head = jnp.mean(mask * per_sample, axis=1)

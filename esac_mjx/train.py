@@ -235,13 +235,15 @@ class Trainer:
         metrics."""
         key, k_act, k_env, k_head = keys[0], keys[1], keys[2], keys[3]
         action, explore, info = self._act(ss, warm, k_act)
-        env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env,
-                                              self.episode_length, pool=pool)
+        with jax.named_scope("env_step"):  # a part's name in profiles (benchmarks.trace)
+            env_c, tr, done, finished = envs.step(self.env, ss.env, action, k_env,
+                                                  self.episode_length, pool=pool)
         explore = explore.redraw_heads(done, k_head, self.cfg.num_heads)
         if self.cfg.lagged_updates:  # inserted at the next iteration's start
             rb, pending = ss.replay, tr
         else:
-            rb, pending = replay.insert(ss.replay, *tr), None
+            with jax.named_scope("replay"):
+                rb, pending = replay.insert(ss.replay, *tr), None
         # As Brax: the statistics take in the observations just acted on (acting used the old
         # ones), so this iteration's updates already use them.
         stats = ss.normalizer
@@ -296,7 +298,8 @@ class Trainer:
         alpha every alpha_delay) of one seed."""
         ag, cfg = self.agent, self.cfg
         k_batch, k_critic, k_policy, k_alpha = jax.random.split(key, 4)
-        batch = replay.sample(ss.replay, k_batch, cfg.batch_size)
+        with jax.named_scope("replay"):
+            batch = replay.sample(ss.replay, k_batch, cfg.batch_size)
         # Raw in the replay: the current statistics apply to old and new transitions alike.
         batch = batch._replace(obs=self._observe(ss, batch.obs),
                                next_obs=self._observe(ss, batch.next_obs))

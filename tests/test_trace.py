@@ -19,7 +19,8 @@ planes {
   id: 1 name: "/device:GPU:0"
   lines { id: 7 name: "Stream #7(Compute)" timestamp_ns: 1000
     events { metadata_id: 1 offset_ps: 0 duration_ps: 2000000 }
-    events { metadata_id: 2 offset_ps: 3000000 duration_ps: 4000000 }
+    events { metadata_id: 2 offset_ps: 3000000 duration_ps: 4000000
+             stats { metadata_id: 9 str_value: "custom-call.7" } }
     events { metadata_id: 1 offset_ps: 10000000 duration_ps: 1500000 }
     events { metadata_id: 3 offset_ps: 13000000 duration_ps: 1000000 }
   }
@@ -33,6 +34,7 @@ planes {
   event_metadata { key: 2 value { id: 2 name: "sm90_xmma_gemm_bf16bf16_f32" } }
   event_metadata { key: 3 value { id: 3 name: "my_kernel_mosaic_gpu" } }
   event_metadata { key: 4 value { id: 4 name: "MemcpyD2D" } }
+  stat_metadata { key: 9 value { id: 9 name: "hlo_op" } }
 }
 planes {
   id: 2 name: "/host:CPU"
@@ -51,6 +53,7 @@ def _space():
 def test_census_counts_kernels_and_the_union_of_their_busy_time():
     events = trace.gpu_events(_space())
     assert len(events) == 5   # the "XLA Ops" line and the host plane are not kernels
+    assert [e[3] for e in events if e[3]] == ["custom-call.7"]   # the GEMM's HLO op
     assert trace.busy_ns(events) == 2000 + 5000 + 1500 + 1000   # the copy overlaps by 1 us
     got = trace.census(events, iters=2, traced_s=20e-6)
     assert got["kernels_per_iter"] == 2.5 and got["busy_ms_per_iter"] == pytest.approx(0.00475)
@@ -83,3 +86,67 @@ def test_a_bad_method_is_refused_before_anything_runs(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         trace.main(["--methods", "sac,nope", "--out", str(out)])
     assert e.value.code == 2 and "'nope'" in capsys.readouterr().err and not out.exists()
+
+
+# A compiled module's lines as XLA writes them: the fusion under policy_step's transposed fit,
+# the GEMM under the TD target's a' inside critic_step, an op with no part, ops with no metadata:
+# a parameter, a fusion of a named op (it takes that op's) and a copy of a loop value (none).
+FIT = "jit(_epoch_impl)/while/body/vmap(policy_step)/vmap(transpose(jvp(fit)))/add"
+TARGET = "jit(_epoch_impl)/while/body/critic_step/target/dot_general"
+HLO = (
+    '  %loop_add_fusion.3 = f32[8]{0} fusion(%p), kind=kLoop, calls=%fused, '
+    f'metadata={{op_name="{FIT}"}}\n'
+    '  ROOT %custom-call.7 = f32[8,8]{1,0} custom-call(%a, %b), '
+    f'custom_call_target="__cublas$gemm", metadata={{op_name="{TARGET}" stack_frame_id=3}}\n'
+    '  %copy.1 = f32[8]{0} copy(%x), metadata={op_name="jit(_epoch_impl)/while/body/concat"}\n'
+    '  %param.2 = f32[8]{0} parameter(0)\n'
+    '  %ynn_fusion.2 = f32[8]{0} fusion(%param.2, %loop_add_fusion.3), kind=kCustom, calls=%f2\n'
+    '  %copy.9 = f32[8]{0} copy(%get-tuple-element.4)\n')
+
+
+def test_kernels_are_told_apart_by_the_trainers_part():
+    names = trace.op_names(HLO)
+    assert names["custom-call.7"].endswith("critic_step/target/dot_general")
+    assert names["loop_add_fusion_3"] == names["loop_add_fusion.3"]   # as a kernel spells it
+    assert "param.2" not in names and "copy.9" not in names
+    assert names["ynn_fusion.2"] == names["loop_add_fusion.3"]
+    assert trace.part_of(names["loop_add_fusion.3"]) == "fit"          # the innermost part
+    assert trace.part_of(names["custom-call.7"]) == "target"
+    assert trace.part_of(names["copy.1"]) == "other"
+    got = trace.census(trace.gpu_events(_space()), iters=2, traced_s=20e-6, names=names)
+    # the fusion by its kernel name, the GEMM by its HLO op; the copy and Mosaic kernel by neither
+    assert got["by_part"] == {
+        "target": {"count_per_iter": 0.5, "ms_per_iter": pytest.approx(0.002)},
+        "fit": {"count_per_iter": 1.0, "ms_per_iter": pytest.approx(0.00175)},
+        "unattributed": {"count_per_iter": 1.0, "ms_per_iter": pytest.approx(0.0015)}}
+    assert "by_part" not in trace.census(trace.gpu_events(_space()), 2, 20e-6)
+
+
+def test_the_trainers_program_names_every_part_and_a_trace_ties_its_ops_to_them(tmp_path):
+    """The compiled ESAC epoch carries every part's scope; the ops a CPU trace runs (their
+    hlo_op stats) are found in it and most of their time falls in named parts."""
+    import jax
+    from conftest import TINY, TINY_SIZES
+    from jax.profiler import ProfileData
+
+    from benchmarks.throughput import Prepared
+    from esac_mjx import envs, presets
+    from esac_mjx.train import make_train, seed_keys
+
+    tr = make_train(presets.get("esac_flow", **TINY), envs.make_env(
+        "point_mass_jax"), **TINY_SIZES)
+    ts = tr.epoch(tr.init(seed_keys(0, 1)), 6)[0]            # past the warm-up's 8 env steps
+    names = trace.op_names(trace.program_text(Prepared(tr, ts, 2, 0.0)))
+    assert {trace.part_of(op) for op in names.values()} >= set(trace.PARTS)
+    jax.profiler.start_trace(str(tmp_path))
+    ts, m = tr.epoch(ts, 2)
+    jax.block_until_ready(m)
+    jax.profiler.stop_trace()
+    events = [(e.start_ns, e.duration_ns, e.name, dict(e.stats)["hlo_op"])
+              for f in tmp_path.glob("**/*.xplane.pb") for plane in ProfileData.from_file(
+                  str(f)).planes for line in plane.lines for e in line.events
+              if "hlo_op" in dict(e.stats)]
+    parts = trace.census(events, 2, 1.0, names=names)["by_part"]
+    ms = {k: v["ms_per_iter"] for k, v in parts.items()}
+    assert {"act", "env_step", "critic_step", "policy_step", "fit"} <= set(ms)
+    assert ms.get("unattributed", 0.0) < 0.05 * sum(ms.values())  # XLA's own copies only
