@@ -197,7 +197,8 @@ class Trainer:
             # The last step's transitions go in first, so the insert writes the replay in place
             # and the updates only read it; acting and the env step never touch it, so nothing
             # orders them after the updates (update_stream runs the two side by side).
-            insert = lambda rb, tr: replay.insert(rb, *tr, valid=ts.env_steps > 0)
+            insert = jax.named_scope("replay")(
+                lambda rb, tr: replay.insert(rb, *tr, valid=ts.env_steps > 0))
             seeds = ts.seeds.replace(replay=jax.vmap(insert)(ts.seeds.replay, ts.seeds.pending))
             if dues is None:
                 learn = on_stream(self._learn_from, cfg.update_stream)
