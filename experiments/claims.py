@@ -9,9 +9,11 @@ falling at the end reads less from its final point), the cell's mean and populat
 seeds beside it. The rule, for "A > B":
 **holds** where mean_A - mean_B exceeds std_A + std_B, **does not hold** where mean_B - mean_A
 does (the order is reversed), and **not separable** otherwise; for "A ~ B", holds where the gap
-is within std_A + std_B. A claim whose cells have no rows, or fewer than two seeds, is **not
-tested**. Where a claim names alternatives for a side (cell 1, or its kernel twin cell 12), the
-first with rows stands for it.
+is within std_A + std_B; for "peak >= x" (one cell against a number the paper gives), a
+seed's reading is its largest value over the run, and the claim holds where every seed's
+reaches x, does not hold where none does. A claim whose cells have no rows, or fewer than two
+seeds, is **not tested**. Where a claim names alternatives for a side (cell 1, or its kernel
+twin cell 12), the first with rows stands for it.
 """
 from __future__ import annotations
 
@@ -25,7 +27,8 @@ from dataclasses import dataclass
 from experiments.campaign import CELLS, PROTOCOL, cell_override
 from experiments.sweep import jsonable, parse_override, read_rows
 
-RETURN, COSINE = "eval_return_mean", "diag_head_cosine_state_mean"
+RETURN, COSINE, DELTA = ("eval_return_mean", "diag_head_cosine_state_mean",
+                         "diag_delta_ratio")
 
 
 @dataclass(frozen=True)
@@ -34,7 +37,8 @@ class Claim:
     a: tuple[int, ...]  # cells standing for the left side, the first with rows used
     b: tuple[int, ...]
     field: str = RETURN
-    kind: str = ">"  # ">" or "~"
+    kind: str = ">"  # ">", "~", or "peak>=" (side a's per-seed peak against `threshold`)
+    threshold: float = 0.0
 
 
 CLAIMS = (
@@ -57,6 +61,13 @@ CLAIMS = (
     Claim("a shared critic's heads agree more (head cosine) than independent critics'", (6,),
           (1,), field=COSINE),
     Claim("the same, at cell 20's values", (27,), (20,), field=COSINE),
+    # The remark after Prop. 1: "On Ant-v4, Δ_traj is up to 3x larger than Δ_0 during
+    # mid-training" (the probe batch's Δ_traj / Δ_0).
+    Claim("Δ_traj up to 3x Δ_0 during training, Ant", (1, 12), (), field=DELTA, kind="peak>=",
+          threshold=3.0),
+    Claim("the same, at cell 20's values", (20,), (), field=DELTA, kind="peak>=", threshold=3.0),
+    Claim("the same, weights at sharpness 50 through c alone", (29,), (), field=DELTA,
+          kind="peak>=", threshold=3.0),
 )
 
 
@@ -78,9 +89,11 @@ def row_key(row: dict) -> tuple[str, str, str]:
 
 
 def reading(rows: list[dict], number: int, field: str,
-            num_timesteps: int = PROTOCOL["num_timesteps"], last: int = 1) -> dict | None:
+            num_timesteps: int = PROTOCOL["num_timesteps"], last: int = 1,
+            peak: bool = False) -> dict | None:
     """Cell `number`'s per-seed `field`, the mean of each seed's last `last` evaluations holding
-    it, from its runs of `num_timesteps` env steps a seed, or None."""
+    it (with `peak`, the largest over all of them), from its runs of `num_timesteps` env steps a
+    seed, or None."""
     key = cell_key(number)
     by_seed: dict[int, dict[int, float]] = {}
     for r in rows:
@@ -90,16 +103,23 @@ def reading(rows: list[dict], number: int, field: str,
         by_seed.setdefault(r["seed"], {})[r["env_steps"]] = r[field]  # a resumed epoch: the later
     if not by_seed:
         return None
-    tails = {s: sorted(by_seed[s])[-last:] for s in sorted(by_seed)}
-    values = [sum(by_seed[s][t] for t in ts) / len(ts) for s, ts in tails.items()]
+    tails = {s: sorted(by_seed[s])[-last:] if not peak else sorted(by_seed[s])
+             for s in sorted(by_seed)}
+    values = [max(by_seed[s][t] for t in ts) if peak else sum(by_seed[s][t] for t in ts) / len(ts)
+              for s, ts in tails.items()]
     mean = sum(values) / len(values)
     std = (sum((v - mean) ** 2 for v in values) / len(values)) ** 0.5
-    return {"cell": number, "values": values, "mean": mean, "std": std, "last": last,
+    return {"cell": number, "values": values, "mean": mean, "std": std, "last": last, "peak": peak,
             "env_steps": min(ts[-1] for ts in tails.values()),
             "from_steps": min(ts[0] for ts in tails.values())}
 
 
 def verdict(claim: Claim, a: dict | None, b: dict | None) -> str:
+    if claim.kind == "peak>=":
+        if a is None or len(a["values"]) < 2:
+            return "not tested"
+        reached = [v >= claim.threshold for v in a["values"]]
+        return "holds" if all(reached) else "not separable" if any(reached) else "does not hold"
     if a is None or b is None or min(len(a["values"]), len(b["values"])) < 2:
         return "not tested"
     gap, spread = a["mean"] - b["mean"], a["std"] + b["std"]
@@ -111,9 +131,9 @@ def verdict(claim: Claim, a: dict | None, b: dict | None) -> str:
 
 
 def _first(rows: list[dict], cells: tuple[int, ...], field: str, steps: int,
-           last: int) -> dict | None:
-    return next((x for n in cells if (x := reading(rows, n, field, steps, last)) is not None),
-                None)
+           last: int, peak: bool = False) -> dict | None:
+    return next((x for n in cells
+                 if (x := reading(rows, n, field, steps, last, peak)) is not None), None)
 
 
 def _fmt(x: dict | None) -> str:
@@ -121,8 +141,9 @@ def _fmt(x: dict | None) -> str:
         return "no rows"
     m = abs(x["mean"])
     d = 0 if m >= 100 else 1 if m >= 10 else 2 if m >= 1 else 3
-    at = (f"at {x['env_steps'] // 1000}k" if x.get("last", 1) == 1 else
-          f"mean of {x['from_steps'] // 1000}k-{x['env_steps'] // 1000}k")
+    span = f"{x['from_steps'] // 1000}k-{x['env_steps'] // 1000}k"
+    at = (f"peak over {span}" if x.get("peak") else f"at {x['env_steps'] // 1000}k"
+          if x.get("last", 1) == 1 else f"mean of {span}")
     return (f"cell {x['cell']}: {x['mean']:.{d}f} ± {x['std']:.{d}f} "
             f"(n={len(x['values'])}, {at})")
 
@@ -133,8 +154,10 @@ def table(rows: list[dict], num_timesteps: int = PROTOCOL["num_timesteps"],
     verdict."""
     lines = ["| claim | field | A | B | verdict |", "| --- | --- | --- | --- | --- |"]
     for c in CLAIMS:
-        a, b = (_first(rows, cells, c.field, num_timesteps, last) for cells in (c.a, c.b))
-        lines.append(f"| {c.text} | `{c.field}` | {_fmt(a)} | {_fmt(b)} | "
+        peak = c.kind == "peak>="
+        a, b = (_first(rows, cells, c.field, num_timesteps, last, peak) for cells in (c.a, c.b))
+        b_text = f"{c.threshold:g} (the paper's)" if peak else _fmt(b)
+        lines.append(f"| {c.text} | `{c.field}` | {_fmt(a)} | {b_text} | "
                      f"**{verdict(c, a, b)}** |")
     return "\n".join(lines) + "\n"
 

@@ -75,7 +75,8 @@ def test_the_table_uses_the_first_side_with_rows():
 
 def test_every_claim_names_real_cells():
     for c in claims.CLAIMS:
-        assert all(n in claims.CELLS for n in c.a + c.b) and c.kind in (">", "~"), c
+        assert all(n in claims.CELLS for n in c.a + c.b) and c.kind in (">", "~", "peak>="), c
+        assert (c.b == ()) == (c.kind == "peak>="), c          # a peak claim has one side
         envs = {claims.CELLS[n].env for n in c.a + c.b}
         assert len(envs) == 1, c                                        # one env a claim
 
@@ -125,3 +126,21 @@ def test_the_claims_cli_refuses_a_bad_window(tmp_path, capsys):
     path.write_text("".join(json.dumps(r) + "\n" for r in _rows(20, [1.0, 2.0])))
     assert claims.main([str(path), "--last", "0"]) == 2
     assert "--last must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_a_peak_claim_reads_each_seeds_largest_value_against_the_papers_number():
+    rows = [r for steps, vals in ((40_000, [1.0, 3.5, 1.0]), (150_000, [3.2, 1.2, 2.0]),
+                                  (300_000, [0.9, 0.8, 0.7])) for r in _rows(
+        20, vals, steps=steps, field=claims.DELTA)]
+    x = claims.reading(rows, 20, claims.DELTA, peak=True)
+    assert x["values"] == [3.2, 3.5, 2.0] and (x["from_steps"], x["env_steps"]) == (40_000,
+                                                                                     300_000)
+    peak = next(c for c in claims.CLAIMS if c.kind == "peak>=" and c.a == (20,))
+    assert peak.threshold == 3.0 and peak.b == ()
+    assert claims.verdict(peak, x, None) == "not separable"          # two seeds of three reach 3
+    assert claims.verdict(peak, dict(x, values=[3.0, 4.0]), None) == "holds"
+    assert claims.verdict(peak, dict(x, values=[2.9, 1.0]), None) == "does not hold"
+    assert claims.verdict(peak, dict(x, values=[5.0]), None) == "not tested"
+    line = next(s for s in claims.table(rows).splitlines()
+                if s.startswith("| the same, at cell 20's values | `diag_delta_ratio`"))
+    assert "peak over 40k-300k" in line and "3 (the paper's)" in line and "not separable" in line
