@@ -16,6 +16,7 @@ trace names, looked up in the compiled program, whose op names carry the trainer
 from __future__ import annotations
 
 import argparse
+import contextlib
 import glob
 import re
 import sys
@@ -38,12 +39,13 @@ KINDS = (("cublas", ("gemm", "xmma", "cutlass", "cublas")), ("triton", ("triton"
          ("copy", ("memcpy", "memset", "copy")))
 
 
-# The trainer's named scopes (train.py, agent.py, losses.py), the innermost one naming a kernel's
-# part: the policy loss's candidate chains, its critic weights and its fitted forward and
-# backward; the TD target's a' and Q'; the rest of each update step; acting; the env step; the
-# replay's insert and sample.
+# The trainer's named scopes (train.py, agent.py, losses.py, actors/generative.py), the innermost
+# one naming a kernel's part: the policy loss's candidate chains, its critic weights and its
+# fitted forward and backward; the TD target's a' and Q'; the rest of each update step; acting's
+# chains and its rule's scoring (TIDE's cross-head passes, the critics), the rest of acting; the
+# env step; the replay's insert and sample.
 PARTS = ("candidates", "weights", "fit", "target", "critic_step", "policy_step", "alpha_step",
-         "act", "env_step", "replay")
+         "act_chains", "act_score", "act", "env_step", "replay")
 Event = tuple[float, float, str, str]  # start_ns, duration_ns, kernel name, its HLO op ("": none)
 
 
@@ -142,6 +144,20 @@ def census(events: list[Event], iters: int, traced_s: float, top: int = 12,
     return row
 
 
+@contextlib.contextmanager
+def named_ops():
+    """Within: the persistent compilation cache keys programs on their op names too (its default
+    leaves them out), so a program cached before the trainer's scopes changed is not reused with
+    the old names."""
+    flag = "jax_compilation_cache_include_metadata_in_key"
+    old = getattr(jax.config, flag)
+    jax.config.update(flag, True)
+    try:
+        yield
+    finally:
+        jax.config.update(flag, old)
+
+
 def program_text(p) -> str:
     """The compiled text of the program a Prepared trainer's next epoch runs (the jit's cache
     or the persistent one holds it: prepare compiled it)."""
@@ -185,7 +201,8 @@ def main(argv=None) -> int:
     for m in methods:
         row: dict[str, Any] = {**base, "method": m}
         try:
-            prep = prepare(env, *METHODS[m], setting, a.seeds)
+            with named_ops():  # by_part reads the compiled program's op names
+                prep = prepare(env, *METHODS[m], setting, a.seeds)
             rates, prep = measure_on(prep)
             row["iteration_ms"] = rates["iteration_ms"]
             names = op_names(program_text(prep))

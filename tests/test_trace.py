@@ -135,11 +135,12 @@ def test_the_trainers_program_names_every_part_and_a_trace_ties_its_ops_to_them(
 
     tr = make_train(presets.get("esac_flow", **TINY), envs.make_env(
         "point_mass_jax"), **TINY_SIZES)
-    ts = tr.epoch(tr.init(seed_keys(0, 1)), 6)[0]            # past the warm-up's 8 env steps
-    names = trace.op_names(trace.program_text(Prepared(tr, ts, 2, 0.0)))
+    with trace.named_ops():  # not a program the test cache holds from before a scope changed
+        ts = tr.epoch(tr.init(seed_keys(0, 1)), 6)[0]        # past the warm-up's 8 env steps
+        names = trace.op_names(trace.program_text(Prepared(tr, ts, 2, 0.0)))
     assert {trace.part_of(op) for op in names.values()} >= set(trace.PARTS)
     jax.profiler.start_trace(str(tmp_path))
-    ts, m = tr.epoch(ts, 2)
+    ts, m = tr.epoch(ts, 2)                                  # the jit's cache: the same program
     jax.block_until_ready(m)
     jax.profiler.stop_trace()
     events = [(e.start_ns, e.duration_ns, e.name, dict(e.stats)["hlo_op"])
@@ -150,3 +151,12 @@ def test_the_trainers_program_names_every_part_and_a_trace_ties_its_ops_to_them(
     ms = {k: v["ms_per_iter"] for k, v in parts.items()}
     assert {"act", "env_step", "critic_step", "policy_step", "fit"} <= set(ms)
     assert ms.get("unattributed", 0.0) < 0.05 * sum(ms.values())  # XLA's own copies only
+
+
+def test_named_ops_keys_the_cache_on_op_names_and_restores_the_flag():
+    import jax
+    flag = "jax_compilation_cache_include_metadata_in_key"
+    before = getattr(jax.config, flag)
+    with trace.named_ops():
+        assert getattr(jax.config, flag) is True
+    assert getattr(jax.config, flag) == before

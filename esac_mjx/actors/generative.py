@@ -49,10 +49,12 @@ class GenerativeActor:
         """The configured rule's pick among every head's candidates, plus noise. Chains, noise
         and the rule each get their own key of split(key, 3)."""
         k_chain, k_noise, k_rule = jax.random.split(key, 3)
-        cands, traj = self.candidates(params["policy"], obs, k_chain,
-                                      self.rule.num_candidates(self.cfg))
+        with jax.named_scope("act_chains"):  # parts' names in profiles (benchmarks.trace)
+            cands, traj = self.candidates(params["policy"], obs, k_chain,
+                                          self.rule.num_candidates(self.cfg))
         c = xp.Candidates(obs, cands, traj, params["policy"], params["critic"])
-        score, ex, info = self.rule.score(self.scorer, c, ex, k_rule)
+        with jax.named_scope("act_score"):
+            score, ex, info = self.rule.score(self.scorer, c, ex, k_rule)
         return self.noise(xp.pick(cands, score), params["log_alpha"], k_noise), ex, info
 
     def deterministic_action(self, policy: Params, critic: Params, obs: jax.Array,
