@@ -125,6 +125,19 @@ CELLS: dict[int, Cell] = {
              "cell 12 with cell 20's weight sharpness through c alone"),
     30: Cell("ant", "sdac", {"weight_temperature": "1250.0"},
              "cell 2 with the same sharpness (SDAC's weights were flat too on point_mass)"),
+    # The comparisons again at cell 29's values: the spec's with c = 1250 alone, one field off
+    # it (cells 23-28 change three), where cell 29 learned (cell 12, the spec's c, fell).
+    31: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "1250.0", "exploration": "ucb"},
+             "Table 3 at cell 29's values"),
+    32: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "1250.0",
+                                  "exploration": "thompson"}, "Table 3 at cell 29's values"),
+    33: Cell("ant", "esac_flow", {**KERNEL, "weight_temperature": "1250.0",
+                                  "critic_mode": "shared"},
+             "the collapse arm at cell 29's values, Fig. 2 / 4 / 7"),
+    34: Cell("hopper", "esac_flow", {**KERNEL, "weight_temperature": "1250.0"},
+             "Table 1 at cell 29's values"),
+    35: Cell("hopper", "sdac", {"weight_temperature": "1250.0"},
+             "Table 1: cell 8 at cell 30's sharpness"),
 }
 
 
