@@ -62,7 +62,8 @@ def main(argv=None) -> int:
                    help="kernels_chain.mosaic_flow_chain variants, the whole T-step chain in one "
                         "launch: warpgroups x slots, an 'a' after it for approx_math (2x2a), an "
                         "'r' for the activations in registers (2x2ar), a 'p' for the packed "
-                        "first layer, [x | e | s] in one tile (2x2ap); '' none")
+                        "first layer, [x | e | s] in one tile (2x2ap), an 's' for the second "
+                        "warpgroup staggered a layer behind (2x4ars); '' none")
     p.add_argument("--critic-fan-in", type=int, default=0,
                    help="also time one no-gradient critic read, 2K critics (esac_flow's "
                         "critic_hidden, one output) on --rows rows each with this fan-in (Ant: "
@@ -110,11 +111,13 @@ def main(argv=None) -> int:
                      plain, params, (x, ks, bs), gpu)
         if prec == "bf16" and a.critic_fan_in > 0:
             _critic_reads(emit, cfg, a.rows, a.critic_fan_in, mosaic, gpu)
-        for wgs, slots, approx, registers, packed in (whole if prec == "bf16" else []):
-            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers, packed)
+        for wgs, slots, approx, registers, packed, stagger in (whole if prec == "bf16" else []):
+            one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers, packed,
+                               stagger)
             _variant(emit, {"path": "mosaic_chain", "precision": prec, "warpgroups": wgs,
                             "slots": slots, "approx_math": approx,
                             **({"registers": True} if registers else {}),
+                            **({"stagger": True} if stagger else {}),
                             "first_layer": "packed" if packed else "split"},
                      jax.jit(jax.vmap(one)),
                      plain, params, (x, ks, bs), gpu)
@@ -147,20 +150,21 @@ def _mosaic_variant(text: str) -> tuple[int, int, bool, bool]:
     return _parse_variant(text, "n", "2x2, 2x2a or 2x2an")
 
 
-def _chain_variant(text: str) -> tuple[int, int, bool, bool, bool]:
-    """mosaic_flow_chain's: (warpgroups, slots, approx_math, registers, packed), e.g. 2x2ar."""
-    return _parse_variant(text, "rp", "2x2, 2x2a, 2x2ar or 2x2ap")
+def _chain_variant(text: str) -> tuple[int, int, bool, bool, bool, bool]:
+    """mosaic_flow_chain's: (warpgroups, slots, approx_math, registers, packed, stagger), e.g.
+    2x4ars."""
+    return _parse_variant(text, "rps", "2x2, 2x2a, 2x2ar, 2x2ap or 2x4ars")
 
 
 def _whole_chain(d: int, steps: int, slots: int, wgs: int, approx: bool, registers: bool = False,
-                 packed: bool = False):
+                 packed: bool = False, stagger: bool = False):
     """`chain` of mosaic_mlp calls as one kernels_chain launch: x's fixed columns are its state,
     no time embedding, and the output layer negated (its x - v / T is chain's a + mlp / T)."""
     def one(x, ks, bs):
         xT, _, _ = kernels_chain.mosaic_flow_chain(
             x[..., :-d], x[..., -d:], jnp.zeros((steps, 0)), [*ks[:-1], -ks[-1]],
             [*bs[:-1], -bs[-1]], points=(0,), slots=slots, warpgroups=wgs, approx_math=approx,
-            registers=registers, packed=packed)
+            registers=registers, packed=packed, stagger=stagger)
         return xT
     return one
 

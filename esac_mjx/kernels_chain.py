@@ -137,7 +137,8 @@ def chain_layout(chains: int, rows: int, dims: tuple[int, int, int], widths: Seq
 
 
 def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
-          interpreted: bool, n_layers: int, registers: bool, packed: bool, *refs):
+          interpreted: bool, n_layers: int, registers: bool, packed: bool, stagger: bool,
+          *refs):
     """One program: rows [r * 64 wgs, (r + 1) * 64 wgs) of chain g, all T steps."""
     refs = list(refs)
     if packed:  # s rides in x0's columns: no s input, no s tile
@@ -179,21 +180,25 @@ def _body(T: int, points: tuple[int, ...], slots: int, wgs: int, approx: bool,
     for b in range(1 if s_s is None else 0, 5):
         plgpu.barrier_wait(fixed.at[b])
     hidden = w_out_s.shape[0]
+    lag = fixed.at[6] if stagger else None
     pl.run_scoped(functools.partial(_steps, T, points, slots, approx, interpreted, w_g, out_g,
                                     s_s, xe_s, h_s, w_out_s, b_s, b_out_s, e_s, ox_s, ov_s, full,
-                                    empty, g, r, wg, wgs, x),
+                                    empty, g, r, wg, wgs, lag, x),
                   plgpu.SMEM((slots, TILE_K, hidden), _DT, transforms=_swizzled()),
                   collective_axes="wg")
 
 
 def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_out_s, b_s,
-           b_out_s, e_s, ox_s, ov_s, full, empty, g, r, wg, wgs, x, ring) -> None:
+           b_out_s, e_s, ox_s, ov_s, full, empty, g, r, wg, wgs, lag, x, ring) -> None:
     """The T Euler steps of one program's rows, from x (f32 registers, WGMMA layout, padded to
     64 columns), their weights streamed through `ring`. out_g's columns: the final x, then x and
     v at each TIDE point, d_o (d_act rounded up to 8) each. A layer's tiles are 64-row K slices
     summed into one accumulator, and Mish runs once all are in. Without h_s (None) a hidden
     layer's bf16 output stays in registers as the next wgmma's left operand (its WGMMA
-    layout), its 64-column K slices read from there."""
+    layout), its 64-column K slices read from there. With `lag` (a barrier) the second
+    warpgroup starts once the first has run its first layer's MMAs, and refills the ring itself
+    (it releases each tile last), so the first never waits on a refill and can run up to the
+    ring's depth ahead: one warpgroup's Mish can overlap the other's MMAs."""
     mine = pl.ds(wg * ROWS, ROWS)
     row0 = r * ROWS * wgs + wg * ROWS
     hidden, d_o = w_out_s.shape[0], ox_s.shape[1]
@@ -212,12 +217,14 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
         plgpu.copy_gmem_to_smem(w_g[layer].at[g, pl.ds(k * TILE_K, TILE_K)], ring.at[j % slots],
                                 full.at[j % slots])
 
+    refiller = wgs - 1 if lag is not None else 0  # it waits on every slot's release
+
     def release(j: int, trip) -> None:
         """This warpgroup is done reading tile j of `trip`; once both are, its slot takes the
         tile `slots` later (in the next trip's sequence where j + slots >= span)."""
         plgpu.barrier_arrive(empty.at[j % slots])
 
-        @pl.when((wg == 0) & ((j + slots < span) | (trip < trips - 1)))
+        @pl.when((wg == refiller) & ((j + slots < span) | (trip < trips - 1)))
         def _refill():
             plgpu.barrier_wait(empty.at[j % slots])
             issue(j + slots)
@@ -226,6 +233,11 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
     def _fill():
         for j in range(slots):
             issue(j)
+
+    if lag is not None:
+        @pl.when(wg == 1)
+        def _late():
+            plgpu.barrier_wait(lag)
 
     def stage(buf, value, col: int) -> None:
         plgpu.wait_smem_to_gmem(0)  # this buffer's last copy out has read it
@@ -260,6 +272,10 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
             else:
                 srcs = [h_s.at[mine, pl.ds(k * TILE_K, TILE_K)] for k in range(n_k)]
             acc = layer_acc(srcs, j, trip)
+            if lag is not None and layer == 0:
+                @pl.when((wg == 0) & (step == 0))
+                def _lead():
+                    plgpu.barrier_arrive(lag)
             j += n_k
             bias = _columns(b_s.at[layer], interpreted)
             h = act(acc + jax.lax.broadcast_in_dim(bias, acc.shape, [1])).astype(_DT)
@@ -284,15 +300,15 @@ def _steps(T, points, slots, approx, interpreted, w_g, out_g, s_s, xe_s, h_s, w_
     stage(ox_s, x, 0)
     plgpu.wait_smem_to_gmem(0)
 
-    @pl.when(wg == 0)
+    @pl.when(wg == refiller)
     def _drain():  # each slot's last reads (no refill waited for them), before the scope ends
         for slot in range(slots):
             plgpu.barrier_wait(empty.at[slot])
 
 
 def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: int | None,
-             wgs: int | None, approx: bool, registers: bool, packed: bool, interpret
-             ) -> jax.Array:
+             wgs: int | None, approx: bool, registers: bool, packed: bool, stagger: bool,
+             interpret) -> jax.Array:
     """s (G, R, d_s), x0 (G, R, d_a), e (G, T, temb), kernels[i] (G, a, b) with W0's rows in
     the order [s, x, e], biases[i] (G, b) -> (G, R, (1 + 2 P) d_o) f32: the final x, then x and
     v at each of the P points. `packed`: one first-layer tile [x | e | s]."""
@@ -329,7 +345,7 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
     s_s = [] if packed else [plgpu.SMEM((block, TILE_K), _DT, transforms=sw)]
     call = launch(
         functools.partial(_body, T, points, slots, wgs, approx, bool(interpret), n_hidden,
-                          registers, packed),
+                          registers, packed, stagger and wgs > 1),
         out_type=jax.ShapeDtypeStruct((G, Rp, (1 + 2 * len(points)) * d_o), jnp.float32),
         scratch_types=[
             *s_s,                                                 # s (or in [x | e | s])
@@ -343,7 +359,7 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
             plgpu.SMEM((block, d_o), jnp.float32),                # v out
             plgpu.Barrier(num_barriers=slots),
             plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
-            plgpu.Barrier(num_barriers=6),
+            plgpu.Barrier(num_barriers=7),                        # copies in; the lag
         ],
         grid=(G, Rp // block), wgs=wgs, approx=approx, interpret=interpret)
     states = [] if packed else [rows(s, _DT)]
@@ -351,13 +367,13 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
 
 
 @functools.partial(jax.jit, static_argnames=("points", "slots", "warpgroups", "approx_math",
-                                             "registers", "packed", "interpret"))
+                                             "registers", "packed", "stagger", "interpret"))
 def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequence[jax.Array],
                       biases: Sequence[jax.Array], *, points: tuple[int, ...],
                       slots: int | None = None, warpgroups: int | None = None,
                       approx_math: bool = False,
-                      registers: bool = False, packed: bool = False, interpret=None
-                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
+                      registers: bool = False, packed: bool = False, stagger: bool = False,
+                      interpret=None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The Euler chain x <- x - MLP([s, x, e_i]) / T for i = 0..T-1 from x0, forward only: s (...,
     d_s) and x0 (..., d_a) per row, e (T, temb) the time embedding of each step, the Mish MLP's
     layers kernels[i] (a, b) and biases[i] (b,) with bf16 operands and f32 accumulation (as
@@ -368,7 +384,9 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     `packed` one, [x | e | s] (ValueError where the three do not fit it: `packs`). `registers`:
     the hidden activations stay in registers as the next layer's wgmma operand instead of going
     through shared memory (the same function; a layout the sweep times; the interpreter, whose
-    wgmma reads shared memory only, runs the buffer layout). Returns the final
+    wgmma reads shared memory only, runs the buffer layout). `stagger`: with two warpgroups,
+    the second starts a layer behind the first and refills the ring (`_steps`; the same
+    function, a schedule the sweep times). Returns the final
     x (..., d_a), unclipped, and x and v at the steps `points` (call order), each (P, ..., d_a).
     Under jax.vmap the mapped weights (heads, seeds) become the kernel's chain axis: one
     launch."""
@@ -386,7 +404,7 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
     lead, d_a = x0.shape[:-1], x0.shape[-1]
     s = jnp.broadcast_to(s, (*lead, s.shape[-1]))
     grouped = _folding(T, points, slots, warpgroups, bool(approx_math), bool(registers), packed,
-                       interpret)
+                       bool(stagger), interpret)
     out = grouped((s.reshape(1, -1, s.shape[-1]), x0.reshape(1, -1, d_a)),
                   (e[None], [k[None] for k in kernels], [b[None] for b in biases]))
     d_o = _pad8(d_a)
@@ -396,6 +414,6 @@ def mosaic_flow_chain(s: jax.Array, x0: jax.Array, e: jax.Array, kernels: Sequen
 
 
 @functools.cache
-def _folding(T, points, slots, wgs, approx, registers, packed, interpret):
+def _folding(T, points, slots, wgs, approx, registers, packed, stagger, interpret):
     return folding(lambda rows, w: _grouped(*rows, *w, T, points, slots, wgs, approx, registers,
-                                            packed, interpret))
+                                            packed, stagger, interpret))

@@ -249,9 +249,10 @@ def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, cap
     assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True, False)
     assert kernel_sweep._mosaic_variant("1x2") == (1, 2, False, False)
     assert kernel_sweep._mosaic_variant("2x2an") == (2, 2, True, True)
-    assert kernel_sweep._chain_variant("2x2a") == (2, 2, True, False, False)
-    assert kernel_sweep._chain_variant("2x2ar") == (2, 2, True, True, False)
-    assert kernel_sweep._chain_variant("2x3ap") == (2, 3, True, False, True)
+    assert kernel_sweep._chain_variant("2x2a") == (2, 2, True, False, False, False)
+    assert kernel_sweep._chain_variant("2x2ar") == (2, 2, True, True, False, False)
+    assert kernel_sweep._chain_variant("2x3ap") == (2, 3, True, False, True, False)
+    assert kernel_sweep._chain_variant("2x4ars") == (2, 4, True, True, False, True)
     out = tmp_path / "k.jsonl"
     for flag, bad in (("--mosaic", "2x2o"), ("--whole-chain", "2x2an"), ("--whole-chain", "2x2o"),
                       ("--mosaic", "2x2ar"), ("--whole-chain", "2x2pr"),

@@ -134,6 +134,14 @@ def test_chain_kernel_with_activations_in_registers_lowers_at_the_papers_sizes()
         == 2 * 128 * H
 
 
+def test_staggered_warpgroups_lower_at_the_papers_sizes():
+    """stagger=True (the second warpgroup a layer behind, refilling the ring) lowers as one
+    launch at the paper's sizes in the registers layout's 4 slots. Its numbers: the interpreter
+    with two warpgroups, checked by hand (too slow there for the suite)."""
+    text = _papers_sizes_lowered(stagger=True, registers=True, slots=4)
+    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+
+
 def test_shared_memory_count_by_hand():
     # 128 rows: s and [x | e] tiles 128 x 64, h 128 x 256, W_out 256 x 64, 2 slots of 64 x 256
     # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
