@@ -244,8 +244,14 @@ def test_kernel_sweep_critic_read_agrees_with_plain_xla(tmp_path):
     assert fused[0]["max_abs_diff"] < 5e-2, fused  # bf16 roundings, summed in another order
 
 
-def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, capsys):
+def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, capsys,
+                                                                   monkeypatch):
     from benchmarks import kernel_sweep
+
+    class _Accepted:                    # a value wrongly let through fails here, before any sweep
+        @staticmethod
+        def get(name):
+            raise AssertionError("a bad variant was accepted")
     assert kernel_sweep._mosaic_variant("2x3a") == (2, 3, True, False)
     assert kernel_sweep._mosaic_variant("1x2") == (1, 2, False, False)
     assert kernel_sweep._mosaic_variant("2x2an") == (2, 2, True, True)
@@ -253,10 +259,12 @@ def test_kernel_sweep_mosaic_variants_parsed_and_a_bad_one_refused(tmp_path, cap
     assert kernel_sweep._chain_variant("2x2ar") == (2, 2, True, True, False, False)
     assert kernel_sweep._chain_variant("2x3ap") == (2, 3, True, False, True, False)
     assert kernel_sweep._chain_variant("2x4ars") == (2, 4, True, True, False, True)
+    assert kernel_sweep._chain_variant("2x2as") == (2, 2, True, False, False, True)
+    monkeypatch.setattr(kernel_sweep, "presets", _Accepted)
     out = tmp_path / "k.jsonl"
     for flag, bad in (("--mosaic", "2x2o"), ("--whole-chain", "2x2an"), ("--whole-chain", "2x2o"),
                       ("--mosaic", "2x2ar"), ("--whole-chain", "2x2pr"),
-                      ("--whole-chain", "2x2as")):
+                      ("--whole-chain", "2x2sr")):
         with pytest.raises(SystemExit) as e:
             kernel_sweep.main([flag, f"2x2,{bad}", "--out", str(out)])
         err = capsys.readouterr().err
