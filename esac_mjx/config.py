@@ -15,6 +15,8 @@ PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
 POLICY_SHARINGS = ("independent", "backbone")
 EVAL_REDUCES = ("auto", "mean", "min")
 FUSED_PRECISIONS = ("tf32", "bf16")  # the ones kernels.fused_mlp computes in (f32 / bf16 operands)
+# The Mosaic kernels compute in bf16 whatever these say; bf16_act sets the XLA parts beside them.
+MOSAIC_PRECISIONS = ("bf16", "bf16_act")
 FUSED_KERNELS = ("triton", "mosaic", "mosaic_approx")  # fused_mlp / mosaic_mlp (approx_math)
 FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
@@ -134,7 +136,9 @@ class ESACConfig:
                         "accumulate in f32 and keep f32 params/activations (identical on CPU for "
                         "f32/tf32); bf16_act = bf16 operands and bf16 hidden activations too (half "
                         "the activation traffic of the memory-bound chains; final outputs stay "
-                        "f32)")
+                        "f32; with a Mosaic kernel the no-gradient passes it runs stay bf16 "
+                        "operands with f32 accumulation, and the XLA parts, the gradient passes "
+                        "among them, hold bf16 activations)")
     chain_unroll: int = _f(1, "lax.scan unroll factor of every T-step sampling chain: 1 keeps a "
                            "loop; T makes it straight-line code (no per-step loop trip on the GPU, "
                            "fusion across steps) at a longer compile; same function either way")
@@ -281,19 +285,21 @@ class ESACConfig:
             v = getattr(self, name)
             if len(v) < 1 or any((not isinstance(h, int)) or h < 1 for h in v):
                 raise ValueError(f"{name}={v!r} must be a non-empty tuple of integers >= 1")
-        if self.fused_sampling and (self.activation != "mish"
-                                    or self.precision not in FUSED_PRECISIONS
+        allowed = FUSED_PRECISIONS + (("bf16_act",) if self.mosaic_sampling else ())
+        if self.fused_sampling and (self.activation != "mish" or self.precision not in allowed
                                     or self.backbone == "gaussian"):
             raise ValueError(f"fused_sampling=True needs a generative backbone, activation='mish' "
-                             f"and precision in {FUSED_PRECISIONS} (got "
+                             f"and precision in {allowed} with fused_kernel="
+                             f"{self.fused_kernel!r} (got "
                              f"backbone={self.backbone!r}, activation={self.activation!r}, "
                              f"precision={self.precision!r})")
         if self.fused_kernel not in FUSED_KERNELS:
             raise ValueError(f"fused_kernel={self.fused_kernel!r}; allowed: {FUSED_KERNELS}")
         if self.mosaic_sampling:
             h = self.hidden
-            if self.precision != "bf16" or not mosaic_hidden_ok(h):
-                raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision='bf16' and "
+            if self.precision not in MOSAIC_PRECISIONS or not mosaic_hidden_ok(h):
+                raise ValueError(f"fused_kernel={self.fused_kernel!r} needs precision in "
+                                 f"{MOSAIC_PRECISIONS} and "
                                  f"hidden layers of one width, a multiple of 64 up to 256; got "
                                  f"precision={self.precision!r}, hidden={h!r}")
         if self.fused_critic and not (self.mosaic_sampling

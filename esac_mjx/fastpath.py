@@ -46,7 +46,10 @@ def resolve(cfg: ESACConfig, hopper: bool, obs_dim: int, action_dim: int) -> ESA
         return cfg  # the learning-curve parity run covered the flow backbone only ('on' opts in)
     if cfg.backbone == "gaussian" or cfg.activation != "mish" or not mosaic_hidden_ok(cfg.hidden):
         return cfg  # nothing the kernels compute (no chains, or nets they do not take)
-    out = cfg.replace(precision="bf16", fused_sampling=True, fused_kernel="mosaic_approx",
+    # bf16 operands (the kernels' own); bf16_act, where asked, also halves the activations of
+    # the XLA parts beside them (a stated departure, kept).
+    precision = "bf16_act" if cfg.precision == "bf16_act" else "bf16"
+    out = cfg.replace(precision=precision, fused_sampling=True, fused_kernel="mosaic_approx",
                       hoist_first_layer=False)
     if mosaic_hidden_ok(cfg.critic_hidden):
         out = out.replace(fused_critic=True)

@@ -33,6 +33,9 @@ def test_on_a_hopper_gpu_it_is_the_fastest_measured_path():
     moved = {k for k in fastest if getattr(got, k) != getattr(asked, k)} | {"hoist_first_layer"}
     assert moved - set(EXECUTION_ONLY) == {"precision"}
     assert fastpath.resolve(asked.replace(fast_path="on"), True, *ANT).fused_chain
+    # bf16 activations, where asked, stay: the kernels beside them compute in bf16 either way
+    act = fastpath.resolve(asked.replace(precision="bf16_act"), True, *ANT)
+    assert act.precision == "bf16_act" and act.fused_chain and act.fused_critic
 
 
 def test_it_leaves_alone_what_the_kernels_do_not_take():

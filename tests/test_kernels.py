@@ -100,23 +100,24 @@ def test_triton_ir_holds_the_tiled_dots_and_num_warps_reaches_the_call():
         assert re.findall(r"num_stages = (\d+) : i32", text) == [str(stages)]
 
 
-@pytest.mark.parametrize("kernel,chain,call", [
-    ("triton", False, r"custom_call @__gpu\$xla\.gpu\.triton"),
-    ("mosaic", False, r"custom_call @mosaic_gpu"),
-    ("mosaic", True, r"custom_call @mosaic_gpu")])
+@pytest.mark.parametrize("kernel,chain,call,precision", [
+    ("triton", False, r"custom_call @__gpu\$xla\.gpu\.triton", "bf16"),
+    ("mosaic", False, r"custom_call @mosaic_gpu", "bf16_act"),
+    ("mosaic", True, r"custom_call @mosaic_gpu", "bf16")])
 def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypatch, kernel,
-                                                                        chain, call):
+                                                                        chain, call, precision):
     """The whole epoch program of a fused_sampling config, lowered for CUDA here as on a GPU
     (the kernels read the default backend to choose their interpreter): each of the four
     no-gradient policy passes (acting chains, TIDE's cross-head passes, the TD target's a', the
     policy loss's candidates, inside value_and_grad) is one kernel call, Triton's or Mosaic's;
-    with fused_chain the three chains are each one whole-chain launch, not one per step."""
+    with fused_chain the three chains are each one whole-chain launch, not one per step. A
+    Mosaic kernel takes bf16_act too (its XLA parts then hold bf16 activations)."""
     import re
 
     from esac_mjx import envs
     from esac_mjx.train import make_train, seed_keys
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # as on a GPU, from the start
-    cfg = presets.get("quick", fused_sampling=True, fused_kernel=kernel, precision="bf16",
+    cfg = presets.get("quick", fused_sampling=True, fused_kernel=kernel, precision=precision,
                       hidden=(64, 64), fused_chain=chain)
     tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                     num_timesteps=200, num_eval_envs=2)
@@ -165,5 +166,11 @@ def test_fused_sampling_agent_acts_like_plain():
 def test_fused_sampling_needs_mish_and_fast_precision():
     with pytest.raises(ValueError, match="fused_sampling=True needs"):
         presets.get("quick", fused_sampling=True, precision="float32")
+    # bf16 activations beside the kernel: with a Mosaic kernel only (Triton's takes its operands)
+    with pytest.raises(ValueError, match=r"precision in \('tf32', 'bf16'\) with fused_kernel="
+                                         r"'triton' \(got.*precision='bf16_act'"):
+        presets.get("quick", fused_sampling=True, precision="bf16_act")
+    assert presets.get("quick", fused_sampling=True, fused_kernel="mosaic",
+                       precision="bf16_act").mosaic_sampling
     with pytest.raises(ValueError, match="activation='relu'"):
         presets.get("quick", fused_sampling=True, activation="relu")

@@ -156,7 +156,9 @@ def test_refusals_name_the_value():
         km.check_shapes(51, (256, 256, 8), 6)
     with pytest.raises(ValueError, match=r"warpgroups=3"):
         km.check_shapes(51, (256, 256, 8), 2, warpgroups=3)
-    with pytest.raises(ValueError, match=r"fused_kernel='mosaic' needs precision='bf16'.*tf32"):
+    with pytest.raises(ValueError,
+                       match=r"fused_kernel='mosaic' needs precision in "
+                             r"\('bf16', 'bf16_act'\).*tf32"):
         presets.get("quick", fused_sampling=True, fused_kernel="mosaic", precision="tf32")
     with pytest.raises(ValueError, match=r"'mosaic_approx' needs.*hidden=\(96, 64\)"):
         presets.get("quick", fused_sampling=True, fused_kernel="mosaic_approx", precision="bf16",
