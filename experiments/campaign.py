@@ -138,6 +138,10 @@ CELLS: dict[int, Cell] = {
              "Table 1 at cell 29's values"),
     35: Cell("hopper", "sdac", {"weight_temperature": "1250.0"},
              "Table 1: cell 8 at cell 30's sharpness"),
+    # bf16 hidden activations in the XLA parts beside the kernels (the policy loss's fit above
+    # all): a departure, so before it can be a default its learning curve must match cell 24's.
+    36: Cell("ant", "esac_flow", {**FASTEST, **LEARNS, "precision": "bf16_act"},
+             "cell 24 with bf16_act: its parity with cell 24"),
 }
 
 
