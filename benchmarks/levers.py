@@ -48,6 +48,8 @@ LEVERS: dict[str, dict[str, Any]] = {
     "streams": {"lagged_updates": True, "update_stream": 1},
     # epochs past warm-up with their update schedule fixed at compile time (no conditionals)
     "static": {"static_schedule": True},
+    # Adam over one flat vector a network: its moment updates one elementwise pass an update
+    "flat": {"flat_optimizer": True},
 }
 DEFAULT_VARIANTS = "default,hoist,bf16,bf16_act,unroll20"
 

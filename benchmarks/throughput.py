@@ -62,6 +62,9 @@ METHODS = {
     "sac_streams_static": ("sac", {**STREAMS, **STATIC}),
     "esac_flow_tide_fastest_static": ("esac_flow", {**FASTEST, **STATIC}),
     "esac_flow_tide_fastest_streams_static": ("esac_flow", {**FASTEST, **STREAMS, **STATIC}),
+    # Adam over one flat vector a network (optax.flatten): fewer, larger kernels an update.
+    "sac_flat": ("sac", {"flat_optimizer": True}),
+    "esac_flow_tide_fastest_flat": ("esac_flow", {**FASTEST, "flat_optimizer": True}),
 }
 DEFAULT_METHODS = "sac,sdac,esac_flow_tide,esac_flow_best_of_n"
 

@@ -93,7 +93,8 @@ class Agent:
         self.gaussian = self.gen is None
 
         def adam(steps: int) -> optax.GradientTransformation:
-            return optax.adam(optax.linear_schedule(cfg.lr, cfg.lr_final, max(int(steps), 1)))
+            tx = optax.adam(optax.linear_schedule(cfg.lr, cfg.lr_final, max(int(steps), 1)))
+            return optax.flatten(tx) if cfg.flat_optimizer else tx
 
         self.critic_tx = adam(total_updates)
         self.policy_tx = policy_optimizer(cfg, adam(total_updates // cfg.policy_delay))

@@ -115,6 +115,12 @@ class ESACConfig:
                                "acting's warm-up (on a GPU each reads its predicate back to the "
                                "host); the host reads the step counters before each epoch. The "
                                "same function; one more program to compile. False: one program")
+    flat_optimizer: bool = _f(False, "True: Adam steps each network's parameters as one flat "
+                              "vector (optax.flatten), so its moment updates are one elementwise "
+                              "pass, not one per array (on a GPU fewer, larger kernels an update); "
+                              "the same arithmetic (up to the float rounding of XLA fusing it "
+                              "otherwise), but the optimizer state is laid out flat, so a run "
+                              "resumes only with the value it saved. False: per array, as Brax")
     policy_delay: int = _f(2, "critic steps per policy + target update")
     alpha_delay: int = _f(250, "critic steps per temperature update")
     # --- optimisation
@@ -259,7 +265,7 @@ class ESACConfig:
         if not isinstance(self.reset_pool_size, int) or self.reset_pool_size < 0:
             raise ValueError(f"reset_pool_size={self.reset_pool_size!r} must be an integer >= 0 "
                              "(0: a fresh reset per restart)")
-        for name in ("lagged_updates", "static_schedule"):
+        for name in ("lagged_updates", "static_schedule", "flat_optimizer"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if (not isinstance(self.update_stream, int) or isinstance(self.update_stream, bool)

@@ -280,3 +280,34 @@ def test_stochastic_policy_noise_is_independent_of_the_chains():
     assert inside.mean() > 0.5 and 0.7 < z.std() < 1.3
     assert np.mean(np.isclose(z, clean[inside], atol=1e-2)) < 0.05
     assert abs(np.corrcoef(z, clean[inside])[0, 1]) < 0.2
+
+
+@pytest.mark.parametrize("preset", ["quick", "quick_sac"])
+def test_flat_optimizer_takes_the_same_steps(preset):
+    """optax.flatten around Adam: one flat moment vector a network, and after critic, policy and
+    temperature steps the parameters of per-array Adam to float rounding (XLA fuses the two
+    differently; the arithmetic is elementwise either way)."""
+    base = presets.get(preset, hidden=(16, 16), critic_hidden=(16, 16), batch_size=8,
+                       alpha_delay=1)
+    k = jax.random.split(jax.random.PRNGKey(7), 4)
+    b = Batch(jax.random.normal(k[0], (8, 4)), jax.random.uniform(k[1], (8, 2), minval=-1),
+              jax.random.normal(k[2], (8,)), jax.random.normal(k[3], (8, 4)), jnp.zeros(8))
+    out = []
+    for flat in (False, True):
+        ag = Agent(base.replace(flat_optimizer=flat), 4, 2, 100)
+        st = ag.init(jax.random.PRNGKey(1))
+        step = jax.jit(lambda s, key: ag.alpha_step(*ag.policy_step(
+            ag.critic_step(s, b, key)[0], b, key)[:1], b, key)[0])
+        for i in range(3):
+            st = step(st, jax.random.PRNGKey(10 + i))
+        out.append(st)
+        mu = [x for x in jax.tree_util.tree_leaves(st.critic_opt) if x.ndim]
+        assert (len(mu) == 2 and mu[0].ndim == 1) if flat else len(mu) > 2
+    plain, flat = out
+    for name in ("policy", "critic", "critic_target", "policy_target", "log_alpha"):
+        for x, y in zip(jax.tree_util.tree_leaves(getattr(flat, name)),
+                        jax.tree_util.tree_leaves(getattr(plain, name)), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+    moved = jax.tree_util.tree_leaves(plain.policy)[0] - jax.tree_util.tree_leaves(
+        Agent(base, 4, 2, 100).init(jax.random.PRNGKey(1)).policy)[0]
+    assert float(jnp.abs(moved).max()) > 0       # the steps moved the parameters
