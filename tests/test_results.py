@@ -1,0 +1,85 @@
+"""The results pages say what their raw rows say: every raw file they name is in the repository,
+and each campaign row's final return (mean ± std over seeds, each seed's value, the mean of the
+last 10 evaluations) is recomputed from its rows file at the precision the page prints."""
+from __future__ import annotations
+
+import json
+import pathlib
+import re
+
+import numpy as np
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PAGES = {"benchmarks": ROOT / "benchmarks" / "RESULTS.md",
+         "experiments": ROOT / "experiments" / "RESULTS.md"}
+NUM = r"-?\d+(?:\.\d+)?"
+
+
+def _named_files(page: pathlib.Path) -> set[pathlib.Path]:
+    """Every `data/...` file a page names in backticks: from the repository's root where the
+    name starts at a top folder, else from the page's own folder."""
+    text = page.read_text()
+    names = re.findall(r"`((?:benchmarks/|experiments/)?data/[^`\s]+\.(?:jsonl|md|npy))`", text)
+    out = set()
+    for n in names:
+        m = re.search(r"\{([^}]*)\}", n)   # a shell brace list: data/x_{a,b}.jsonl
+        for part in m[1].split(",") if m else [None]:
+            name = n if part is None else n[:m.start()] + part + n[m.end():]
+            out.add((ROOT if name.startswith(("benchmarks/", "experiments/")) else page.parent)
+                    / name)
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(PAGES))
+def test_every_raw_file_a_page_names_exists(name):
+    files = _named_files(PAGES[name])
+    assert files, f"{PAGES[name]} names no raw files"
+    missing = sorted(str(f.relative_to(ROOT)) for f in files if not f.exists())
+    assert not missing, missing
+
+
+def _campaign_rows() -> list[tuple[str, str]]:
+    """(value cell, raw file) of each 'Every measured figure' row of a campaign rows file."""
+    text = PAGES["experiments"].read_text()
+    out = []
+    for line in text.splitlines():
+        cols = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cols) == 6 and re.fullmatch(r"`data/\S+_campaign_cell\d+\S*\.jsonl`", cols[5]):
+            out.append((cols[1], cols[5].strip("`")))
+    return out
+
+
+def _at(value: float, text: str) -> bool:
+    """Whether `text` is `value` rounded as `text` is written."""
+    places = len(text.split(".")[1]) if "." in text else 0
+    return abs(value - float(text)) <= 0.5 * 10 ** -places + 1e-9
+
+
+def _per_seed(path: pathlib.Path, last: int = 1) -> list[float]:
+    """Each seed's mean over its last `last` evaluations; an evaluation a resumed run wrote
+    again counts once (its last row)."""
+    by_seed: dict[int, dict[int, float]] = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        by_seed.setdefault(r["seed"], {})[r["env_steps"]] = r["eval_return_mean"]
+    return [float(np.mean([v for _, v in sorted(rows.items())[-last:]]))
+            for _, rows in sorted(by_seed.items())]
+
+
+def test_campaign_finals_are_their_rows():
+    rows = _campaign_rows()
+    assert len(rows) >= 10, rows
+    for value, raw in rows:
+        path = PAGES["experiments"].parent / raw
+        m = re.match(rf"({NUM}) ± ({NUM}) \(seeds 0/1/2: ({NUM}) / ({NUM}) / ({NUM})\)", value)
+        assert m, (raw, value)
+        seeds = _per_seed(path)
+        mean, std, *each = m.groups()
+        assert len(seeds) == 3, (raw, seeds)
+        got = [np.mean(seeds), np.std(seeds)] + seeds
+        assert all(_at(g, t) for g, t in zip(got, [mean, std, *each])), (raw, value, got)
+        tail = re.search(rf"mean of its last 10 evaluations[^;]*?({NUM}) ± ({NUM})", value)
+        if tail:
+            last10 = _per_seed(path, 10)
+            assert _at(np.mean(last10), tail[1]) and _at(np.std(last10), tail[2]), (raw, last10)
