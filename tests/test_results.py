@@ -83,3 +83,32 @@ def test_campaign_finals_are_their_rows():
         if tail:
             last10 = _per_seed(path, 10)
             assert _at(np.mean(last10), tail[1]) and _at(np.std(last10), tail[2]), (raw, last10)
+
+
+def _tables(text: str) -> list[list[str]]:
+    """The page's claims tables, each as its rows' lines (header and rule left out)."""
+    out, cur = [], None
+    for line in text.splitlines():
+        if line.startswith("| claim | field | A | B | verdict |"):
+            cur = []
+            out.append(cur)
+        elif cur is not None and line.startswith("|"):
+            if not line.startswith("| ---"):
+                cur.append(line.strip())
+        else:
+            cur = None
+    return out
+
+
+def test_the_claims_tables_are_what_the_claims_rule_prints_from_the_rows():
+    """The last-evaluation table whole, and each row of the last-10 table (a selection),
+    as `experiments.claims` computes them from experiments/data's campaign rows today."""
+    from experiments import claims
+    files = sorted((ROOT / "experiments" / "data").glob("*campaign*.jsonl"))
+    rows = [r for f in files for r in claims.read_rows(str(f))]
+    page = _tables(PAGES["experiments"].read_text())
+    assert len(page) == 2, len(page)
+    printed = [[x.strip() for x in claims.table(rows, claims.PROTOCOL["num_timesteps"], last)
+                .splitlines()[2:]] for last in (1, 10)]
+    assert page[0] == printed[0]
+    assert page[1] and set(page[1]) <= set(printed[1]), sorted(set(page[1]) - set(printed[1]))
