@@ -141,3 +141,18 @@ def test_the_targets_table_quotes_its_raw_rows():
             assert any(_at(v, t.replace(",", "")) for v in rates), (line[:4], t)
             checked += 1
     assert checked >= 10, checked
+
+
+def test_the_method_by_env_table_repeats_checked_figures():
+    """Every 'mean ± std (a / b / c)' of the at-a-glance method x env table is, with its seeds,
+    a figure of the 'Every measured figure' table (whose campaign rows the test above
+    recomputes from their raw files)."""
+    text = PAGES["experiments"].read_text()
+    glance = text.split("### Method x env", 1)[1].split("### Every measured figure", 1)[0]
+    figures = {tuple(m) for m in re.findall(
+        rf"({NUM}) ± ({NUM}) \(seeds 0/1/2: ({NUM}) / ({NUM}) / ({NUM})\)", text)}
+    quoted = re.findall(rf"\**({NUM}) ± ({NUM})\**(?: at \d+k)? \(({NUM}) / ({NUM}) / ({NUM})\)",
+                        glance)
+    assert len(quoted) >= 8, quoted
+    assert not [q for q in quoted if tuple(q) not in figures], [
+        q for q in quoted if tuple(q) not in figures]
