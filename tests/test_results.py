@@ -119,26 +119,30 @@ def _values(files: list[pathlib.Path], keys: tuple[str, ...]) -> list[float]:
             for k in keys if isinstance(r.get(k), (int, float))]
 
 
-def test_the_targets_table_quotes_its_raw_rows():
-    """Each ms per iteration and env-steps/s figure in a target row of benchmarks/RESULTS.md
+def test_the_at_a_glance_tables_quote_their_raw_rows():
+    """Each ms and env-steps/s figure in a row of benchmarks/RESULTS.md's at-a-glance tables
     (the targets themselves, after '<=' or '>=', left out) is a value of one of the raw files
     that row names, at the precision it is printed."""
     page = PAGES["benchmarks"]
-    rows = [line for line in page.read_text().splitlines() if re.match(r"\| T\d: ", line)]
-    assert [r[:4] for r in rows] == ["| T1", "| T2", "| T3", "| T4", "| T5"]
+    glance = page.read_text().split("## At a glance", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in glance.splitlines()
+            if line.startswith("| ") and re.search(r"`[^`]+\.jsonl`", line)]
+    assert [r[:4] for r in rows if re.match(r"\| T\d: ", r)] == ["| T1", "| T2", "| T3", "| T4",
+                                                                  "| T5"]
     checked = 0
     for line in rows:
         files = [page.parent / "data" / pathlib.Path(n).name
                  for n in re.findall(r"`([^`]+\.jsonl)`", line)]
+        files = [f if f.exists() else ROOT / "experiments" / "data" / f.name for f in files]
         assert files and all(f.exists() for f in files), (line[:4], files)
         text = re.sub(r"[<>]= ?[\d.,]+ ?(ms|TFLOP/s|x)?", "", line)
-        ms = _values(files, ("iteration_ms",))
+        ms = _values(files, ("iteration_ms", "ms"))
         rates = _values(files, ("env_steps_per_s", "train_env_steps_per_s"))
         for t in re.findall(r"(\d+\.\d+) ms\b", text):
-            assert any(_at(v, t) for v in ms), (line[:4], t)
+            assert any(_at(v, t) for v in ms), (line[:40], t)
             checked += 1
         for t in re.findall(r"\b(\d{1,3}(?:,\d{3})+)\b(?! bytes)", text):
-            assert any(_at(v, t.replace(",", "")) for v in rates), (line[:4], t)
+            assert any(_at(v, t.replace(",", "")) for v in rates), (line[:40], t)
             checked += 1
     assert checked >= 10, checked
 
