@@ -160,3 +160,11 @@ def test_the_method_by_env_table_repeats_checked_figures():
     assert len(quoted) >= 8, quoted
     assert not [q for q in quoted if tuple(q) not in figures], [
         q for q in quoted if tuple(q) not in figures]
+
+
+@pytest.mark.parametrize("name", sorted(PAGES))
+def test_every_figure_a_page_shows_exists(name):
+    page = PAGES[name]
+    figures = set(re.findall(r"figures/[\w.-]+\.png", page.read_text()))
+    assert figures
+    assert not [f for f in sorted(figures) if not (page.parent / f).exists()]
