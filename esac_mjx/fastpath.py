@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from esac_mjx.config import ESACConfig, mosaic_hidden_ok
+from esac_mjx.config import MOSAIC_PRECISIONS, ESACConfig, mosaic_hidden_ok
 
 
 def is_hopper(device: Any) -> bool:
@@ -46,9 +46,9 @@ def resolve(cfg: ESACConfig, hopper: bool, obs_dim: int, action_dim: int) -> ESA
         return cfg  # the learning-curve parity run covered the flow backbone only ('on' opts in)
     if cfg.backbone == "gaussian" or cfg.activation != "mish" or not mosaic_hidden_ok(cfg.hidden):
         return cfg  # nothing the kernels compute (no chains, or nets they do not take)
-    # bf16 operands (the kernels' own); bf16_act, where asked, also halves the activations of
-    # the XLA parts beside them (a stated departure, kept).
-    precision = "bf16_act" if cfg.precision == "bf16_act" else "bf16"
+    # bf16 operands (the kernels' own); a precision the kernels take as it is (bf16_act: the XLA
+    # parts beside them hold bf16 activations, a stated departure) is kept.
+    precision = cfg.precision if cfg.precision in MOSAIC_PRECISIONS else "bf16"
     out = cfg.replace(precision=precision, fused_sampling=True, fused_kernel="mosaic_approx",
                       hoist_first_layer=False)
     if mosaic_hidden_ok(cfg.critic_hidden):
