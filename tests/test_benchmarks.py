@@ -2,6 +2,7 @@
 own baseline."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -367,3 +368,25 @@ def test_seeded_parts_run_each_seed_as_one_seed_does(profile_parts):
             np.testing.assert_allclose(b[1], a, rtol=1e-5, atol=1e-6, err_msg=name)
     with pytest.raises(SystemExit):
         profile.main(["--seeds", "0", "--out", "unused.jsonl"])
+
+
+def test_interpreter_rings_rows_and_a_bad_slot_refused(tmp_path, monkeypatch, capsys):
+    from benchmarks import interpreter_rings as ir
+
+    out = tmp_path / "rings.jsonl"
+    assert ir.main(["--slots", "1,2", "--out", str(out)]) == 2
+    assert "--slots '1,2'" in capsys.readouterr().err and not out.exists()
+    # the case script itself needs two warpgroups in the interpreter (too slow for 2 cores):
+    # stand-ins that report an error, print nothing, or hang check the rows around it
+    for script, want in (("print(5e-4)", {"max_abs_err": 5e-4, "ok": True}),
+                         ("print(0.5)", {"max_abs_err": 0.5, "ok": False}),
+                         ("import sys; sys.exit(3)", {"error": "exit 3"}),
+                         ("import time; time.sleep(5)", {"error": "no result in 0.5 s"})):
+        monkeypatch.setattr(ir, "CASE", script)
+        out.unlink(missing_ok=True)
+        assert ir.main(["--slots", "2", "--timeout", "0.5" if "sleep" in script else "30",
+                        "--out", str(out)]) == 0
+        rows = [json.loads(line) for line in out.read_text().splitlines()]
+        assert [(r["slots"], r["stagger"]) for r in rows] == [(2, False), (2, True)]
+        for r in rows:
+            assert {k: r[k] for k in want} == want, (script, r)
