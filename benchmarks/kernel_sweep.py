@@ -111,6 +111,7 @@ def main(argv=None) -> int:
                      plain, params, (x, ks, bs), gpu)
         if prec == "bf16" and a.critic_fan_in > 0:
             _critic_reads(emit, cfg, a.rows, a.critic_fan_in, mosaic, gpu)
+        first: list = []
         for wgs, slots, approx, registers, packed, stagger in (whole if prec == "bf16" else []):
             one = _whole_chain(a.out_dim, a.chain_steps, slots, wgs, approx, registers, packed,
                                stagger)
@@ -120,7 +121,7 @@ def main(argv=None) -> int:
                             **({"stagger": True} if stagger else {}),
                             "first_layer": "packed" if packed else "split"},
                      jax.jit(jax.vmap(one)),
-                     plain, params, (x, ks, bs), gpu)
+                     plain, params, (x, ks, bs), gpu, first)
         cd = jnp.bfloat16 if prec == "bf16" else jnp.float32
         variants = [(int(b), int(c), int(w), bool(int(lp))) for w in a.num_warps.split(",")
                     for c in a.col_tiles.split(",") for lp in a.tile_loops.split(",")
@@ -192,12 +193,22 @@ def _critic_reads(emit, cfg, rows: int, fan_in: int, mosaic, gpu: bool) -> None:
                  read, plain, params, (x, ks, bs), gpu)
 
 
-def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool) -> None:
-    """One kernel variant's row: its time (on a GPU) and its largest difference from XLA's."""
+def _variant(emit, what: dict[str, Any], fused, plain, params, args: tuple, gpu: bool,
+             first: list | None = None) -> None:
+    """One kernel variant's row: its time (on a GPU) and its largest difference from XLA's;
+    with `first` (a list, empty until a variant runs) also whether its output equals, bit for
+    bit, that of the first variant that ran (schedules of one function should)."""
     try:
         dt = timeit(fused, *args) if gpu else None
-        err = float(jnp.abs(fused(*args) - plain(params, args[0])).max())
-        emit(what | {"max_abs_diff": err}, dt)
+        out = fused(*args)
+        err = float(jnp.abs(out - plain(params, args[0])).max())
+        same = {}
+        if first is not None:
+            if first:
+                same = {"bitwise_equal_first": bool(jnp.array_equal(out, first[0]))}
+            else:
+                first.append(out)
+        emit(what | {"max_abs_diff": err} | same, dt)
     except Exception as e:  # a variant that cannot lower (block size, shared memory): says why
         emit(what | error_row(e))
 

@@ -42,6 +42,8 @@ LEVERS: dict[str, dict[str, Any]] = {
     "critic": {"fused_critic": True},  # with mosaic or mosaic_approx: critic+mosaic_approx
     # the Mosaic kernels' programs at 2 warpgroups whatever a launch's size (the old layout)
     "wg2": {"kernel_warpgroups": 2},
+    # the whole-chain kernel's two warpgroups a layer apart (the same function, a schedule)
+    "stagger": {"kernel_stagger": True},
     # updates from the replay before the iteration's env step, on a second GPU stream beside it
     # (XLA_FLAGS must hold validation.STREAM_FLAG); 'lagged' alone is the one-stream control
     "lagged": {"lagged_updates": True},

@@ -22,7 +22,8 @@ FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "hoist_first_layer", "fused_critic", "kernel_warpgroups", "fast_path",
+                  "hoist_first_layer", "fused_critic", "kernel_warpgroups", "kernel_stagger",
+                  "fast_path",
                   "update_stream", "static_schedule")
 KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_warpgroups)
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
@@ -172,6 +173,11 @@ class ESACConfig:
                                 "128-row programs would fill at most a quarter of the SMs (acting "
                                 "at a few envs), else two (kernels_mosaic.pick_warpgroups); "
                                 "the same function at every value (rows are independent)")
+    kernel_stagger: bool = _f(False, "the whole-chain kernel's (fused_chain) two warpgroups run "
+                              "a layer apart, the second refilling the weight ring, so one's "
+                              "Mish overlaps the other's MMAs (kernels_chain.mosaic_flow_chain's "
+                              "`stagger`); the same function, a schedule; launches of one "
+                              "warpgroup are unchanged")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "

@@ -208,7 +208,9 @@ def test_overheads_rows(tmp_path):
 def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
     """On CPU the sweep runs the interpreted kernel: every column tiling must compute the XLA
     path's function (tf32 here is exact f32 on CPU; bf16 within its rounding). One block size
-    that does not divide the rows (the last block is partial); test_kernels covers others."""
+    that does not divide the rows (the last block is partial); test_kernels covers others.
+    The whole-chain rows say whether each equals the first to the bit: a stagger with one
+    warpgroup is the same kernel, exact math is not approx_math."""
     import json
 
     from benchmarks import kernel_sweep
@@ -216,8 +218,11 @@ def test_kernel_sweep_rows_agree_with_plain_xla(tmp_path):
     assert kernel_sweep.main(["--rows", "40", "--fan-in", "11", "--out-dim", "3",
                               "--block-rows", "16", "--col-tiles", "64,0", "--num-warps", "8",
                               "--tile-loops", "1,0", "--chain-steps", "3", "--mosaic", "",
-                              "--out", str(out)]) == 0
+                              "--whole-chain", "1x2a,1x2as,1x2", "--out", str(out)]) == 0
     rows = [json.loads(l) for l in out.read_text().splitlines()]
+    whole = [r for r in rows if r.get("path") == "mosaic_chain"]
+    assert [r.get("bitwise_equal_first") for r in whole] == [None, True, False]
+    assert all(r["max_abs_diff"] < 5e-2 for r in whole)
     fused = [r for r in rows if r.get("path") == "pallas"]
     assert [(r["precision"], r["col_tile"], r["tile_loop"], r["block_rows"]) for r in fused] == [
         (p, c, lp, b) for p in ("bf16", "tf32") for c, lp in ((64, True), (64, False), (0, False))

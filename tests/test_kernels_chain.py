@@ -136,10 +136,31 @@ def test_chain_kernel_with_activations_in_registers_lowers_at_the_papers_sizes()
 
 def test_staggered_warpgroups_lower_at_the_papers_sizes():
     """stagger=True (the second warpgroup a layer behind, refilling the ring) lowers as one
-    launch at the paper's sizes in the registers layout's 4 slots. Its numbers: the interpreter
-    with two warpgroups, checked by hand (too slow there for the suite)."""
-    text = _papers_sizes_lowered(stagger=True, registers=True, slots=4)
-    assert len(re.findall(r"custom_call @mosaic_gpu", text)) == 1
+    launch at the paper's sizes, in the default layout (2 slots, a kernel other than the
+    unstaggered one) and in the registers layout's 4 slots. Its numbers: the interpreter with
+    two warpgroups (`benchmarks/interpreter_rings.py`, too slow on 2 cores for the suite)."""
+    texts = [_papers_sizes_lowered(stagger=True), _papers_sizes_lowered(),
+             _papers_sizes_lowered(stagger=True, registers=True, slots=4)]
+    assert all(len(re.findall(r"custom_call @mosaic_gpu", t)) == 1 for t in texts)
+    assert texts[0] != texts[1]
+
+
+def test_kernel_stagger_reaches_the_chain_launch(monkeypatch):
+    """The config's kernel_stagger is the `stagger` the policy's whole-chain call gets."""
+    from esac_mjx import presets
+    from esac_mjx.networks import make_policy_net, policy_flow_chain
+
+    seen = []
+    monkeypatch.setattr(kc, "mosaic_flow_chain",
+                        lambda s, x0, *a, **k: seen.append(k["stagger"]) or (x0, x0, x0))
+    for value in (False, True):
+        cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
+                          fused_chain=True, hidden=(64, 64), kernel_stagger=value)
+        net = make_policy_net(cfg, 3)
+        x, s = jnp.zeros((5, 3)), jnp.zeros((5, 4))
+        p = net.init(jax.random.PRNGKey(0), x, jnp.zeros((5,)), s)
+        policy_flow_chain(net, p, s, x, jnp.linspace(1.0, 0.1, 4), (0,))
+    assert seen == [False, True]
 
 
 def test_shared_memory_count_by_hand():
