@@ -24,7 +24,8 @@ key = jax.random.PRNGKey(0)
 dims = (D_S + D_A + TEMB, H, H, H, D_A)
 ks = [jax.random.normal(jax.random.fold_in(key, i), (a, b)) / np.sqrt(a)
       for i, (a, b) in enumerate(zip(dims[:-1], dims[1:]))]
-bs = [0.1 * jax.random.normal(jax.random.fold_in(key, 10 + i), (b,)) for i, b in enumerate(dims[1:])]
+bs = [0.1 * jax.random.normal(jax.random.fold_in(key, 10 + i), (b,))
+      for i, b in enumerate(dims[1:])]
 s = jax.random.normal(jax.random.fold_in(key, 1), (ROWS, D_S))
 x0 = jax.random.normal(jax.random.fold_in(key, 2), (ROWS, D_A))
 e = jax.random.normal(jax.random.fold_in(key, 3), (T, TEMB))
