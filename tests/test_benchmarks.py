@@ -342,6 +342,26 @@ def test_every_throughput_method_is_a_valid_config():
     assert throughput.METHODS["esac_flow_tide_fastest"][1]["fused_chain"] is True
 
 
+def test_every_lever_is_a_valid_config_alone_or_on_the_kernels():
+    """Each lever is a valid config alone or beside the kernels (some need them: `chain`; some
+    refuse them: `hoist`), as are the combinations the GPU jobs time: a bad field or value would
+    otherwise surface only on the GPU machine."""
+    from benchmarks import levers
+    from esac_mjx import presets
+
+    def valid(variant):
+        overrides = levers.overrides_of(variant)
+        try:
+            cfg = presets.get("esac_flow", **overrides).validate()
+        except ValueError:
+            return False
+        return all(getattr(cfg, k) == v for k, v in overrides.items())
+    kernels = "chain+critic+mosaic_approx"
+    assert [n for n in levers.LEVERS if not (valid(n) or valid(f"{n}+{kernels}"))] == []
+    assert all(map(valid, ("stagger", "bf16_act+stagger", f"stagger+{kernels}", "wg2", "flat")))
+    assert not valid("chain") and not valid(f"hoist+{kernels}")
+
+
 def test_plain_stays_plain_on_a_hopper_gpu():
     """'plain' (and the plain throughput method) is the old default's baseline: the fast path,
     whatever its default, must not move it onto the kernels."""
