@@ -44,6 +44,8 @@ LEVERS: dict[str, dict[str, Any]] = {
     "wg2": {"kernel_warpgroups": 2},
     # the whole-chain kernel's two warpgroups a layer apart (the same function, a schedule)
     "stagger": {"kernel_stagger": True},
+    # the policy loss's fit with its first layer's state and time parts once per (head, state)
+    "hoist_fit": {"hoist_fit": True},
     # updates from the replay before the iteration's env step, on a second GPU stream beside it
     # (XLA_FLAGS must hold validation.STREAM_FLAG); 'lagged' alone is the one-stream control
     "lagged": {"lagged_updates": True},

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from esac_mjx.backbones import Generative, gaussian, sample_heads
 from esac_mjx.config import ESACConfig
 from esac_mjx.critics import apply_all, critic_pairs, pair_min_q, take_heads
-from esac_mjx.networks import CriticNet
+from esac_mjx.networks import CriticNet, split_policy
 from esac_mjx.types import Params
 
 
@@ -114,7 +114,11 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
         q = pair_min_q(critic_net, critic_params, pairs, s_c, jax.lax.stop_gradient(cands))
         w = jax.lax.stop_gradient(importance_weights(q, alpha, cfg.weight_temperature))
     with jax.named_scope("fit"):
-        pred = jax.vmap(policy_net.apply)(policy_params, x, x_time, s_in)
+        if cfg.hoist_fit:
+            pred = jax.vmap(lambda p, x_k, t_k: hoisted_fit(policy_net, p, x_k, t_k, s))(
+                policy_params, x, time)
+        else:
+            pred = jax.vmap(policy_net.apply)(policy_params, x, x_time, s_in)
         if cfg.policy_candidates == "reverse":
             pred = pred[:, :, None]
         err = jnp.sum((pred - target) ** 2, axis=-1)                     # (K, B, M)
@@ -128,6 +132,18 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     saturated = jnp.mean(jnp.abs(cands) > 0.99)
     return jnp.mean(per_head), {"policy_loss_per_head": per_head, "weight_entropy": ent_w,
                                 "candidate_std": spread, "candidate_saturation": saturated}
+
+
+def hoisted_fit(policy_net, params: Params, x: jax.Array, time: jax.Array, s: jax.Array
+                ) -> jax.Array:
+    """One head's prediction at x (B, M, d) or (B, d), time (B,) and s (B, obs), its first
+    layer split (networks.split_policy): the state and time parts on B rows, broadcast over the
+    M candidates of each state, rather than on every candidate's row."""
+    sp = split_policy(policy_net, params)
+    hs, ht = sp.state(s), sp.time(time)
+    if x.ndim == s.ndim + 1:
+        hs, ht = jax.tree.map(lambda h: h[:, None], (hs, ht))
+    return sp.rest(x, hs, ht)
 
 
 def sac_actor_loss(policy_params: Params, *, policy_net, critic_net, critic_params: Params,
