@@ -46,6 +46,8 @@ LEVERS: dict[str, dict[str, Any]] = {
     "stagger": {"kernel_stagger": True},
     # the policy loss's fit with its first layer's state and time parts once per (head, state)
     "hoist_fit": {"hoist_fit": True},
+    # Mish's gradient as one formula of its input: one saved array a layer, not autodiff's six
+    "mish_cf": {"mish_grad": "closed_form"},
     # updates from the replay before the iteration's env step, on a second GPU stream beside it
     # (XLA_FLAGS must hold validation.STREAM_FLAG); 'lagged' alone is the one-stream control
     "lagged": {"lagged_updates": True},

@@ -11,6 +11,7 @@ CRITIC_MODES = ("independent", "shared")
 POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
+MISH_GRADS = ("autodiff", "closed_form")  # networks.mish_closed_form
 PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
 POLICY_SHARINGS = ("independent", "backbone")
 EVAL_REDUCES = ("auto", "mean", "min")
@@ -23,7 +24,7 @@ FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
                   "hoist_first_layer", "hoist_fit", "fused_critic", "kernel_warpgroups",
-                  "kernel_stagger", "fast_path",
+                  "kernel_stagger", "mish_grad", "fast_path",
                   "update_stream", "static_schedule")
 KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_warpgroups)
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
@@ -134,6 +135,13 @@ class ESACConfig:
     hidden: tuple[int, ...] = _f((256, 256, 256), "hidden widths of policy nets")
     critic_hidden: tuple[int, ...] = _f((256, 256, 256), "hidden widths of critics")
     activation: str = _f("mish", f"hidden activation, one of {ACTIVATIONS}")
+    mish_grad: str = _f("autodiff", f"one of {MISH_GRADS}: how every Mish's gradient is taken "
+                        "(the hidden layers' where activation='mish', and the time "
+                        "embedding's): 'autodiff' differentiates x tanh(softplus(x)) op by op, "
+                        "so the backward pass reads the several arrays each op saved; "
+                        "'closed_form' is one formula of x, tanh(sp) + x (1 - tanh(sp)^2) "
+                        "sigmoid(x), so each layer saves one (networks.mish_closed_form): the "
+                        "same forward bit for bit, the same gradient to float rounding")
     time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> "
                              "Dense(x))")
     flow_time_scale: float = _f(20.0, "flow's t is multiplied by this before the sinusoidal "
@@ -260,7 +268,7 @@ class ESACConfig:
             "policy_candidates": POLICY_CANDIDATES, "bootstrap": BOOTSTRAPS,
             "activation": ACTIVATIONS, "precision": PRECISIONS, "policy_sharing": POLICY_SHARINGS,
             "eval_reduce": EVAL_REDUCES, "fast_path": FAST_PATHS,
-            "kernel_warpgroups": KERNEL_WARPGROUPS,
+            "kernel_warpgroups": KERNEL_WARPGROUPS, "mish_grad": MISH_GRADS,
         }
         for name, allowed in enums.items():
             v = getattr(self, name)

@@ -16,8 +16,28 @@ from esac_mjx.config import ESACConfig
 
 Params = Any
 
+def _mish(x: jax.Array) -> jax.Array:
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+@jax.custom_jvp
+def mish_closed_form(x: jax.Array) -> jax.Array:
+    """Mish with its derivative as one formula of x: a layer's backward pass then reads one
+    saved array (the derivative) where autodiff's reads softplus', tanh's and their products'.
+    The same forward; the same derivative as autodiff's chain rule, term for term."""
+    return _mish(x)
+
+
+@mish_closed_form.defjvp
+def _mish_closed_form_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    th = jnp.tanh(jax.nn.softplus(x))
+    return x * th, (th + x * (1.0 - th * th) * jax.nn.sigmoid(x)) * t
+
+
 _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
-    "mish": lambda x: x * jnp.tanh(jax.nn.softplus(x)),
+    "mish": _mish,
+    "mish_closed_form": mish_closed_form,  # not a config name: `mish_grad` selects it
     "relu": jax.nn.relu,
     "tanh": jnp.tanh,
     "swish": jax.nn.swish,
@@ -26,6 +46,13 @@ _ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 
 def activation(name: str) -> Callable[[jax.Array], jax.Array]:
     return _ACTIVATIONS[name]
+
+
+def net_activation(cfg: ESACConfig, name: str | None = None) -> str:
+    """The activation the nets apply for `name` (cfg.activation by default): Mish through its
+    closed-form gradient where cfg.mish_grad asks for it."""
+    name = cfg.activation if name is None else name
+    return "mish_closed_form" if name == "mish" and cfg.mish_grad == "closed_form" else name
 
 
 def dense(features: int, precision: str = "tf32") -> nn.Dense:
@@ -85,11 +112,12 @@ class PolicyNet(nn.Module):
     chain: bool = False  # with a mosaic kernel: flow chains run whole (`policy_flow_chain`)
     warpgroups: int = 0  # the mosaic kernels' warpgroups a program; 0: picked for each launch
     stagger: bool = False  # the whole-chain kernel's two warpgroups a layer apart
+    temb_act: str = "mish"  # the time embedding's (net_activation of "mish")
 
     @nn.compact
     def __call__(self, x: jax.Array, time: jax.Array, s: jax.Array) -> jax.Array:
         e = sinusoidal(jnp.asarray(time, x.dtype) * self.time_scale, self.temb_dim)
-        e = nn.Dense(self.temb_dim)(activation("mish")(nn.Dense(2 * self.temb_dim)(e)))
+        e = nn.Dense(self.temb_dim)(activation(self.temb_act)(nn.Dense(2 * self.temb_dim)(e)))
         e = jnp.broadcast_to(e, x.shape[:-1] + e.shape[-1:])
         return MLP(self.hidden, self.action_dim, self.act, self.precision)(
             jnp.concatenate([s, x, e], axis=-1))
@@ -152,7 +180,7 @@ def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Ar
     """PolicyNet's time-embedding MLP from its raw params (..., ) -> (..., temb). Flax named the
     inner Dense(2 * temb) "Dense_1" because the outer Dense(temb) was constructed first."""
     e = sinusoidal(jnp.asarray(time, dtype) * net.time_scale, net.temb_dim)
-    return _dense_apply(p["Dense_0"], activation("mish")(_dense_apply(p["Dense_1"], e)))
+    return _dense_apply(p["Dense_0"], activation(net.temb_act)(_dense_apply(p["Dense_1"], e)))
 
 
 # ------------------------------------------------------------------------ the hoisted first layer
@@ -269,17 +297,18 @@ class GaussianActor(nn.Module):
 
 def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
     if cfg.backbone == "gaussian":
-        return GaussianActor(cfg.hidden, action_dim, cfg.activation, cfg.log_std_min,
+        return GaussianActor(cfg.hidden, action_dim, net_activation(cfg), cfg.log_std_min,
                              cfg.log_std_max, cfg.precision)
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
-    net = PolicyNet(cfg.hidden, action_dim, cfg.activation, cfg.time_embed_dim, scale,
+    net = PolicyNet(cfg.hidden, action_dim, net_activation(cfg), cfg.time_embed_dim, scale,
                     cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer,
-                    cfg.fused_chain, cfg.kernel_warpgroups, cfg.kernel_stagger)
+                    cfg.fused_chain, cfg.kernel_warpgroups, cfg.kernel_stagger,
+                    net_activation(cfg, "mish"))
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 
 def make_critic_net(cfg: ESACConfig) -> CriticNet:
-    return CriticNet(cfg.critic_hidden, cfg.activation, cfg.precision, cfg.fused_critic,
+    return CriticNet(cfg.critic_hidden, net_activation(cfg), cfg.precision, cfg.fused_critic,
                      cfg.fused_kernel, cfg.kernel_warpgroups)
 
 

@@ -16,7 +16,7 @@ def _flag(cmd: list[str], name: str) -> str:
 def test_cell_commands_carry_protocol_and_overrides(tmp_path):
     p = dict(campaign.PROTOCOL)
     names = {c.name for c in campaign.CELLS.values()}
-    assert len(names) == len(campaign.CELLS) == 36          # every cell its own rows file
+    assert len(names) == len(campaign.CELLS) == 37          # every cell its own rows file
     cmd = campaign.cell_command(4, str(tmp_path), p, None, "")
     assert _flag(cmd, "--envs") == "ant" and _flag(cmd, "--presets") == "esac_flow"
     assert set(_flag(cmd, "--override").split()) == {"updates_per_step=4", "fast_path=off",
