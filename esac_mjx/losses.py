@@ -82,7 +82,6 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     pairs = critic_pairs(cfg)
     frozen = jax.lax.stop_gradient(policy_params)
     k_cand, k_time, k_eps, k_eps0, k_mask = jax.random.split(key, 5)
-    s_k = jnp.broadcast_to(s, (K, B, s.shape[-1]))
     time = gen.draw_time(k_time, (K, B))
     eps = jax.random.normal(k_eps, (K, B, M, policy_net.action_dim))
 
@@ -94,8 +93,6 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
                                     (B, M, policy_net.action_dim))
         x = gen.noise(cands, time[..., None], eps)                       # (K, B, M, d)
         target = gen.target(cands, eps)
-        x_time = jnp.broadcast_to(time[..., None], (K, B, M))
-        s_in = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
     else:  # "reverse": one noised point per state from head k's best-of-N action
         N = cfg.num_particles
         with jax.named_scope("candidates"):
@@ -107,21 +104,14 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
         x_t = gen.noise(best, time, jax.random.normal(k_eps0, best.shape))  # (K, B, d)
         cands = gen.invert(x_t[:, :, None], time[..., None], eps)         # (K, B, M, d)
         target = gen.target(cands, eps)
-        x, x_time, s_in = x_t, time, s_k
+        x = x_t
 
     s_c = jnp.broadcast_to(s[None, :, None], (K, B, M, s.shape[-1]))
     with jax.named_scope("weights"):
         q = pair_min_q(critic_net, critic_params, pairs, s_c, jax.lax.stop_gradient(cands))
         w = jax.lax.stop_gradient(importance_weights(q, alpha, cfg.weight_temperature))
     with jax.named_scope("fit"):
-        if cfg.hoist_fit:
-            pred = jax.vmap(lambda p, x_k, t_k: hoisted_fit(policy_net, p, x_k, t_k, s))(
-                policy_params, x, time)
-        else:
-            pred = jax.vmap(policy_net.apply)(policy_params, x, x_time, s_in)
-        if cfg.policy_candidates == "reverse":
-            pred = pred[:, :, None]
-        err = jnp.sum((pred - target) ** 2, axis=-1)                     # (K, B, M)
+        err = fit_error(cfg, policy_net, policy_params, x, time, s, target)  # (K, B, M)
     per_sample = jnp.sum(w * err, axis=-1)                               # (K, B)
     mask = bootstrap_mask(k_mask, cfg.bootstrap, cfg.bootstrap_p, K, B)
     per_head = jnp.mean(mask * per_sample, axis=1)
@@ -132,6 +122,24 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
     saturated = jnp.mean(jnp.abs(cands) > 0.99)
     return jnp.mean(per_head), {"policy_loss_per_head": per_head, "weight_entropy": ent_w,
                                 "candidate_std": spread, "candidate_saturation": saturated}
+
+
+def fit_error(cfg: ESACConfig, policy_net, params: Params, x: jax.Array, time: jax.Array,
+              s: jax.Array, target: jax.Array) -> jax.Array:
+    """The fit's squared error (K, B, M) of every head's prediction at x, (K, B, M, d) for the
+    candidates or (K, B, d) for reverse's one point per state (its M targets share it), at
+    time (K, B) and states s (B, obs), against target (K, B, M, d)."""
+    if cfg.hoist_fit:
+        pred = jax.vmap(lambda p, x_k, t_k: hoisted_fit(policy_net, p, x_k, t_k, s))(
+            params, x, time)
+    else:
+        t_in = jnp.broadcast_to(time.reshape(time.shape + (1,) * (x.ndim - 3)), x.shape[:-1])
+        s_in = jnp.broadcast_to(s.reshape((1, s.shape[0]) + (1,) * (x.ndim - 3) + s.shape[-1:]),
+                                x.shape[:-1] + s.shape[-1:])
+        pred = jax.vmap(policy_net.apply)(params, x, t_in, s_in)
+    if pred.ndim == target.ndim - 1:
+        pred = pred[:, :, None]
+    return jnp.sum((pred - target) ** 2, axis=-1)
 
 
 def hoisted_fit(policy_net, params: Params, x: jax.Array, time: jax.Array, s: jax.Array

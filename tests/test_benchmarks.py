@@ -320,3 +320,20 @@ def test_seeded_parts_run_each_seed_as_one_seed_does(profile_parts):
             np.testing.assert_allclose(b[1], a, rtol=1e-5, atol=1e-6, err_msg=name)
     with pytest.raises(SystemExit):
         profile.main(["--seeds", "0", "--out", "unused.jsonl"])
+
+
+def test_fit_cost_counts_each_variant_and_refuses_a_bad_one(tmp_path, capsys):
+    """The fit's program at the quick preset's sizes: a row a variant, the closed-form Mish
+    gradient's program reading fewer bytes than autodiff's; an unknown variant is refused."""
+    from benchmarks import fit_cost
+    from esac_mjx import presets
+    out = tmp_path / "fit.jsonl"
+    assert fit_cost.main(["--variants", "tf32,nope", "--out", str(out)]) == 2
+    assert "--variants 'nope'" in capsys.readouterr().err and not out.exists()
+    assert fit_cost.main(["--preset", "quick", "--batch-size", "8", "--variants",
+                          "tf32,tf32_mish_cf", "--time", "--out", str(out)]) == 0
+    plain, closed = [json.loads(line) for line in out.read_text().splitlines()]
+    assert (plain["variant"], closed["variant"]) == ("tf32", "tf32_mish_cf")
+    assert 0 < closed["bytes_accessed_gb"] < plain["bytes_accessed_gb"]
+    quick = presets.get("quick")
+    assert plain["ms"] > 0 and plain["rows_per_seed"] == quick.num_heads * 8 * quick.num_mc
