@@ -12,7 +12,7 @@ import pytest
 from jax.ad_checkpoint import print_saved_residuals
 from numpy_reference import rng
 
-from esac_mjx import networks, presets
+from esac_mjx import activations, networks, presets
 from esac_mjx.agent import Agent
 from esac_mjx.config import EXECUTION_ONLY, ESACConfig
 
@@ -36,7 +36,7 @@ def _inputs(dtype) -> jax.Array:
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
 def test_closed_form_mish_forward_is_autodiffs_and_its_gradient_the_float64_one(dtype):
-    plain, closed = networks.activation("mish"), networks.mish_closed_form
+    plain, closed = networks.activation("mish"), activations.mish_closed_form
     x = _inputs(dtype)
     np.testing.assert_array_equal(np.asarray(closed(x)), np.asarray(plain(x)))
     grad = lambda f: jax.vmap(jax.grad(lambda v: f(v)))(x)  # noqa: E731
