@@ -11,7 +11,7 @@ CRITIC_MODES = ("independent", "shared")
 POLICY_CANDIDATES = ("policy", "reverse")
 BOOTSTRAPS = ("scalar", "per_sample", "none")
 ACTIVATIONS = ("mish", "relu", "tanh", "swish")
-MISH_GRADS = ("autodiff", "closed_form")  # networks.mish_closed_form
+MISH_GRADS = ("autodiff", "closed_form")  # activations.mish_closed_form
 PRECISIONS = ("float32", "tf32", "bf16", "bf16_act")
 POLICY_SHARINGS = ("independent", "backbone")
 EVAL_REDUCES = ("auto", "mean", "min")
@@ -140,7 +140,7 @@ class ESACConfig:
                         "embedding's): 'autodiff' differentiates x tanh(softplus(x)) op by op, "
                         "so the backward pass reads the several arrays each op saved; "
                         "'closed_form' is one formula of x, tanh(sp) + x (1 - tanh(sp)^2) "
-                        "sigmoid(x), so each layer saves one (networks.mish_closed_form): the "
+                        "sigmoid(x), so each layer saves one (activations.mish_closed_form): the "
                         "same forward bit for bit, the same gradient to float rounding")
     time_embed_dim: int = _f(16, "sinusoidal time-embedding width (-> Dense(2x) -> Mish -> "
                              "Dense(x))")

@@ -17,6 +17,7 @@ from esac_mjx.config import ESACConfig
 
 Params = Any
 
+
 def dense(features: int, precision: str = "tf32") -> nn.Dense:
     """A Dense layer whose matmul runs at `precision` (config.PRECISIONS); params stay f32 (so
     switching precision changes no parameter tree and no checkpoint) and the output is f32 (bf16
