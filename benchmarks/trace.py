@@ -124,10 +124,14 @@ def census(events: list[Event], iters: int, traced_s: float, top: int = 12,
     kinds: dict[str, list[float]] = {}
     kernels: dict[str, list[float]] = {}
     parts: dict[str, list[float]] = {}
+    loose: dict[str, list[float]] = {}  # unattributed kernels by name and HLO op
     for _, dur, name, hlo_op in events:
         keyed = [(kinds, kernel_kind(name)), (kernels, name)]
         if names is not None:
-            keyed.append((parts, event_part(name, hlo_op, names)))
+            part = event_part(name, hlo_op, names)
+            keyed.append((parts, part))
+            if part == "unattributed":
+                keyed.append((loose, f"{name[:80]} @ {hlo_op or '-'}"))
         for table, key in keyed:
             acc = table.setdefault(key, [0, 0.0])
             acc[0] += 1
@@ -141,6 +145,9 @@ def census(events: list[Event], iters: int, traced_s: float, top: int = 12,
            "top": [{"name": n[:120], **per(v)} for n, v in ranked]}
     if names is not None:
         row["by_part"] = {k: per(v) for k, v in sorted(parts.items(), key=lambda kv: -kv[1][1])}
+        # what the trace could not tie to the program, kernel @ HLO op, to find why
+        row["unattributed_top"] = [{"kernel_at_op": k, **per(v)} for k, v in
+                                   sorted(loose.items(), key=lambda kv: -kv[1][1])[:top]]
     return row
 
 

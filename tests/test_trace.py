@@ -119,6 +119,8 @@ def test_kernels_are_told_apart_by_the_trainers_part():
         "target": {"count_per_iter": 0.5, "ms_per_iter": pytest.approx(0.002)},
         "fit": {"count_per_iter": 1.0, "ms_per_iter": pytest.approx(0.00175)},
         "unattributed": {"count_per_iter": 1.0, "ms_per_iter": pytest.approx(0.0015)}}
+    assert [(u["kernel_at_op"], u["count_per_iter"]) for u in got["unattributed_top"]] == [
+        ("MemcpyD2D @ -", 0.5), ("my_kernel_mosaic_gpu @ -", 0.5)]
     assert "by_part" not in trace.census(trace.gpu_events(_space()), 2, 20e-6)
 
 
