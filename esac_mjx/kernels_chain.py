@@ -361,7 +361,7 @@ def _grouped(s, x0, e, kernels, biases, T: int, points: tuple[int, ...], slots: 
             plgpu.Barrier(num_arrivals=wgs, num_barriers=slots),
             plgpu.Barrier(num_barriers=7),                        # copies in; the lag
         ],
-        grid=(G, Rp // block), wgs=wgs, approx=approx, interpret=interpret)
+        grid=(G, Rp // block), wgs=wgs, approx=approx, interpret=interpret, name="esac_chain")
     states = [] if packed else [rows(s, _DT)]
     return call(*states, rows(x0, jnp.float32), e_cols, *ws, w_out, b, b_out)[:, :R]
 

@@ -243,15 +243,19 @@ def _grouped(x: jax.Array, kernels: Sequence[jax.Array], biases: Sequence[jax.Ar
 
 
 def launch(body, *, out_type, scratch_types, grid: tuple[int, int], wgs: int, approx: bool,
-           interpret):
+           interpret, name: str = "esac_mlp"):
     """`body` as a Mosaic GPU kernel over grid (MLP "g", row block "r") with `wgs` warpgroups
-    ("wg") per program, in warpgroup semantics; `approx` compiles with approx_math."""
+    ("wg") per program, in warpgroup semantics; `approx` compiles with approx_math. The kernel
+    is named `name` (where this jax's Mosaic mesh takes one), so a profile tells the whole-chain
+    launches from the per-layer MLP ones."""
+    named = ({"kernel_name": name}
+             if "kernel_name" in getattr(plgpu.Mesh, "__dataclass_fields__", {}) else {})
     return plgpu.kernel(
         body, out_type=out_type, scratch_types=scratch_types, grid=grid, grid_names=("g", "r"),
         num_threads=wgs, thread_name="wg",
         compiler_params=plgpu.CompilerParams(
             lowering_semantics=plgpu.LoweringSemantics.Warpgroup, approx_math=approx),
-        interpret=interpret)
+        interpret=interpret, **named)
 
 
 def check_hidden(kernel: str, widths: Sequence[int]) -> list[int]:

@@ -145,6 +145,26 @@ def test_staggered_warpgroups_lower_at_the_papers_sizes():
     assert texts[0] != texts[1]
 
 
+def test_the_chain_and_the_mlp_kernels_carry_their_names():
+    """Lowered for CUDA, each launch is named (a profile's kernel census tells them apart):
+    the whole chain `esac_chain`, the per-layer MLP `esac_mlp`."""
+    from esac_mjx import kernels_mosaic as km
+
+    H, T = 64, 4
+    dims = (D_S + D_A + TEMB, H, H, H, D_A)
+    ks = [jnp.zeros((a, b)) for a, b in zip(dims[:-1], dims[1:])]
+    bs = [jnp.zeros((b,)) for b in dims[1:]]
+    chain = kernels.lower_for_cuda(
+        jax.jit(lambda s, x, e: kc.mosaic_flow_chain(s, x, e, ks, bs, points=(0,),
+                                                     interpret=False)),
+        jnp.zeros((128, D_S)), jnp.zeros((128, D_A)), jnp.zeros((T, TEMB)))
+    mlp = kernels.lower_for_cuda(
+        jax.jit(lambda x: km.mosaic_mlp(x, ks, bs, interpret=False)), jnp.zeros((128, dims[0])))
+    texts = [lo.as_text(debug_info=True) for lo in (chain, mlp)]
+    assert '"esac_chain/' in texts[0] and '"esac_mlp/' not in texts[0]
+    assert '"esac_mlp/' in texts[1] and '"esac_chain/' not in texts[1]
+
+
 def test_kernel_stagger_reaches_the_chain_launch(monkeypatch):
     """The config's kernel_stagger is the `stagger` the policy's whole-chain call gets."""
     from esac_mjx import presets
