@@ -129,27 +129,28 @@ def fit_error(cfg: ESACConfig, policy_net, params: Params, x: jax.Array, time: j
     """The fit's squared error (K, B, M) of every head's prediction at x, (K, B, M, d) for the
     candidates or (K, B, d) for reverse's one point per state (its M targets share it), at
     time (K, B) and states s (B, obs), against target (K, B, M, d)."""
+    per_candidate = x.ndim == target.ndim
+    # a (K, B, ...) quantity broadcast over each state's M candidates where x has them
+    rows = (lambda a: a[:, :, None]) if per_candidate else (lambda a: a)
     if cfg.hoist_fit:
-        pred = jax.vmap(lambda p, x_k, t_k: hoisted_fit(policy_net, p, x_k, t_k, s))(
-            params, x, time)
+        pred = jax.vmap(lambda p, x_k, t_k: hoisted_fit(policy_net, p, x_k, t_k, s,
+                                                        per_candidate))(params, x, time)
     else:
-        t_in = jnp.broadcast_to(time.reshape(time.shape + (1,) * (x.ndim - 3)), x.shape[:-1])
-        s_in = jnp.broadcast_to(s.reshape((1, s.shape[0]) + (1,) * (x.ndim - 3) + s.shape[-1:]),
-                                x.shape[:-1] + s.shape[-1:])
+        t_in = jnp.broadcast_to(rows(time), x.shape[:-1])
+        s_in = jnp.broadcast_to(rows(s[None]), x.shape[:-1] + s.shape[-1:])
         pred = jax.vmap(policy_net.apply)(params, x, t_in, s_in)
-    if pred.ndim == target.ndim - 1:
-        pred = pred[:, :, None]
+    pred = pred if per_candidate else pred[:, :, None]
     return jnp.sum((pred - target) ** 2, axis=-1)
 
 
-def hoisted_fit(policy_net, params: Params, x: jax.Array, time: jax.Array, s: jax.Array
-                ) -> jax.Array:
-    """One head's prediction at x (B, M, d) or (B, d), time (B,) and s (B, obs), its first
-    layer split (networks.split_policy): the state and time parts on B rows, broadcast over the
-    M candidates of each state, rather than on every candidate's row."""
+def hoisted_fit(policy_net, params: Params, x: jax.Array, time: jax.Array, s: jax.Array,
+                per_candidate: bool) -> jax.Array:
+    """One head's prediction at x, (B, M, d) where `per_candidate` else (B, d), time (B,) and
+    s (B, obs), its first layer split (networks.split_policy): the state and time parts on B
+    rows, broadcast over the M candidates of each state, rather than on every candidate's row."""
     sp = split_policy(policy_net, params)
     hs, ht = sp.state(s), sp.time(time)
-    if x.ndim == s.ndim + 1:
+    if per_candidate:
         hs, ht = jax.tree.map(lambda h: h[:, None], (hs, ht))
     return sp.rest(x, hs, ht)
 
