@@ -56,7 +56,8 @@ def fit_program(cfg: ESACConfig, obs_dim: int, d: int, seeds: int = 1):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="esac_flow")
+    p.add_argument("--preset", default="esac_flow",  # a generative one: SAC has no fit
+                   choices=[n for n in presets.names() if presets.get(n).backbone != "gaussian"])
     p.add_argument("--variants", default=",".join(VARIANTS),
                    help=f"comma-separated, of {list(VARIANTS)}")
     p.add_argument("--seeds", type=int, default=1)

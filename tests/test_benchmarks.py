@@ -330,6 +330,10 @@ def test_fit_cost_counts_each_variant_and_refuses_a_bad_one(tmp_path, capsys):
     out = tmp_path / "fit.jsonl"
     assert fit_cost.main(["--variants", "tf32,nope", "--out", str(out)]) == 2
     assert "--variants 'nope'" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(SystemExit) as e:       # an unknown preset, or one with no fit
+        fit_cost.main(["--preset", "sac", "--out", str(out)])
+    assert e.value.code == 2 and "--preset: invalid choice: 'sac'" in capsys.readouterr().err
+    assert not out.exists()
     assert fit_cost.main(["--preset", "quick", "--batch-size", "8", "--variants",
                           "tf32,tf32_mish_cf", "--time", "--out", str(out)]) == 0
     plain, closed = [json.loads(line) for line in out.read_text().splitlines()]
