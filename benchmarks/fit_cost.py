@@ -1,7 +1,7 @@
 """The policy loss's differentiated fit alone (`losses.fit_error`, its forward and backward
 w.r.t. every head's parameters) at a config's sizes: XLA's own count of the compiled program's
 bytes accessed and FLOPs, and with `--time` its time on this device, for each variant of the
-fields that change how it is computed (precision, mish_grad, hoist_fit). The count needs no
+fields that change how it is computed (precision, mish_grad). The count needs no
 GPU: on a CPU it reads the CPU program's fusions, a proxy for the GPU's."""
 from __future__ import annotations
 
@@ -23,7 +23,6 @@ ANT = (27, 8)  # obs and action dims
 VARIANTS = {  # name -> the fields it sets over the preset's
     "bf16": {"precision": "bf16"},
     "bf16_mish_cf": {"precision": "bf16", "mish_grad": "closed_form"},
-    "bf16_hoist_fit": {"precision": "bf16", "hoist_fit": True},
     "bf16_act": {"precision": "bf16_act"},
     "bf16_act_mish_cf": {"precision": "bf16_act", "mish_grad": "closed_form"},
     "tf32": {"precision": "tf32"},
@@ -48,7 +47,7 @@ def fit_program(cfg: ESACConfig, obs_dim: int, d: int, seeds: int = 1):
     w = jax.nn.softmax(jax.random.normal(ks[5], (seeds, K, B, M)), axis=-1)
 
     def loss(p, x, t, s, target, w):
-        return jnp.sum(w * losses.fit_error(cfg, net, p, x, t, s, target)) / (K * B)
+        return jnp.sum(w * losses.fit_error(net, p, x, t, s, target)) / (K * B)
 
     grad = jax.jit(jax.vmap(jax.grad(loss)))
     return grad, (params, x, t, s, target, w)

@@ -42,10 +42,6 @@ LEVERS: dict[str, dict[str, Any]] = {
     "critic": {"fused_critic": True},  # with mosaic or mosaic_approx: critic+mosaic_approx
     # the Mosaic kernels' programs at 2 warpgroups whatever a launch's size (the old layout)
     "wg2": {"kernel_warpgroups": 2},
-    # the whole-chain kernel's two warpgroups a layer apart (the same function, a schedule)
-    "stagger": {"kernel_stagger": True},
-    # the policy loss's fit with its first layer's state and time parts once per (head, state)
-    "hoist_fit": {"hoist_fit": True},
     # Mish's gradient as one formula of its input: one saved array a layer, not autodiff's six
     "mish_cf": {"mish_grad": "closed_form"},
     # updates from the replay before the iteration's env step, on a second GPU stream beside it

@@ -23,8 +23,8 @@ FAST_PATHS = ("off", "auto", "on")  # esac_mjx.fastpath
 # Fields that change how the same function is computed, not what it is: a checkpoint may be
 # resumed with other values (e.g. saved on a CPU, resumed with the fused kernel on a GPU).
 EXECUTION_ONLY = ("chain_unroll", "fused_sampling", "fused_kernel", "fused_chain",
-                  "hoist_first_layer", "hoist_fit", "fused_critic", "kernel_warpgroups",
-                  "kernel_stagger", "mish_grad", "fast_path",
+                  "hoist_first_layer", "fused_critic", "kernel_warpgroups", "mish_grad",
+                  "fast_path",
                   "update_stream", "static_schedule")
 KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_warpgroups)
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
@@ -181,22 +181,12 @@ class ESACConfig:
                                 "128-row programs would fill at most a quarter of the SMs (acting "
                                 "at a few envs), else two (kernels_mosaic.pick_warpgroups); "
                                 "the same function at every value (rows are independent)")
-    kernel_stagger: bool = _f(False, "the whole-chain kernel's (fused_chain) two warpgroups run "
-                              "a layer apart, the second refilling the weight ring, so one's "
-                              "Mish overlaps the other's MMAs (kernels_chain.mosaic_flow_chain's "
-                              "`stagger`); the same function, a schedule; launches of one "
-                              "warpgroup are unchanged")
     hoist_first_layer: bool = _f(False, "the no-gradient sampling chains (acting, policy-loss "
                                  "candidates, TD-target a', TIDE passes) split the policy's first "
                                  "layer: W_s s once per chain per state, W_e e(t) once per step "
                                  "for the whole batch, W_x x per row and step; the same function "
                                  "up to the order of that layer's f32 sum (plain XLA path; not "
                                  "with fused_sampling)")
-    hoist_fit: bool = _f(False, "the policy loss's differentiated fit splits the policy's first "
-                         "layer the same way: W_s s and W_e e(t) once per (head, state) for its "
-                         "num_mc candidates, W_x x per candidate (networks.split_policy); the "
-                         "same function and gradient up to the order of that layer's f32 sums; "
-                         "with any sampling path")
     fast_path: str = _f("auto", f"one of {FAST_PATHS}: 'on' trains on the fastest measured path, "
                         "for Hopper GPUs: precision bf16 with the Mosaic kernels (fused_sampling, "
                         "fused_kernel 'mosaic_approx', fused_critic, and fused_chain for the flow "
@@ -341,9 +331,6 @@ class ESACConfig:
                              f"fused_sampling={self.fused_sampling!r}, fused_kernel="
                              f"{self.fused_kernel!r}, backbone={self.backbone!r}, "
                              f"prior_scale={self.prior_scale!r}")
-        if self.hoist_fit and self.backbone == "gaussian":
-            raise ValueError("hoist_fit=True needs a generative backbone (the Gaussian actor has "
-                             "no fit); got backbone='gaussian'")
         if self.hoist_first_layer and (self.fused_sampling or self.backbone == "gaussian"):
             raise ValueError(f"hoist_first_layer=True needs a generative backbone and "
                              f"fused_sampling=False (the kernel runs its own first layer); got "

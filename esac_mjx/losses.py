@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from esac_mjx.backbones import Generative, gaussian, sample_heads
 from esac_mjx.config import ESACConfig
 from esac_mjx.critics import apply_all, critic_pairs, pair_min_q, take_heads
-from esac_mjx.networks import CriticNet, split_policy
+from esac_mjx.networks import CriticNet
 from esac_mjx.types import Params
 
 
@@ -111,7 +111,7 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
         q = pair_min_q(critic_net, critic_params, pairs, s_c, jax.lax.stop_gradient(cands))
         w = jax.lax.stop_gradient(importance_weights(q, alpha, cfg.weight_temperature))
     with jax.named_scope("fit"):
-        err = fit_error(cfg, policy_net, policy_params, x, time, s, target)  # (K, B, M)
+        err = fit_error(policy_net, policy_params, x, time, s, target)  # (K, B, M)
     per_sample = jnp.sum(w * err, axis=-1)                               # (K, B)
     mask = bootstrap_mask(k_mask, cfg.bootstrap, cfg.bootstrap_p, K, B)
     per_head = jnp.mean(mask * per_sample, axis=1)
@@ -124,35 +124,19 @@ def generative_policy_loss(policy_params: Params, *, cfg: ESACConfig, gen: Gener
                                 "candidate_std": spread, "candidate_saturation": saturated}
 
 
-def fit_error(cfg: ESACConfig, policy_net, params: Params, x: jax.Array, time: jax.Array,
-              s: jax.Array, target: jax.Array) -> jax.Array:
+def fit_error(policy_net, params: Params, x: jax.Array, time: jax.Array, s: jax.Array,
+              target: jax.Array) -> jax.Array:
     """The fit's squared error (K, B, M) of every head's prediction at x, (K, B, M, d) for the
     candidates or (K, B, d) for reverse's one point per state (its M targets share it), at
     time (K, B) and states s (B, obs), against target (K, B, M, d)."""
     per_candidate = x.ndim == target.ndim
     # a (K, B, ...) quantity broadcast over each state's M candidates where x has them
     rows = (lambda a: a[:, :, None]) if per_candidate else (lambda a: a)
-    if cfg.hoist_fit:
-        pred = jax.vmap(lambda p, x_k, t_k: hoisted_fit(policy_net, p, x_k, t_k, s,
-                                                        per_candidate))(params, x, time)
-    else:
-        t_in = jnp.broadcast_to(rows(time), x.shape[:-1])
-        s_in = jnp.broadcast_to(rows(s[None]), x.shape[:-1] + s.shape[-1:])
-        pred = jax.vmap(policy_net.apply)(params, x, t_in, s_in)
+    t_in = jnp.broadcast_to(rows(time), x.shape[:-1])
+    s_in = jnp.broadcast_to(rows(s[None]), x.shape[:-1] + s.shape[-1:])
+    pred = jax.vmap(policy_net.apply)(params, x, t_in, s_in)
     pred = pred if per_candidate else pred[:, :, None]
     return jnp.sum((pred - target) ** 2, axis=-1)
-
-
-def hoisted_fit(policy_net, params: Params, x: jax.Array, time: jax.Array, s: jax.Array,
-                per_candidate: bool) -> jax.Array:
-    """One head's prediction at x, (B, M, d) where `per_candidate` else (B, d), time (B,) and
-    s (B, obs), its first layer split (networks.split_policy): the state and time parts on B
-    rows, broadcast over the M candidates of each state, rather than on every candidate's row."""
-    sp = split_policy(policy_net, params)
-    hs, ht = sp.state(s), sp.time(time)
-    if per_candidate:
-        hs, ht = jax.tree.map(lambda h: h[:, None], (hs, ht))
-    return sp.rest(x, hs, ht)
 
 
 def sac_actor_loss(policy_params: Params, *, policy_net, critic_net, critic_params: Params,

@@ -74,7 +74,6 @@ class PolicyNet(nn.Module):
     hoist: bool = False  # policy_forward and the chains split the first layer (`split_policy`)
     chain: bool = False  # with a mosaic kernel: flow chains run whole (`policy_flow_chain`)
     warpgroups: int = 0  # the mosaic kernels' warpgroups a program; 0: picked for each launch
-    stagger: bool = False  # the whole-chain kernel's two warpgroups a layer apart
     temb_act: str = "mish"  # the time embedding's (net_activation of "mish")
 
     @nn.compact
@@ -135,8 +134,7 @@ def policy_flow_chain(net: PolicyNet, params: Params, s: jax.Array, x0: jax.Arra
     ks, bs = kernels.mlp_layers(p["MLP_0"])
     return kernels_chain.mosaic_flow_chain(
         s, x0, _time_embedding(net, p, times, x0.dtype), ks, bs, points=points,
-        approx_math=net.kernel == "mosaic_approx", warpgroups=net.warpgroups or None,
-        stagger=net.stagger)
+        approx_math=net.kernel == "mosaic_approx", warpgroups=net.warpgroups or None)
 
 
 def _time_embedding(net: PolicyNet, p: Params, time: jax.Array, dtype) -> jax.Array:
@@ -265,8 +263,7 @@ def make_policy_net(cfg: ESACConfig, action_dim: int) -> nn.Module | WithPrior:
     scale = cfg.flow_time_scale if cfg.backbone == "flow" else 1.0
     net = PolicyNet(cfg.hidden, action_dim, net_activation(cfg), cfg.time_embed_dim, scale,
                     cfg.precision, cfg.fused_sampling, cfg.fused_kernel, cfg.hoist_first_layer,
-                    cfg.fused_chain, cfg.kernel_warpgroups, cfg.kernel_stagger,
-                    net_activation(cfg, "mish"))
+                    cfg.fused_chain, cfg.kernel_warpgroups, net_activation(cfg, "mish"))
     return WithPrior(net, cfg.prior_scale) if cfg.prior_scale > 0 else net
 
 

@@ -142,11 +142,10 @@ CELLS: dict[int, Cell] = {
     # all): a departure, so before it can be a default its learning curve must match cell 24's.
     36: Cell("ant", "esac_flow", {**FASTEST, **LEARNS, "precision": "bf16_act"},
              "cell 24 with bf16_act: its parity with cell 24"),
-    # the exact levers together (the same function up to float rounding or a schedule): their
-    # learning-curve check against cell 24 before any becomes a default
-    37: Cell("ant", "esac_flow", {**FASTEST, **LEARNS, "mish_grad": "closed_form",
-                                  "hoist_fit": "True", "kernel_stagger": "True"},
-             "cell 24 with the closed-form Mish gradient, hoist_fit and kernel_stagger"),
+    # the closed-form Mish gradient (the same function up to float rounding): its learning-curve
+    # check against cell 24 before it becomes a default
+    37: Cell("ant", "esac_flow", {**FASTEST, **LEARNS, "mish_grad": "closed_form"},
+             "cell 24 with the closed-form Mish gradient"),
 }
 
 

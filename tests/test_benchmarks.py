@@ -284,8 +284,7 @@ def test_every_lever_is_a_valid_config_alone_or_on_the_kernels():
         return all(getattr(cfg, k) == v for k, v in overrides.items())
     kernels = "chain+critic+mosaic_approx"
     assert [n for n in levers.LEVERS if not (valid(n) or valid(f"{n}+{kernels}"))] == []
-    assert all(map(valid, ("stagger", "hoist_fit", "bf16_act+stagger+hoist_fit",
-                            f"stagger+hoist_fit+{kernels}", "wg2", "flat")))
+    assert all(map(valid, ("mish_cf", "bf16_act+mish_cf", f"mish_cf+{kernels}", "wg2", "flat")))
     assert not valid("chain") and not valid(f"hoist+{kernels}")
 
 

@@ -218,41 +218,9 @@ def test_training_epoch_with_and_without_the_hoist(tiny_trainer):
                                    err_msg=k)
 
 
-@pytest.mark.parametrize("prec,prior,mode", [("float32", 0.0, "policy"), ("tf32", 0.7, "policy"),
-                                             ("float32", 0.0, "reverse"), ("bf16", 0.0, "policy")])
-def test_hoisted_fit_equals_the_plain_fit(prec, prior, mode):
-    """hoist_fit: the policy loss and its gradient from the same key equal the plain fit's to
-    float32 reassociation (bf16: the same bf16 products, to its rounding), both candidate
-    modes, WithPrior too; and its jaxpr holds no dot over the full [s, x, e] row, which the
-    plain fit's does (the chains hoisted in both, so only the fit's first layer could)."""
-    cfg = ESACConfig(hidden=(16, 16), critic_hidden=(16, 16), precision=prec, prior_scale=prior,
-                     policy_candidates=mode, num_mc=6, num_particles=4, denoise_steps=3,
-                     hoist_first_layer=True)
-    r = rng(7)
-    s = jnp.asarray(r.normal(size=(5, OBS)), jnp.float32)
-    agents = [Agent(cfg.replace(hoist_fit=h), OBS, ACT, 100) for h in (False, True)]
-    st = agents[0].init(jax.random.PRNGKey(3))
-    alpha, key = jnp.float32(0.3), jax.random.PRNGKey(4)
-    outs, widths = [], []
-    for ag in agents:
-        f = jax.value_and_grad(lambda p, a=ag: a.actor.policy_loss(p, st.critic, s, alpha, key)[0])
-        outs.append(jax.device_get(jax.jit(f)(st.policy)))
-        widths.append({c for _, c in _dots(jax.make_jaxpr(f)(st.policy).jaxpr)})
-    (l0, g0), (l1, g1) = outs
-    tol = dict(rtol=1e-5, atol=1e-6) if prec in ("float32", "tf32") else dict(rtol=3e-2, atol=3e-3)
-    np.testing.assert_allclose(l1, l0, **tol)
-    for a, b in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=10 * tol["rtol"],
-                                   atol=tol["atol"])
-    full = OBS + ACT + cfg.time_embed_dim
-    assert full in widths[0] and full not in widths[1]
-
-
 def test_hoist_field_is_execution_only_and_checked():
-    assert "hoist_first_layer" in EXECUTION_ONLY and "hoist_fit" in EXECUTION_ONLY
-    assert ESACConfig().hoist_first_layer is False and ESACConfig().hoist_fit is False
-    with pytest.raises(ValueError, match="hoist_fit=True needs a generative backbone"):
-        presets.get("quick_sac", hoist_fit=True)
+    assert "hoist_first_layer" in EXECUTION_ONLY
+    assert ESACConfig().hoist_first_layer is False
     with pytest.raises(ValueError, match="hoist_first_layer=True needs .*fused_sampling=True"):
         presets.get("quick", hoist_first_layer=True, fused_sampling=True, precision="bf16")
     with pytest.raises(ValueError, match="backbone='gaussian'"):

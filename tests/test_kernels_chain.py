@@ -165,24 +165,6 @@ def test_the_chain_and_the_mlp_kernels_carry_their_names():
     assert '"esac_mlp/' in texts[1] and '"esac_chain/' not in texts[1]
 
 
-def test_kernel_stagger_reaches_the_chain_launch(monkeypatch):
-    """The config's kernel_stagger is the `stagger` the policy's whole-chain call gets."""
-    from esac_mjx import presets
-    from esac_mjx.networks import make_policy_net, policy_flow_chain
-
-    seen = []
-    monkeypatch.setattr(kc, "mosaic_flow_chain",
-                        lambda s, x0, *a, **k: seen.append(k["stagger"]) or (x0, x0, x0))
-    for value in (False, True):
-        cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
-                          fused_chain=True, hidden=(64, 64), kernel_stagger=value)
-        net = make_policy_net(cfg, 3)
-        x, s = jnp.zeros((5, 3)), jnp.zeros((5, 4))
-        p = net.init(jax.random.PRNGKey(0), x, jnp.zeros((5,)), s)
-        policy_flow_chain(net, p, s, x, jnp.linspace(1.0, 0.1, 4), (0,))
-    assert seen == [False, True]
-
-
 def test_shared_memory_count_by_hand():
     # 128 rows: s and [x | e] tiles 128 x 64, h 128 x 256, W_out 256 x 64, 2 slots of 64 x 256
     # (bf16); 3 x 256 biases, 64 output biases, a 20 x 64 time table, x and v out 128 x 8 (f32)
