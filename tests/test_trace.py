@@ -138,7 +138,9 @@ def test_the_trainers_program_names_every_part_and_a_trace_ties_its_ops_to_them(
     tr = make_train(presets.get("esac_flow", **TINY), envs.make_env(
         "point_mass_jax"), **TINY_SIZES)
     with trace.named_ops():  # not a program the test cache holds from before a scope changed
-        ts = tr.epoch(tr.init(seed_keys(0, 1)), 6)[0]        # past the warm-up's 8 env steps
+        ts = tr.init(seed_keys(0, 1))
+        for _ in range(3):  # past the warm-up's 8 env steps, on the one program traced below
+            ts = tr.epoch(ts, 2)[0]
         names = trace.op_names(trace.program_text(Prepared(tr, ts, 2, 0.0)))
     assert {trace.part_of(op) for op in names.values()} >= set(trace.PARTS)
     jax.profiler.start_trace(str(tmp_path))
