@@ -63,14 +63,15 @@ def test_static_epochs_compute_the_general_programs_function():
     general, static = trainer_of(), trainer_of(static_schedule=True)
     a, b = general.init(seed_keys(0, 2)), static.init(seed_keys(0, 2))
     plans = []
-    for length in (4, 2, 2):
+    for length in (2, 2, 2, 2):  # one length: each trainer compiles each of its programs once
         plans.append(static.plan(b, length))
         a, ma = general.epoch(a, length)
         b, mb = static.epoch(b, length)
         for k in ma:
             np.testing.assert_allclose(np.asarray(ma[k], float), np.asarray(mb[k], float),
                                        rtol=1e-5, atol=1e-6, err_msg=k)
-    assert plans == [None, schedule.Plan(1), schedule.Plan(1)]
+    # all warm-up, then an epoch straddling it (both the general program), then two periods each
+    assert plans == [None, None, schedule.Plan(1), schedule.Plan(1)]
     assert int(a.grad_steps) == int(b.grad_steps) == 15
     # not bitwise: XLA fuses the unrolled period differently (measured: 1.2e-7)
     for x, y in zip(leaves(a), leaves(b)):
