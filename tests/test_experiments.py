@@ -20,11 +20,11 @@ from esac_mjx.networks import param_count  # noqa: E402
 from esac_mjx.provenance import code_commit, device_name  # noqa: E402
 from experiments import capacity, exploration_ablation, main_table, report, sweep  # noqa: E402
 
-# buffer_size 48 < 64 keeps the replay below the diagnostics probe size (one compile fewer).
-TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=2, denoise_steps=4, num_particles=4,
-            num_mc=4, eval_candidates=4, batch_size=16, buffer_size=48, warmup_steps=8,
-            tide_window=16)
-RUN = dict(num_timesteps=64, num_envs=2, episode_length=8, num_evals=2, num_eval_envs=2, seed=0)
+# The collapse test's independent arm at its sizes (one set of programs for every training here);
+# buffer 128 >= the 64-state probe, so epoch rows carry the diagnostics too.
+TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_heads=3, denoise_steps=2, num_particles=4,
+            num_mc=4, eval_candidates=4, batch_size=8, buffer_size=128, warmup_steps=8)
+RUN = dict(num_timesteps=128, num_envs=4, episode_length=8, num_evals=2, num_eval_envs=10, seed=0)
 GRID = {"presets": ["quick"], "envs": ["point_mass_jax"], "num_seeds": 2, "overrides": [TINY]}
 
 
@@ -48,12 +48,12 @@ def test_sweep_rows(swept):
     finals = [r for r in rows if r["final"]]
     assert len(epochs) == 4 and len(finals) == 2
     assert (sorted((r["seed"], r["env_steps"]) for r in epochs)
-            == [(0, 32), (0, 64), (1, 32), (1, 64)])
+            == [(0, 64), (0, 128), (1, 64), (1, 128)])
     assert sorted(r["seed"] for r in finals) == [0, 1]
     for r in rows:
         assert {"preset", "env", "overrides", "seed", "env_steps", "eval_return_mean",
                 "wall_time_s", "num_timesteps", "device", "date"} <= set(r)
-        assert r["preset"] == "quick" and r["env"] == "point_mass_jax" and r["num_timesteps"] == 64
+        assert r["preset"] == "quick" and r["env"] == "point_mass_jax" and r["num_timesteps"] == 128
         assert r["overrides"]["hidden"] == [16, 16]
         assert r["device"] == device_name() and r["commit"] == code_commit()
         assert math.isfinite(r["eval_return_mean"])
@@ -65,7 +65,7 @@ def test_sweep_rows(swept):
                 "train_episode_return", "train_episode_length"} <= set(r), sorted(r)
         assert r["train_episode_length"] == RUN["episode_length"]
     assert epochs[0]["train_alpha"] > 0
-    last = {r["seed"]: r["eval_return_mean"] for r in epochs if r["env_steps"] == 64}
+    last = {r["seed"]: r["eval_return_mean"] for r in epochs if r["env_steps"] == 128}
     assert {r["seed"]: r["eval_return_mean"] for r in finals} == last
     assert finals[0]["eval_return_mean"] != finals[1]["eval_return_mean"], "seeds must differ"
 
@@ -78,9 +78,8 @@ def test_sweep_resume_skips_finished_group(swept):
 
 
 def test_sweep_group_cut_short_resumes_from_its_checkpoint(tmp_path):
-    # buffer 128 >= the 64-state probe: epoch rows carry the diagnostics too.
-    grid = {**GRID, "overrides": [{**TINY, "buffer_size": 128}]}
-    run = {**RUN, "num_timesteps": 128, "checkpoint_dir": str(tmp_path / "ck")}
+    grid = {**GRID, "overrides": [TINY]}  # the swept group's programs, checkpointed
+    run = {**RUN, "checkpoint_dir": str(tmp_path / "ck")}
     out = tmp_path / "r.jsonl"
     full = sweep.run_sweep(grid, str(out), **run)
     assert not [r for r in full if "error" in r], full
@@ -146,8 +145,8 @@ def test_report_table_and_curves(swept, tmp_path):
     assert report.curves(out, str(tmp_path), field="train_alpha") == [
         str(tmp_path / "train_alpha_point_mass_jax.png")]
     (pts,) = report._Collected(rows, "train_alpha").curve.values()
-    at64 = [r["train_alpha"] for r in rows if not r["final"] and r["env_steps"] == 64]
-    assert pts[-1][0] == 64 and pts[-1][1] == pytest.approx(sum(at64) / len(at64))
+    last = [r["train_alpha"] for r in rows if not r["final"] and r["env_steps"] == 128]
+    assert pts[-1][0] == 128 and pts[-1][1] == pytest.approx(sum(last) / len(last))
     assert report.curves(out, str(tmp_path), field="no_such_field") == []
 
 
