@@ -168,16 +168,20 @@ def test_devices_benchmark_runs_and_compares(tmp_path):
     # In-process on this one CPU device (test_sharding covers 4 forced devices vs 1): the run, its
     # rows, and the comparison logic on the one-device result against itself and a perturbed copy.
 
+    from conftest import TINY, TINY_SIZES
+
     from benchmarks import devices
-    tiny = ("num_heads=2 hidden=16,16 critic_hidden=16,16 denoise_steps=4 num_particles=4 num_mc=4 "
-            "eval_candidates=4 batch_size=8 buffer_size=96 warmup_steps=8 tide_window=16")
+    # the shared trainer's config and sizes: its 2-seed programs, which other tests compile too
+    tiny = " ".join(f"{k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"
+                    for k, v in TINY.items())
     out = tmp_path / "devices.jsonl"
     devices.main(["--env", "point_mass_jax", "--preset", "quick", "--num-seeds", "2",
-                  "--num-timesteps", "96", "--num-envs", "2", "--epochs", "3",
-                  "--episode-length", "10", "--override", tiny, "--out", str(out)])
+                  "--num-timesteps", str(TINY_SIZES["num_timesteps"]), "--num-envs", "2",
+                  "--epochs", "2", "--episode-length", str(TINY_SIZES["episode_length"]),
+                  "--override", tiny, "--out", str(out)])
     (row,) = [json.loads(x) for x in open(out)]
     assert row["num_devices"] == 1 and len(row["eval_return"]) == 2 and row["env_steps_per_s"] > 0
-    assert row["env_steps_per_seed"] == 96
+    assert row["env_steps_per_seed"] == TINY_SIZES["num_timesteps"]
     same = devices.compare(row, row, 1e-4)
     assert same["same_per_seed"] and same["speedup_wall"] == pytest.approx(1.0)
     off = {**row, "eval_return": [row["eval_return"][0], row["eval_return"][1] + 10.0],
