@@ -48,6 +48,18 @@ def tiny_trainer():
     return make_train(presets.get("quick", **TINY), envs.make_env("point_mass_jax"), **TINY_SIZES)
 
 
+def abstract_state(trainer, num_seeds: int):
+    """trainer.init's TrainState for num_seeds seeds as shapes and dtypes: all that lowering a
+    program needs, without compiling init (seconds a config)."""
+    import jax
+    import jax.numpy as jnp
+
+    from esac_mjx.train import TrainState, seed_keys
+    count = jax.ShapeDtypeStruct((), jnp.int32)
+    return TrainState(jax.eval_shape(jax.vmap(trainer.init_seed), seed_keys(0, num_seeds)), count,
+                      count)
+
+
 @pytest.fixture
 def optimized_compile():
     """XLA's full optimisation for a test whose program runs long (a learning run of thousands of

@@ -110,8 +110,10 @@ def test_training_epoch_runs_each_no_gradient_critic_read_as_one_launch(monkeypa
     read): fused_critic adds one launch per no-gradient critic read and changes no other. The
     reads: TIDE's scores of every candidate (C), the TD target's best-of-N a' (head 0's pair:
     2) and Q' (C), the policy loss's candidate weights (2K)."""
+    from conftest import abstract_state
+
     from esac_mjx import envs
-    from esac_mjx.train import make_train, seed_keys
+    from esac_mjx.train import make_train
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     blocks = {}
     for fused in (False, True):
@@ -119,7 +121,7 @@ def test_training_epoch_runs_each_no_gradient_critic_read_as_one_launch(monkeypa
                           fused_kernel="mosaic", fused_critic=fused)
         tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                         num_timesteps=200, num_eval_envs=2)
-        blocks[fused] = _launches(kernels.lower_for_cuda(tr._epoch, tr.init(seed_keys(0, 1)),
+        blocks[fused] = _launches(kernels.lower_for_cuda(tr._epoch, abstract_state(tr, 1),
                                                          2).as_text())
     extra = list(blocks[True])
     for b in blocks[False]:

@@ -114,15 +114,16 @@ def test_fused_training_epoch_lowers_for_cuda_with_one_kernel_per_pass(monkeypat
     Mosaic kernel takes bf16_act too (its XLA parts then hold bf16 activations)."""
     import re
 
+    from conftest import abstract_state
+
     from esac_mjx import envs
-    from esac_mjx.train import make_train, seed_keys
+    from esac_mjx.train import make_train
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # as on a GPU, from the start
     cfg = presets.get("quick", fused_sampling=True, fused_kernel=kernel, precision=precision,
                       hidden=(64, 64), fused_chain=chain)
     tr = make_train(cfg, envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                     num_timesteps=200, num_eval_envs=2)
-    ts = tr.init(seed_keys(0, 1))
-    text = kernels.lower_for_cuda(tr._epoch, ts, 2).as_text()
+    text = kernels.lower_for_cuda(tr._epoch, abstract_state(tr, 1), 2).as_text()
     assert len(re.findall(call, text)) == 4
     if kernel == "mosaic":  # a step kernel reads x and 5 weight arrays, a chain s, x0, e and 5
         operands = [len(a.split(",")) for a in re.findall(call + r"\w*\(([^)]*)\)", text)]

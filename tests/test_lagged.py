@@ -7,7 +7,7 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
-from conftest import TINY, TINY_SIZES
+from conftest import TINY, TINY_SIZES, abstract_state
 
 from esac_mjx import envs, presets
 from esac_mjx.streams import STREAM_FLAG
@@ -94,15 +94,15 @@ def test_lagged_replay_holds_every_transition_once(lagged, tiny_trainer):
 
 def test_update_stream_is_the_same_function(lagged):
     streamed = trainer_of(**LAGGED, update_stream=1)
-    text = streamed._epoch.lower(streamed.init(seed_keys(0, 1)), 1).as_text()
+    text = streamed._epoch.lower(abstract_state(streamed, 1), 1).as_text()
     # One annotated op, the call: XLA's stream pass makes every annotated call inside it (jnp's
     # jitted helpers) a stream call of its own, and aborts on one that returns its parameter
     assert text.count("_xla_stream_annotation") == 1
     assert '_xla_stream_annotation = "1"' in text
     # the call's outputs come from a barrier (streams.on_stream says why it stays)
     assert "optimization_barrier" in text
-    assert "_xla_stream_annotation" not in lagged._epoch.lower(lagged.init(seed_keys(0, 1)),
-                                                               1).as_text()
+    plain = lagged._epoch.lower(abstract_state(lagged, 1), 1).as_text()
+    assert "_xla_stream_annotation" not in plain
     # The call is compiled apart from the rest (not inlined), so XLA fuses its ops in other
     # groups: the same function up to float rounding (measured here: 2.6e-10 after 3 updates).
     a = steps(lagged, lagged.init(seed_keys(1, 2)), 6)

@@ -8,7 +8,7 @@ import itertools
 import jax
 import numpy as np
 import pytest
-from conftest import TINY, TINY_SIZES
+from conftest import TINY, TINY_SIZES, abstract_state
 
 from esac_mjx import envs, presets, schedule
 from esac_mjx.train import make_train, seed_keys
@@ -79,8 +79,7 @@ def test_static_epochs_compute_the_general_programs_function():
 
 
 def conditionals(trainer, plan):
-    ts = trainer.init(seed_keys(0, 1))
-    text = trainer._epoch.lower(ts, 2, plan).as_text()
+    text = trainer._epoch.lower(abstract_state(trainer, 1), 2, plan).as_text()
     return text.count("stablehlo.case") + text.count("stablehlo.if")
 
 
@@ -89,7 +88,7 @@ def test_static_epochs_hold_no_conditional():
     assert conditionals(tr, None) >= 3  # learning, acting, the policy delay
     assert conditionals(tr, schedule.Plan(0)) == 0
     streamed = trainer_of(static_schedule=True, lagged_updates=True, update_stream=1)
-    text = streamed._epoch.lower(streamed.init(seed_keys(0, 1)), 2, schedule.Plan(1)).as_text()
+    text = streamed._epoch.lower(abstract_state(streamed, 1), 2, schedule.Plan(1)).as_text()
     # one annotated call an iteration, the period's two unrolled
     assert text.count("_xla_stream_annotation") == schedule.period(2, 3) == 2
 

@@ -113,16 +113,16 @@ def test_sharded_epoch_lowers_for_two_hoppers_with_each_kernel_on_its_own_seeds(
     one-device launch's blocks), and no collective."""
     import re
 
-    from conftest import TINY, TINY_SIZES
+    from conftest import TINY, TINY_SIZES, abstract_state
 
     from esac_mjx import envs, presets
-    from esac_mjx.train import TrainState, make_train, seed_keys
+    from esac_mjx.train import TrainState, make_train
 
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the kernel, not the interpreter
     cfg = presets.get("quick", **{**TINY, "hidden": (64, 64)}, fused_sampling=True,
                       fused_kernel="mosaic", precision="bf16")
     tr = make_train(cfg, envs.make_env("point_mass_jax"), **TINY_SIZES)
-    ts = tr.init(seed_keys(0, 2), devices=jax.devices()[:1])
+    ts = abstract_state(tr, 2)
     h100 = jax.sharding.AbstractDevice(device_kind="NVIDIA H100 80GB HBM3", num_cores=132,
                                        platform="gpu")
     P = jax.sharding.PartitionSpec

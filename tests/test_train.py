@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from brax.envs.base import Wrapper
-from conftest import TINY, TINY_SIZES
+from conftest import TINY, TINY_SIZES, abstract_state
 
 import esac_mjx
 from esac_mjx import envs, presets
@@ -69,8 +69,7 @@ def host_ops(lowered_text: str) -> list[str]:
 
 
 def test_epoch_program_has_no_host_round_trip(trainer):
-    ts = trainer.init(seed_keys(0, 1))
-    assert host_ops(trainer._epoch.lower(ts, 20).as_text()) == []
+    assert host_ops(trainer._epoch.lower(abstract_state(trainer, 1), 20).as_text()) == []
     # the detector sees a host callback where there is one
     probe = jax.jit(lambda x: jax.pure_callback(np.sin, jax.ShapeDtypeStruct((2,), jnp.float32), x))
     assert host_ops(probe.lower(jnp.ones(2)).as_text()) == ["callback"]
@@ -84,7 +83,7 @@ def test_update_delays_of_one_need_no_conditional(trainer):
     import re
 
     count = lambda tr: len(re.findall(r"stablehlo\.(?:case|if)\b", tr._epoch.trace(
-        tr.init(seed_keys(0, 1)), 2).lower().as_text()))
+        abstract_state(tr, 1), 2).lower().as_text()))
     assert trainer.cfg.policy_delay > 1 and trainer.cfg.alpha_delay > 1
     assert count(trainer) == 3
     sac = make_train(presets.get("quick_sac"), envs.make_env("point_mass_jax"), num_envs=2,
