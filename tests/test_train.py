@@ -48,19 +48,6 @@ def run(trainer, seed, n, lengths=(20,)):
     return ts, ms
 
 
-def test_env_traced_once_per_compiled_epoch():
-    # Its own trainer (the shared one may have compiled this epoch already); the programs are
-    # the shared trainer's, so the compile itself comes from the persistent cache.
-    env = CountingEnv(envs.make_env("point_mass_jax"))
-    trainer = make_train(presets.get("quick", **TINY), env, **TINY_SIZES)
-    run(trainer, 0, 1)
-    assert env.steps == 1, "one compiled epoch must trace env.step exactly once"
-    before, compiled = env.steps, trainer._epoch._cache_size()
-    run(trainer, 5, 1, lengths=(20, 20))  # same shapes, and the state an epoch returns: no retrace
-    assert env.steps == before
-    assert trainer._epoch._cache_size() == compiled, "epoch 2 must reuse epoch 1's compiled program"
-
-
 HOST_OPS = ("callback", "infeed", "outfeed", "stablehlo.send", "stablehlo.recv")
 
 
@@ -113,6 +100,19 @@ def test_same_seed_is_bitwise_reproducible(trainer):
         np.testing.assert_array_equal(a, b)
     for k in m_a[0]:
         np.testing.assert_array_equal(m_a[0][k], m_b[0][k])
+
+
+def test_env_traced_once_per_compiled_epoch():
+    # Its own trainer (the shared one may have compiled this epoch already); the programs are
+    # the shared trainer's, so the compile itself comes from the persistent cache.
+    env = CountingEnv(envs.make_env("point_mass_jax"))
+    trainer = make_train(presets.get("quick", **TINY), env, **TINY_SIZES)
+    run(trainer, 0, 1)
+    assert env.steps == 1, "one compiled epoch must trace env.step exactly once"
+    before, compiled = env.steps, trainer._epoch._cache_size()
+    run(trainer, 5, 1, lengths=(20, 20))  # same shapes, and the state an epoch returns: no retrace
+    assert env.steps == before
+    assert trainer._epoch._cache_size() == compiled, "epoch 2 must reuse epoch 1's compiled program"
 
 
 def test_evaluation_and_epoch_split_do_not_change_training(trainer):
