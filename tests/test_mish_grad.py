@@ -101,13 +101,14 @@ def test_policy_and_critic_gradients_with_the_closed_form_equal_autodiffs(mode):
     s = jnp.asarray(r.normal(size=(5, OBS)), jnp.float32)
     a = jnp.asarray(r.uniform(-1, 1, size=(5, ACT)), jnp.float32)
     agents = [Agent(cfg.replace(mish_grad=g), OBS, ACT, 100) for g in ("autodiff", "closed_form")]
-    st = agents[0].init(jax.random.PRNGKey(3))
+    # jitted: run op by op, the loss and its gradient dispatch (and compile) hundreds of ops
+    st = jax.jit(agents[0].init)(jax.random.PRNGKey(3))
     key, y = jax.random.PRNGKey(4), jnp.asarray(r.normal(size=(5,)), jnp.float32)
     outs = []
     for ag in agents:
         pol = jax.value_and_grad(lambda p, g=ag: g.actor.policy_loss(p, st.critic, s, 0.3, key)[0])
         cri = jax.value_and_grad(lambda c, g=ag: jnp.sum(
             (jax.vmap(lambda ci: g.critic_net.apply(ci, s, a))(c) - y) ** 2))
-        outs.append(jax.device_get((pol(st.policy), cri(st.critic))))
+        outs.append(jax.device_get((jax.jit(pol)(st.policy), jax.jit(cri)(st.critic))))
     for got, want in zip(jax.tree_util.tree_leaves(outs[1]), jax.tree_util.tree_leaves(outs[0])):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
