@@ -169,7 +169,8 @@ def test_every_sampling_chain_hoisted_equals_plain(backbone, extra):
     for hoist in (False, True):
         cfg = base.replace(hoist_first_layer=hoist)
         ag = Agent(cfg, OBS, ACT, 100)
-        st, ex = ag.init(jax.random.PRNGKey(1)), ag.init_explore(jax.random.PRNGKey(2), 2)
+        # init jitted: op by op it dispatches (and compiles) dozens of ops
+        st, ex = jax.jit(ag.init)(jax.random.PRNGKey(1)), ag.init_explore(jax.random.PRNGKey(2), 2)
         gen, rev = ag.gen, cfg.replace(policy_candidates="reverse")
 
         def everything(st, ex, k):

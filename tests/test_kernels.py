@@ -151,7 +151,8 @@ def test_fused_sampling_agent_acts_like_plain():
     out = []
     for fused in (False, True):
         ag = Agent(base.replace(fused_sampling=fused), 4, 2, 100)
-        st, ex = ag.init(jax.random.PRNGKey(1)), ag.init_explore(jax.random.PRNGKey(2), 2)
+        # init jitted: op by op it dispatches (and compiles) dozens of ops
+        st, ex = jax.jit(ag.init)(jax.random.PRNGKey(1)), ag.init_explore(jax.random.PRNGKey(2), 2)
         a, ex, info = jax.jit(ag.act)(st, ex, obs, jax.random.PRNGKey(4))
         out.append((np.asarray(a), np.asarray(info["delta_traj"])))
         if fused:  # the policy loss samples its candidates through the kernel inside value_and_grad

@@ -59,7 +59,7 @@ def test_backbone_sharing_and_priors_through_real_updates():
     cfg = presets.get("esac_flow", **TINY, policy_sharing="backbone", prior_scale=0.7)
     agent = Agent(cfg, OBS, ACT, total_updates=20)
     assert isinstance(agent.policy_net, networks.WithPrior)
-    st0 = agent.init(jax.random.PRNGKey(0))
+    st0 = jax.jit(agent.init)(jax.random.PRNGKey(0))  # one compile, not dozens of eager ops
     step = jax.jit(lambda st, b, k: agent.policy_step(agent.critic_step(st, b, k)[0], b, k)[0])
     r = np.random.default_rng(0)
     st = st0
