@@ -30,7 +30,7 @@ KERNEL_WARPGROUPS = (0, 1, 2)  # 0: by each launch's size (kernels_mosaic.pick_w
 MOSAIC_HIDDEN_STEP, MOSAIC_MAX_HIDDEN = 64, 256  # the Mosaic kernels' tile rows; accumulator cap
 # Execution-only fields since removed. Run directories that name them still load and resume:
 # whatever value they held, the function computed was the one computed today.
-RETIRED_FIELDS = ("chain_layout",)
+RETIRED_FIELDS = ("chain_layout", "hoist_fit", "kernel_stagger")
 
 
 def without_retired(fields: dict[str, Any]) -> dict[str, Any]:
