@@ -1,3 +1,4 @@
+import gc
 import os
 import shutil
 import tempfile
@@ -17,6 +18,12 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # evaluation: 55 s -> 32 s to compile; running it got slower, 0.03 s -> 0.15 s). An env var so
 # the CLI subprocesses the tests start compile the same way.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+# Tracing and lowering a trainer make millions of short-lived Python objects, and the collector's
+# default thresholds rescan the long-lived ones (jax, brax, mujoco) over and over (measured on 2
+# cores: a trainer's lowering 2.1 -> 1.6 s; test_lagged + test_paper_extras 90 -> 79 s).
+gc.freeze()
+gc.set_threshold(50_000, 50, 100)
 
 import pytest
 
