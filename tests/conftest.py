@@ -68,14 +68,24 @@ def abstract_state(trainer, num_seeds: int):
 
 
 @pytest.fixture
-def optimized_compile():
-    """XLA's full optimisation for a test whose program runs long (a learning run of thousands of
-    iterations), where running, not compiling, is the cost."""
+def optimized_compile(monkeypatch):
+    """XLA's full optimisation for the epoch programs of a test whose epochs run long (a learning
+    run of thousands of iterations), where running them, not compiling them, is the cost. Init,
+    evaluation and diagnostics run a few times, so they keep the cheap compile (optimising them
+    too cost 17.6 s of the learning test's 68 on 2 cores)."""
     import jax
-    was = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", False)
-    yield
-    jax.config.update("jax_disable_most_optimizations", was)
+
+    from esac_mjx.train import Trainer
+    epoch = Trainer.epoch
+
+    def optimized_epoch(self, ts, length):
+        was = jax.config.read("jax_disable_most_optimizations")
+        jax.config.update("jax_disable_most_optimizations", False)
+        try:
+            return epoch(self, ts, length)
+        finally:
+            jax.config.update("jax_disable_most_optimizations", was)
+    monkeypatch.setattr(Trainer, "epoch", optimized_epoch)
 
 
 @pytest.fixture(scope="session")
