@@ -38,15 +38,17 @@ def test_cross_head_predictions_equal_direct_evaluation():
     cfg, ag, st = make(num_heads=3)
     obs = jax.random.normal(jax.random.PRNGKey(1), (E, OBS))
     s = jnp.broadcast_to(obs[:, None], (E, cfg.num_particles, OBS))
-    _, traj = sample_heads(ag.gen, ag.policy_net, st.policy, s, jax.random.PRNGKey(2),
-                           (E, cfg.num_particles, ACT))
-    got = np.asarray(xp.cross_head_predictions(ag.policy_net, st.policy, traj, obs))
+    _, traj = jax.jit(lambda k: sample_heads(ag.gen, ag.policy_net, st.policy, s, k,
+                                             (E, cfg.num_particles, ACT)))(jax.random.PRNGKey(2))
+    got = np.asarray(jax.jit(lambda tr: xp.cross_head_predictions(ag.policy_net, st.policy, tr,
+                                                                  obs))(traj))
     K, P = cfg.num_heads, traj.x.shape[1]
+    apply = jax.jit(ag.policy_net.apply)  # one compile for the K x K x P reference calls
     for h in range(K):
         ph = jax.tree_util.tree_map(lambda p: p[h], st.policy)
         for c in range(K):
             for p in range(P):
-                want = ag.policy_net.apply(ph, traj.x[c, p], traj.time[c, p], s)
+                want = apply(ph, traj.x[c, p], traj.time[c, p], s)
                 np.testing.assert_allclose(got[h, c, p], np.asarray(want), rtol=1e-5, atol=1e-6)
     # the diagonal is the chain's own prediction
     np.testing.assert_allclose(got[np.arange(K), np.arange(K)], np.asarray(traj.pred), rtol=1e-6)
@@ -91,15 +93,15 @@ def test_thompson_acts_with_each_envs_own_head():
     ex = ex.replace(head=jnp.asarray([2, 0, 1, 2])[:E])
     obs = jax.random.normal(jax.random.PRNGKey(4), (E, OBS))
     key = jax.random.PRNGKey(5)
-    a = np.asarray(ag.act(st, ex, obs, key)[0])
+    a = np.asarray(jax.jit(ag.act)(st, ex, obs, key)[0])
     s = jnp.broadcast_to(obs[:, None], (E, cfg.num_particles, OBS))
     k_chain = jax.random.split(key, 3)[0]  # act: chains, noise, rule = split(key, 3)
-    cands, _ = sample_heads(ag.gen, ag.policy_net, st.policy_target, s, k_chain,
-                            (E, cfg.num_particles, ACT))
+    cands, _ = jax.jit(lambda p: sample_heads(ag.gen, ag.policy_net, p, s, k_chain,
+                                              (E, cfg.num_particles, ACT)))(st.policy_target)
+    q_of = jax.jit(lambda c, e, h: ag.critic_net.apply(  # one compile for every (env, critic)
+        jax.tree_util.tree_map(lambda p: p[c], st.critic), s[e], cands[h, e]))
     for e, h in enumerate(np.asarray(ex.head)):
-        q = [np.asarray(jax.vmap(ag.critic_net.apply, in_axes=(0, None, None))(
-            jax.tree_util.tree_map(lambda p: p[int(c)][None], st.critic), s[e], cands[h, e]))[0]
-            for c in np.asarray(ag.pairs[h])]
+        q = [np.asarray(q_of(int(c), e, int(h))) for c in np.asarray(ag.pairs[h])]
         want = np.asarray(cands[h, e])[np.argmax(np.minimum(q[0], q[1]))]
         np.testing.assert_allclose(a[e], want, rtol=1e-5, atol=1e-6)
 
@@ -143,11 +145,13 @@ def test_eval_reduce_auto_is_min_at_one_head_and_mean_above():
                        (dict(num_heads=3), "mean")):
         cfg, ag, st = make(eval_candidates=n, **over)
         s = jnp.broadcast_to(obs[:, None], (E2, n, OBS))
-        cands, _ = sample_heads(ag.gen, ag.policy_net, st.policy_target, s, key, (E2, n, ACT))
+        cands, _ = jax.jit(lambda p: sample_heads(ag.gen, ag.policy_net, p, s, key,
+                                                  (E2, n, ACT)))(st.policy_target)
         sK = jnp.broadcast_to(s, cands.shape[:-1] + (OBS,))
-        q = np.stack([np.asarray(ag.critic_net.apply(
-            jax.tree_util.tree_map(lambda p: p[c], st.critic), sK, cands), np.float64)
-            for c in range(cfg.num_critics)])                                 # (C, K, E, n)
+        q_of = jax.jit(lambda c: ag.critic_net.apply(
+            jax.tree_util.tree_map(lambda p: p[c], st.critic), sK, cands))
+        q = np.stack([np.asarray(q_of(c), np.float64)
+                      for c in range(cfg.num_critics)])                       # (C, K, E, n)
         cands = np.asarray(cands)                                             # (K, E, n, d)
         flat = cands.transpose(1, 0, 2, 3).reshape(E2, -1, ACT)
         want = {}
@@ -268,7 +272,7 @@ def test_stochastic_policy_noise_is_independent_of_the_chains():
         tr = make_train(presets.get("quick", **over, noise_scale=noise),
                         envs.make_env("point_mass_jax"), num_envs=2, episode_length=10,
                         num_timesteps=100, num_eval_envs=2)
-        st = tr.agent.init(jax.random.PRNGKey(0))
+        st = jax.jit(tr.agent.init)(jax.random.PRNGKey(0))
         params = {"policy": jax.tree_util.tree_map(jnp.zeros_like, st.policy_target),
                   "critic": st.critic, "log_alpha": st.log_alpha}
         policy = jax.jit(policy_factory(tr)(params, deterministic=False))

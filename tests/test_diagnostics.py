@@ -76,17 +76,22 @@ def ref_critic_distance(q):
 
 def test_metrics_match_numpy_reference():
     a = rand((4, B, ACT), 0)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)
-    np.testing.assert_allclose(dg.head_cosine(f32(a)), ref_head_cosine(a), rtol=1e-5)
-    np.testing.assert_allclose(dg.head_cosine(f32(a), state_mean=True), ref_head_cosine(a, True),
+    f32 = lambda x: np.asarray(x, np.float32)
+    # each metric jitted: one compile instead of a dozen eager ops
+    jit = lambda f, **kw: jax.jit(functools.partial(f, **kw))
+    np.testing.assert_allclose(jit(dg.head_cosine)(f32(a)), ref_head_cosine(a), rtol=1e-5)
+    np.testing.assert_allclose(jit(dg.head_cosine, state_mean=True)(f32(a)),
+                               ref_head_cosine(a, True), rtol=1e-5)
+    np.testing.assert_allclose(jit(dg.function_distance)(f32(a)), ref_function_distance(a),
                                rtol=1e-5)
-    np.testing.assert_allclose(dg.function_distance(f32(a)), ref_function_distance(a), rtol=1e-5)
-    np.testing.assert_allclose(dg.action_std_per_dim(f32(a)), ref_action_std_per_dim(a), rtol=1e-5)
-    np.testing.assert_allclose(dg.action_std(f32(a)), ref_action_std_per_dim(a).mean(), rtol=1e-5)
+    np.testing.assert_allclose(jit(dg.action_std_per_dim)(f32(a)), ref_action_std_per_dim(a),
+                               rtol=1e-5)
+    np.testing.assert_allclose(jit(dg.action_std)(f32(a)), ref_action_std_per_dim(a).mean(),
+                               rtol=1e-5)
     tree = {"w": f32(rand((4, 3, 2), 1)), "b": [f32(rand((4, 2), 2)), f32(rand((4,), 3))]}
-    np.testing.assert_allclose(dg.param_distance(tree), ref_param_distance(tree), rtol=1e-5)
+    np.testing.assert_allclose(jit(dg.param_distance)(tree), ref_param_distance(tree), rtol=1e-5)
     q = rand((5, 7), 4)
-    np.testing.assert_allclose(dg.critic_distance(f32(q)), ref_critic_distance(q), rtol=1e-5)
+    np.testing.assert_allclose(jit(dg.critic_distance)(f32(q)), ref_critic_distance(q), rtol=1e-5)
 
 
 def test_identical_and_single_heads():
@@ -122,11 +127,10 @@ def _setup(name, seeds=2):
         st = st.replace(policy=h(st.policy, 1), policy_target=h(st.policy_target, 1),
                         critic=h(st.critic, 2), critic_target=h(st.critic_target, 2))
     else:
-        # Eager per-seed inits, then stacked: later inits (other seeds, and "diffusion" after
-        # "flow": same shapes) re-use the compiled ops, while vmap(init), jitted or not, costs
-        # several more seconds of tracing/compiling per config on 2 cores.
-        per_seed = [ag.init(jax.random.PRNGKey(i)) for i in range(seeds)]
-        st = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *per_seed)
+        # Per-seed inits, stacked, in one jitted lax.map: one compile instead of ~100 eager ops
+        # (vmap(init), jitted or not, costs several more seconds of tracing/compiling)
+        st = jax.jit(lambda k: jax.lax.map(ag.init, k))(
+            jnp.stack([jax.random.PRNGKey(i) for i in range(seeds)]))
     k = jax.random.split(jax.random.PRNGKey(1), 3)
     obs = jax.random.normal(k[0], (seeds, B, OBS))
     act = jax.random.uniform(k[1], (seeds, B, ACT), minval=-1.0, maxval=1.0)
@@ -155,13 +159,15 @@ def test_probe_diagnostics_finite_and_vmap_equals_per_seed(name):
     if has_delta:
         want |= {"diag_delta_traj", "diag_delta_0", "diag_delta_ratio"}
     assert set(batched) == want
+    batched = jax.tree_util.tree_map(np.asarray, batched)
+    seed = jax.jit(lambda t, i: jax.tree_util.tree_map(lambda x: x[i], t))  # one compile, not ~50
     for i in range(2):
-        one = fn(jax.tree_util.tree_map(lambda x: x[i], st), obs[i], act[i], keys[i], init[i])
+        one = jax.tree_util.tree_map(np.asarray, fn(*seed((st, obs, act, keys, init), i)))
         for k, v in one.items():
             assert v.shape == () and np.isfinite(float(v)), (k, v)
             np.testing.assert_allclose(batched[k][i], v, rtol=1e-5, atol=1e-7, err_msg=k)
         np.testing.assert_allclose(one["diag_critic_distance_ratio"],
-                                   one["diag_critic_distance"] / init[i], rtol=1e-6)
+                                   one["diag_critic_distance"] / np.asarray(init)[i], rtol=1e-6)
         assert one["diag_critic_distance"] > 0  # independently initialised critics differ
     if cfg.num_heads >= 2:  # independently initialised heads differ in every sense
         assert float(one["diag_function_distance"]) > 0 and float(one["diag_param_distance"]) > 0

@@ -28,14 +28,17 @@ class _Env:
 
 
 def _reference(env, act, episodes, length, key):
+    # the loop's calls jitted: a few compiles, not one per eager op
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    row = jax.jit(lambda obs, k, i: act(jnp.tile(obs, (episodes, 1)), k)[i])
     k_reset, k_run = jax.random.split(key)
-    starts = [env.reset(k) for k in jax.random.split(k_reset, episodes)]
+    starts = [reset(k) for k in jax.random.split(k_reset, episodes)]
     keys = jax.random.split(k_run, length)
     out, lengths = np.zeros(episodes, np.float64), np.zeros(episodes, np.float64)
     for i, st in enumerate(starts):
         for t in range(length):
-            a = act(jnp.tile(st.obs, (episodes, 1)), keys[t])[i]  # row i of the batched rule
-            st = env.step(st, a)
+            a = row(st.obs, keys[t], i)  # row i of the batched rule
+            st = step(st, a)
             out[i] += float(st.reward)
             lengths[i] += 1
             if float(st.done):
@@ -54,10 +57,11 @@ def test_episode_returns_match_a_python_loop_and_stop_at_done():
     np.testing.assert_allclose(ret, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(lengths, want_lengths)
     # some episodes end before `length` (their later rewards must not count), some run to it
-    ends = [float(env.reset(k).obs[1]) for k in jax.random.split(jax.random.split(key)[0], 6)]
+    reset = jax.jit(env.reset)
+    ends = [float(reset(k).obs[1]) for k in jax.random.split(jax.random.split(key)[0], 6)]
     assert min(ends) < length <= max(ends), ends
     # vmappable over seeds, as the trainer runs it
     keys = jax.random.split(key, 2)
-    batched = jax.vmap(lambda k: episode_returns(act, env, episodes, length, k))(keys)
+    batched = jax.jit(jax.vmap(lambda k: episode_returns(act, env, episodes, length, k)))(keys)
     np.testing.assert_allclose(batched[1], _reference(env, act, episodes, length, keys[1])[0],
                                rtol=1e-5, atol=1e-6)

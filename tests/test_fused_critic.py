@@ -4,6 +4,7 @@ the plain path's, the training epoch's launches lowered for CUDA, and its refusa
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 
 import jax
@@ -30,7 +31,8 @@ def one_warpgroup(monkeypatch):
 
 
 def _bf16(a) -> np.ndarray:
-    return np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+    # in numpy (ml_dtypes' bfloat16, round-to-nearest-even as XLA's): no compile per shape
+    return np.asarray(a, np.float32).astype(jnp.bfloat16).astype(np.float64)
 
 
 def _agent(fused: bool, **over):
@@ -43,7 +45,7 @@ def _agent(fused: bool, **over):
 
 def _q64(params, c, s, a) -> np.ndarray:
     """Critic c in float64 with the kernel's roundings (bf16 operands, exact sums)."""
-    ks, bs = kernels.mlp_layers(jax.tree.map(lambda p: p[c], params)["params"]["MLP_0"])
+    ks, bs = kernels.mlp_layers(jax.tree.map(lambda p: np.asarray(p)[c], params)["params"]["MLP_0"])
     return np_mlp(np.concatenate([s, a], -1), ks, bs, operand=_bf16)[..., 0]
 
 
@@ -56,18 +58,22 @@ def test_fused_reads_match_float64_critics(one_warpgroup):
     s = np.asarray(jax.random.normal(k[0], (3, 7, 4, OBS)))
     a = np.asarray(jax.random.uniform(k[1], (3, 7, 4, ACT), minval=-1, maxval=1))
     want = np.stack([_q64(params, c, s[0], a[0]) for c in range(3)])
-    got = np.asarray(critics.read_all(fused.critic_net, params, s[0], a[0]))
-    xla = np.asarray(critics.read_all(plain.critic_net, params, s[0], a[0]))
+    # jitted reads: one compile each instead of dozens of eager ops
+    read = lambda ag: jax.jit(functools.partial(critics.read_all, ag.critic_net))  # noqa: E731
+    got = np.asarray(read(fused)(params, s[0], a[0]))
+    xla = np.asarray(read(plain)(params, s[0], a[0]))
     scale = np.abs(want).max()
     assert got.shape == want.shape == (3, 7, 4)
     assert np.abs(got - want).max() < 2e-2 * scale and np.abs(xla - want).max() < 2e-2 * scale
     pairs = critics.circular_pairs(3)
-    got = np.asarray(critics.pair_min_q(fused.critic_net, params, pairs, s, a))
+    got = np.asarray(jax.jit(functools.partial(critics.pair_min_q, fused.critic_net))(
+        params, pairs, s, a))
     want = np.stack([np.minimum(_q64(params, int(i), s[h], a[h]), _q64(params, int(j), s[h], a[h]))
                      for h, (i, j) in enumerate(np.asarray(pairs))])
     assert np.abs(got - want).max() < 2e-2 * scale
     assert np.mean(np.abs(got - want) < 1e-5 * (1 + np.abs(want))) > 0.8
-    best = critics.best_of_n(fused.critic_net, params, jnp.asarray([0, 1]), s[0, :, 0], a[0])
+    best = jax.jit(functools.partial(critics.best_of_n, fused.critic_net))(
+        params, jnp.asarray([0, 1]), s[0, :, 0], a[0])
     sb = np.broadcast_to(s[0, :, :1], s[0].shape)  # one state per row of candidates
     pick = np.argmax(np.minimum(_q64(params, 0, sb, a[0]), _q64(params, 1, sb, a[0])), -1)
     np.testing.assert_array_equal(np.asarray(best), a[0][np.arange(7), pick])

@@ -20,9 +20,9 @@ def test_mish_matches_definition():
 def test_fused_mlp_matches_flax(rows, fan_in, hidden, out):
     x = jax.random.normal(jax.random.PRNGKey(0), (rows, fan_in))
     net = MLP(hidden, out, "mish", "float32")
-    params = net.init(jax.random.PRNGKey(1), x)
+    params = jax.jit(net.init)(jax.random.PRNGKey(1), x)  # jitted: not op by op
     ks, bs = kernels.mlp_layers(params["params"])
-    ref = np.asarray(net.apply(params, x))
+    ref = np.asarray(jax.jit(net.apply)(params, x))
     f32 = np.asarray(kernels.fused_mlp(x, ks, bs, block_rows=32, compute_dtype=jnp.float32))
     np.testing.assert_allclose(f32, ref, rtol=1e-5, atol=1e-5)
     bf = np.asarray(kernels.fused_mlp(x, ks, bs, block_rows=32))
@@ -138,9 +138,11 @@ def test_policy_forward_fused_equals_apply_under_vmap():
     k = jax.random.split(jax.random.PRNGKey(3), 4)
     x, t, s = (jax.random.normal(k[0], (3, 5, 2)), jax.random.uniform(k[1], (3, 5)),
                jax.random.normal(k[2], (3, 5, 4)))
-    params = jax.vmap(lambda kk: plain.init(kk, x[0], t[0], s[0]))(jax.random.split(k[3], 3))
-    a = jax.vmap(lambda p, *i: policy_forward(plain, p, *i))(params, x, t, s)
-    b = jax.vmap(lambda p, *i: policy_forward(fused, p, *i))(params, x, t, s)
+    # jitted: one compile each instead of dozens of eager ops
+    params = jax.jit(jax.vmap(lambda kk: plain.init(kk, x[0], t[0], s[0])))(
+        jax.random.split(k[3], 3))
+    a = jax.jit(jax.vmap(lambda p, *i: policy_forward(plain, p, *i)))(params, x, t, s)
+    b = jax.jit(jax.vmap(lambda p, *i: policy_forward(fused, p, *i)))(params, x, t, s)
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-5)
 
 

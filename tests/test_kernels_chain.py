@@ -3,6 +3,7 @@ interpreter against a float64 chain whose MLP rounds the same operands to bf16, 
 its lowering for CUDA as one launch at the paper's sizes, and its refusals."""
 from __future__ import annotations
 
+import functools
 import re
 
 import jax
@@ -18,9 +19,11 @@ D_S, D_A, TEMB = 27, 8, 16   # Ant's state and action, the policy's time embeddi
 
 
 def _bf16(a) -> np.ndarray:
-    return np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+    # in numpy (ml_dtypes' bfloat16, round-to-nearest-even as XLA's): no compile per shape
+    return np.asarray(a, np.float32).astype(jnp.bfloat16).astype(np.float64)
 
 
+@functools.partial(jax.jit, static_argnames=("hidden", "d_a"))  # one compile, not dozens of ops
 def _params(key, hidden=128, d_a=D_A):
     dims = (D_S + d_a + TEMB, hidden, hidden, hidden, d_a)
     ks = [jax.random.normal(jax.random.fold_in(key, i), (a, b)) / np.sqrt(a)
@@ -49,6 +52,7 @@ def _close(got, want, tol) -> None:
     assert got.shape == want.shape and err.max() < tol, (got.shape, want.shape, err.max())
 
 
+@functools.partial(jax.jit, static_argnames=("lead", "T", "d_a"))
 def _inputs(key, lead, T, d_a=D_A):
     s = jax.random.normal(jax.random.fold_in(key, 1), (*lead, D_S))
     x0 = jax.random.normal(jax.random.fold_in(key, 2), (*lead, d_a))
@@ -78,12 +82,12 @@ def test_interpreted_chain_matches_float64_and_folds_vmap(packed):
     # heads, each with its own weights, time table, states and noise: one grid of 2 chains
     sets = [_params(jax.random.fold_in(key, 100 + h)) for h in range(2)]
     ins = [_inputs(jax.random.fold_in(key, 200 + h), (40,), 4) for h in range(2)]
-    stack = lambda f: jax.tree.map(lambda *a: jnp.stack(a), *[f(h) for h in range(2)])  # noqa
-    out = jax.jit(jax.vmap(run))(*stack(lambda h: ins[h]), *stack(lambda h: sets[h]))
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    out = jax.jit(lambda i, p: jax.vmap(run)(*stack(i), *stack(p)))(ins, sets)
     for h in range(2):
         want = _reference(*ins[h], *sets[h], pts)
         for got, w in zip(out, want):
-            _close(got[h], w, 2e-3)
+            _close(np.asarray(got)[h], w, 2e-3)
 
 
 def test_slots_and_loop_trips():
@@ -212,19 +216,22 @@ def test_sampling_chains_run_whole_under_fused_chain(monkeypatch):
     for chain in (False, True):
         cfg = presets.get("quick", precision="bf16", fused_sampling=True, fused_kernel="mosaic",
                           fused_chain=chain, hidden=(64, 64), denoise_steps=4)
-        net = make_policy_net(cfg, 3)
-        params = init_stacked(net, jax.random.PRNGKey(0), cfg.num_heads, jnp.zeros((1, 3)),
-                              jnp.zeros((1,)), jnp.zeros((1, 6)))
+        net, gen = make_policy_net(cfg, 3), make_generative(cfg)
+        # jitted: one compile each instead of dozens of eager ops
+        params = jax.jit(lambda k: init_stacked(net, k, cfg.num_heads, jnp.zeros((1, 3)),
+                                                jnp.zeros((1,)), jnp.zeros((1, 6))))(
+            jax.random.PRNGKey(0))
         s = jax.random.normal(jax.random.PRNGKey(2), (5, 1, 6))
-        out.append(sample_heads(make_generative(cfg), net, params, s, jax.random.PRNGKey(1),
-                                (5, 7, 3)))
+        out.append(jax.jit(lambda p, s, k: sample_heads(gen, net, p, s, k, (5, 7, 3)))(
+            params, s, jax.random.PRNGKey(1)))
     assert calls == [(0, 1, 2, 3)]  # once, for all heads; TIDE's points n = 0..3 are calls 3..0
     (a0, t0), (a1, t1) = out
     assert a1.shape == (cfg.num_heads, 5, 7, 3) and t1.x.shape == (cfg.num_heads, 4, 5, 7, 3)
     np.testing.assert_allclose(np.asarray(t1.time), np.asarray(t0.time))
     for got, want in ((a1, a0), (t1.x, t0.x), (t1.pred, t0.pred)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=2e-3)
-    assert float(jnp.abs(t1.x[:, 0] - t1.x[:, -1]).max()) > 0.1  # the points differ
+    x1 = np.asarray(t1.x)
+    assert float(np.abs(x1[:, 0] - x1[:, -1]).max()) > 0.1  # the points differ
 
 
 def test_fused_chain_refusals_name_the_values():

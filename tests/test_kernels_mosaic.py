@@ -3,6 +3,7 @@ float64 MLP that rounds the same operands to bf16, its vmap folding, its lowerin
 launch per chain step; a training epoch's four: test_kernels) and its refusals."""
 from __future__ import annotations
 
+import functools
 import re
 
 import jax
@@ -18,7 +19,8 @@ DIMS = (51, 128, 128, 128, 8)  # Ant's policy input (27 + 8 + 16) at half the hi
 
 
 def _bf16(a) -> np.ndarray:
-    return np.asarray(jnp.asarray(a).astype(jnp.bfloat16).astype(jnp.float32), np.float64)
+    # in numpy (ml_dtypes' bfloat16, round-to-nearest-even as XLA's): no compile per shape
+    return np.asarray(a, np.float32).astype(jnp.bfloat16).astype(np.float64)
 
 
 def _reference(x, ks, bs) -> np.ndarray:
@@ -27,6 +29,7 @@ def _reference(x, ks, bs) -> np.ndarray:
     return np_mlp(x, ks, bs, operand=_bf16)
 
 
+@functools.partial(jax.jit, static_argnames="dims")  # one compile, not dozens of eager ops
 def _params(key, dims=DIMS):
     ks = [jax.random.normal(jax.random.fold_in(key, i), (a, b)) / np.sqrt(a)
           for i, (a, b) in enumerate(zip(dims[:-1], dims[1:]))]
@@ -57,18 +60,19 @@ def test_interpreted_kernel_matches_float64_and_folds_vmap_into_one_launch():
     _close(km.mosaic_mlp(x, ks, bs, slots=2, warpgroups=1, narrow_out=True), want)  # 8 columns
     # seeds x heads, each with its own weights and rows: vmap of vmap, one grid of 6 MLPs
     sets = [[_params(jax.random.fold_in(key, 100 + 3 * s + h)) for h in range(3)] for s in range(2)]
-    stack = lambda i, j: jnp.stack([jnp.stack([sets[s][h][i][j] for h in range(3)])  # noqa: E731
-                                    for s in range(2)])
+    stack = lambda i, j: np.asarray([[sets[s][h][i][j] for h in range(3)]  # noqa: E731
+                                     for s in range(2)])
     kst = [stack(0, j) for j in range(4)]
     bst = [stack(1, j) for j in range(4)]
     xs = jax.random.normal(jax.random.fold_in(key, 7), (2, 3, 40, DIMS[0]))
     out = jax.jit(jax.vmap(jax.vmap(run)))(xs, kst, bst)
-    want = np.stack([np.stack([_reference(xs[s, h], *sets[s][h]) for h in range(3)])
+    xn = np.asarray(xs)
+    want = np.stack([np.stack([_reference(xn[s, h], *sets[s][h]) for h in range(3)])
                      for s in range(2)])
     _close(out, want)
     # only the rows mapped: one MLP, more rows
-    out = jax.jit(jax.vmap(run, in_axes=(0, None, None)))(xs[0], ks, bs)
-    _close(out, np.stack([_reference(xs[0, h], ks, bs) for h in range(3)]))
+    out = jax.jit(jax.vmap(run, in_axes=(0, None, None)))(xn[0], ks, bs)
+    _close(out, np.stack([_reference(xn[0, h], ks, bs) for h in range(3)]))
 
 
 def test_rsqrt_mish_matches_float64_and_the_approx_kernel_the_reference():
@@ -127,7 +131,7 @@ def test_policy_forward_runs_the_kernel_the_config_names(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # the kernel, not the interpreter
     plain = PolicyNet((64, 64), 2, "mish", 16, 20.0, "bf16", False)
     x, t, s = jnp.zeros((5, 2)), jnp.zeros((5,)), jnp.zeros((5, 4))
-    params = plain.init(jax.random.PRNGKey(0), x, t, s)
+    params = jax.jit(plain.init)(jax.random.PRNGKey(0), x, t, s)  # jitted: not op by op
     texts = {k: _cuda_text(lambda p, *i, k=k: policy_forward(plain.clone(fused=True, kernel=k), p,
                                                              *i), params, x, t, s)
              for k in ("mosaic", "mosaic_approx")}

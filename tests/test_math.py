@@ -373,17 +373,21 @@ def test_policy_loss_reports_the_candidates_spread_and_saturation(candidates):
                            jnp.zeros((1, POLICY_D)))
     s, key = f32(rng(14).normal(size=(6, POLICY_OBS))), jax.random.PRNGKey(3)
 
+    @jax.jit  # one compile for both readings, where eager runs a hundred small ones
+    def aux_of(p):
+        return losses.generative_policy_loss(p, cfg=cfg, gen=gen, policy_net=pnet, critic_net=cnet,
+                                             critic_params=cparams, s=s, alpha=jnp.float32(0.5),
+                                             key=key)[1]
+
     def readings(p):
-        aux = losses.generative_policy_loss(p, cfg=cfg, gen=gen, policy_net=pnet, critic_net=cnet,
-                                            critic_params=cparams, s=s, alpha=jnp.float32(0.5),
-                                            key=key)[1]
+        aux = aux_of(p)
         return float(aux["candidate_std"]), float(aux["candidate_saturation"])
 
     std, sat = readings(pparams)
     if candidates == "policy":
         k_cand = jax.random.split(key, 5)[0]
-        cands = np64(losses.sample_heads(gen, pnet, pparams, s[:, None], k_cand,
-                                         (6, cfg.num_mc, POLICY_D))[0])
+        cands = np64(jax.jit(lambda p: losses.sample_heads(gen, pnet, p, s[:, None], k_cand,
+                                                           (6, cfg.num_mc, POLICY_D))[0])(pparams))
         assert std == pytest.approx(cands.std(axis=-2).mean(), rel=1e-5)
         assert sat == pytest.approx(np.mean(np.abs(cands) > 0.99), abs=1e-7)
     assert 0 < std and 0 <= sat < 1

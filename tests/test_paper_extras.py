@@ -117,7 +117,8 @@ def test_tied_gradient_is_the_shared_parameter_models_gradient_float64():
     with jax.enable_x64(True):
         net = networks.PolicyNet((8, 8), ACT, "mish", 8, 20.0, "float32")
         ex = (jnp.zeros((1, ACT)), jnp.zeros((1,)), jnp.zeros((1, OBS)))
-        p = networks.init_stacked(net, jax.random.PRNGKey(1), K, *ex)
+        # jitted: one compile each instead of a few hundred eager ops (8 s on 2 cores)
+        p = jax.jit(lambda k: networks.init_stacked(net, k, K, *ex))(jax.random.PRNGKey(1))
         p = jax.tree_util.tree_map(lambda v: v.astype(jnp.float64), p)
         mask = networks.torso_mask(p, 2)
         p = networks.tie_heads(p, mask)
@@ -141,9 +142,11 @@ def test_tied_gradient_is_the_shared_parameter_models_gradient_float64():
                 mask, torso, head, is_leaf=lambda v: v is None)
 
         torso, head = split(p)
-        g_torso, g_head = jax.grad(lambda a, b: loss(join(a, b)), argnums=(0, 1))(torso, head)
-        tied, _ = networks.tied_torso(optax.identity(), lambda g: mask).update(
-            jax.grad(loss)(p), optax.identity().init(p), p)
+        grad = jax.jit(jax.grad(loss))
+        g_torso, g_head = jax.jit(jax.grad(lambda a, b: loss(join(a, b)), argnums=(0, 1)))(
+            torso, head)
+        tie = networks.tied_torso(optax.identity(), lambda g: mask)
+        tied, _ = jax.jit(lambda g: tie.update(g, tie.init(p), p))(grad(p))
         t_torso, t_head = split(tied)
         for a, b in zip(jax.tree_util.tree_leaves(t_torso), jax.tree_util.tree_leaves(g_torso)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-12)
@@ -152,13 +155,13 @@ def test_tied_gradient_is_the_shared_parameter_models_gradient_float64():
         # Central finite differences of the shared model, in a few torso coordinates.
         flat, unravel = jax.flatten_util.ravel_pytree(torso)
         got = jax.flatten_util.ravel_pytree(t_torso)[0]
-        shared = lambda v: loss(join(unravel(v), head))
+        shared = jax.jit(lambda v: loss(join(unravel(v), head)))
         for i in r.choice(flat.size, 5, replace=False):
             e = jnp.zeros_like(flat).at[i].set(1e-5)
             fd = (shared(flat + e) - shared(flat - e)) / 2e-5
             np.testing.assert_allclose(float(got[i]), float(fd), rtol=1e-6, atol=1e-9)
         # Without the tie, one head's copy sees only its own loss term: not the shared gradient.
-        untied = split(jax.grad(loss)(p))[0]
+        untied = split(grad(p))[0]
         assert not np.allclose(np.asarray(untied["params"]["Dense_0"]["kernel"]),
                                np.asarray(g_torso["params"]["Dense_0"]["kernel"]))
 

@@ -70,8 +70,11 @@ def test_precision_keeps_parameter_tree():
     trees = []
     for prec in ("float32", "tf32", "bf16", "bf16_act"):
         c = cfg.replace(precision=prec)
-        pol = make_policy_net(c, 2).init(jax.random.PRNGKey(0), a, jnp.zeros((3,)), s)
-        cri = CriticNet(c.critic_hidden, c.activation, prec).init(jax.random.PRNGKey(0), s, a)
+        # traced, not run: the same tree's shapes and dtypes without dozens of eager compiles
+        pol = jax.eval_shape(make_policy_net(c, 2).init, jax.random.PRNGKey(0), a,
+                             jnp.zeros((3,)), s)
+        cri = jax.eval_shape(CriticNet(c.critic_hidden, c.activation, prec).init,
+                             jax.random.PRNGKey(0), s, a)
         trees.append(jax.tree_util.tree_map(lambda p: (p.shape, p.dtype), (pol, cri)))
     assert trees[0] == trees[1] == trees[2] == trees[3]
 
