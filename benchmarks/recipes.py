@@ -179,6 +179,26 @@ RECIPES: dict[str, Recipe] = {
               "critic+mosaic_approx,chain+mosaic_approx,chain+critic+mosaic_approx --iters 100 "
               "--compile-workers 8 --out {out}/levers.jsonl", 1.0, "levers.log",
               env=tuple(CACHE_ENV.items())))),
+    "parity": Recipe(
+        "the learning-curve parity cells of bf16_act and the closed-form Mish gradient (campaign "
+        "cells 36 and 37: Ant, 3 seeds, `steps` env steps each, resumed from OUTDIR/campaign), "
+        "then their one-seed iteration times beside the default, the policy loss's fit alone at "
+        "5 seeds, and the whole-chain kernel at the acting (1,640) and a' (160) rows",
+        (Step("experiments.campaign", "run --cells 36,37 --num-timesteps {steps} --dir "
+              "{out}/campaign --seconds {cell_seconds}", 1.0, "campaign.log",
+              env=tuple(CACHE_ENV.items())),
+         Step("benchmarks.levers", "--env ant --seeds 1 --variants default,mish_cf,bf16_act,"
+              "bf16_act+mish_cf --iters 100 --compile-workers 8 --out {out}/levers.jsonl", 0.5,
+              "levers.log", env=tuple(CACHE_ENV.items())),
+         Step("benchmarks.fit_cost", "--seeds 5 --time --out {out}/fit_cost.jsonl", 0.4,
+              "fit_cost.log"),
+         Step("benchmarks.kernel_sweep", "--rows 1640 --block-rows 128 --col-tiles 0 "
+              "--tile-loops 0 --mosaic '' --whole-chain 1x2ap,2x2ap --out {out}/kernel_sweep.jsonl",
+              0.5, "kernel_sweep_1640.log"),
+         Step("benchmarks.kernel_sweep", "--rows 160 --block-rows 128 --col-tiles 0 "
+              "--tile-loops 0 --mosaic '' --whole-chain 1x2a,1x4a,2x2a --out "
+              "{out}/kernel_sweep.jsonl", 1.0, "kernel_sweep_160.log")),
+        params=(("steps", "200000"), ("cell_seconds", "1100"))),
     "scaling": Recipe(
         "esac_flow throughput against seeds in one program (paper protocol; bf16 at 5) and envs",
         (Step("benchmarks.scaling", "--env ant --seeds {seeds} --num-envs {envs} --precision "
