@@ -154,7 +154,12 @@ def test_the_trainers_program_names_every_part_and_a_trace_ties_its_ops_to_them(
     parts = trace.census(events, 2, 1.0, names=names)["by_part"]
     ms = {k: v["ms_per_iter"] for k, v in parts.items()}
     assert {"act", "env_step", "critic_step", "policy_step", "fit"} <= set(ms)
-    assert ms.get("unattributed", 0.0) < 0.05 * sum(ms.values())  # XLA's own copies only
+    # What no part claims is data movement XLA adds itself: copies and lone broadcasts / iotas.
+    # Their time share (~4% on an idle 2-core machine, 11% on a loaded one) would test the machine.
+    loose = {op for _, _, name, op in events if trace.event_part(name, op, names) == "unattributed"}
+    xla_own = ("copy", "wrapped_broadcast", "wrapped_iota")
+    assert loose and all(any(w in op for w in xla_own) for op in loose), sorted(loose)
+    assert ms["unattributed"] < 0.25 * sum(ms.values())
 
 
 def test_named_ops_keys_the_cache_on_op_names_and_restores_the_flag():
