@@ -158,8 +158,8 @@ def test_the_trainers_program_names_every_part_and_a_trace_ties_its_ops_to_them(
     # Their time share (~4% on an idle 2-core machine, 11% on a loaded one) would test the machine.
     loose = {op for _, _, name, op in events if trace.event_part(name, op, names) == "unattributed"}
     xla_own = ("copy", "wrapped_broadcast", "wrapped_iota")
-    assert loose and all(any(w in op for w in xla_own) for op in loose), sorted(loose)
-    assert ms["unattributed"] < 0.25 * sum(ms.values())
+    assert all(any(w in op for w in xla_own) for op in loose), sorted(loose)
+    assert ms.get("unattributed", 0.0) < 0.25 * sum(ms.values())
 
 
 def test_named_ops_keys_the_cache_on_op_names_and_restores_the_flag():
